@@ -1,0 +1,258 @@
+//! Camera ↔ ground-frame geometry for a mounted stereo camera.
+//!
+//! The floor is the plane z = 0 of the ground frame (REP 103: x forward, y left, z up, origin
+//! on the floor below the left optical centre). The rotation from the camera frame (x right,
+//! y down, z forward) is `R = Ry(pitch) · Rx(roll) · R0`, with `R0` the axis swap
+//! (x_g = z_c, y_g = −x_c, z_g = −y_c). The floor's normal seen from the camera is
+//! `n = Rᵀ e_z = (−sin r·cos p, −cos r·cos p, −sin p)` and a floor point satisfies
+//! `n · P + H = 0`.
+//!
+//! Because a plane in space is a plane in (u, v, d), the floor's disparity is linear in the
+//! pixel position: `d_floor(u, v) = −fx·B/H · (n · r(u, v)) − doffs` with `r` the pixel's ray
+//! scaled to z = 1. With zero roll this is the paper's eq. 6,
+//! `d = B·f/(H·p_x) · (cos Θ + sin Θ · v_p·p_y/f)` with Θ = π/2 − pitch and v_p measured
+//! downwards from the principal point (the paper prints a minus sign, which holds for v_p
+//! measured upwards: rows below the centre see nearer floor and larger disparity).
+
+use crate::camera::{CameraModel, Mount};
+
+/// Geometry of one camera mount: the rotation to the ground frame and the floor plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundFrame {
+    /// Rotation camera → ground, row-major.
+    rotation: [[f64; 3]; 3],
+    /// Floor normal (up) in the camera frame.
+    normal: [f64; 3],
+    height_m: f64,
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
+    fb: f64,
+    doffs: f64,
+}
+
+/// The floor's disparity as a plane in (u, v): `d = du · u + dv · v + d0`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FloorDisparityPlane {
+    pub du: f64,
+    pub dv: f64,
+    pub d0: f64,
+}
+
+impl FloorDisparityPlane {
+    /// The predicted floor disparity at pixel (u, v); ≤ 0 above the horizon.
+    #[inline]
+    pub fn at(&self, u: f64, v: f64) -> f64 {
+        self.du * u + self.dv * v + self.d0
+    }
+}
+
+impl GroundFrame {
+    /// The ground frame of `camera` mounted as `mount`.
+    pub fn new(camera: &CameraModel, mount: &Mount) -> Self {
+        let (sp, cp) = mount.pitch_rad.sin_cos();
+        let (sr, cr) = mount.roll_rad.sin_cos();
+        // Ry(p) * Rx(r) * R0, written out. Columns are the camera axes in the ground frame.
+        let ry = [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]];
+        let rx = [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]];
+        let r0 = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
+        let rotation = mat_mul(&mat_mul(&ry, &rx), &r0);
+        let normal = [rotation[2][0], rotation[2][1], rotation[2][2]];
+        Self {
+            rotation,
+            normal,
+            height_m: mount.height_m,
+            fx: camera.fx,
+            fy: camera.fy,
+            cx: camera.cx,
+            cy: camera.cy,
+            fb: camera.fx * camera.baseline_m,
+            doffs: camera.doffs_px,
+        }
+    }
+
+    /// The floor normal (pointing up) in the camera frame.
+    pub fn normal(&self) -> [f64; 3] {
+        self.normal
+    }
+
+    /// Camera height above the floor, metres.
+    pub fn height_m(&self) -> f64 {
+        self.height_m
+    }
+
+    /// A camera-frame point in the ground frame.
+    #[inline]
+    pub fn camera_to_ground(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        [
+            r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2],
+            r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2],
+            r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + self.height_m,
+        ]
+    }
+
+    /// A ground-frame point in the camera frame.
+    #[inline]
+    pub fn ground_to_camera(&self, g: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        let p = [g[0], g[1], g[2] - self.height_m];
+        [
+            r[0][0] * p[0] + r[1][0] * p[1] + r[2][0] * p[2],
+            r[0][1] * p[0] + r[1][1] * p[1] + r[2][1] * p[2],
+            r[0][2] * p[0] + r[1][2] * p[1] + r[2][2] * p[2],
+        ]
+    }
+
+    /// `n · r(u, v)`: negative for rays that go down towards the floor.
+    #[inline]
+    pub fn ray_dot_normal(&self, u: f64, v: f64) -> f64 {
+        self.normal[0] * (u - self.cx) / self.fx
+            + self.normal[1] * (v - self.cy) / self.fy
+            + self.normal[2]
+    }
+
+    /// The floor's disparity plane in (u, v).
+    pub fn floor_plane(&self) -> FloorDisparityPlane {
+        let k = -self.fb / self.height_m;
+        FloorDisparityPlane {
+            du: k * self.normal[0] / self.fx,
+            dv: k * self.normal[1] / self.fy,
+            d0: k
+                * (self.normal[2]
+                    - self.normal[0] * self.cx / self.fx
+                    - self.normal[1] * self.cy / self.fy)
+                - self.doffs,
+        }
+    }
+
+    /// Predicted floor disparity at pixel (u, v), `None` when the ray misses the floor.
+    pub fn floor_disparity(&self, u: f64, v: f64) -> Option<f64> {
+        let g = self.ray_dot_normal(u, v);
+        (g < 0.0).then(|| -self.fb * g / self.height_m - self.doffs)
+    }
+
+    /// Height above the floor, metres, of the point at pixel (u, v) with disparity `d`.
+    #[inline]
+    pub fn height_above_floor(&self, u: f64, v: f64, d: f64) -> f64 {
+        let z = self.fb / (d + self.doffs);
+        self.height_m + z * self.ray_dot_normal(u, v)
+    }
+
+    /// Where the ray of pixel (u, v) meets the floor, ground frame; `None` above the horizon.
+    pub fn floor_point_of_ray(&self, u: f64, v: f64) -> Option<[f64; 3]> {
+        let g = self.ray_dot_normal(u, v);
+        if g >= -1e-9 {
+            return None;
+        }
+        let z = -self.height_m / g;
+        let p = [z * (u - self.cx) / self.fx, z * (v - self.cy) / self.fy, z];
+        let mut out = self.camera_to_ground(p);
+        out[2] = 0.0;
+        Some(out)
+    }
+
+    /// Depth (camera z) at which the ray of pixel (u, v) meets the floor.
+    pub fn floor_depth(&self, u: f64, v: f64) -> Option<f64> {
+        let g = self.ray_dot_normal(u, v);
+        (g < -1e-9).then(|| -self.height_m / g)
+    }
+}
+
+fn mat_mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
+    let mut out = [[0.0; 3]; 3];
+    for (i, row) in out.iter_mut().enumerate() {
+        for (j, cell) in row.iter_mut().enumerate() {
+            *cell = (0..3).map(|k| a[i][k] * b[k][j]).sum();
+        }
+    }
+    out
+}
+
+/// The mount whose floor is the camera-frame plane `n · P + h = 0` (n unit, pointing up).
+pub fn mount_from_plane(normal: [f64; 3], height_m: f64) -> Mount {
+    // n = (−sin r·cos p, −cos r·cos p, −sin p)
+    let pitch = (-normal[2]).clamp(-1.0, 1.0).asin();
+    let roll = (-normal[0]).atan2(-normal[1]);
+    Mount {
+        pitch_rad: pitch,
+        height_m,
+        roll_rad: roll,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn camera() -> CameraModel {
+        CameraModel {
+            width: 640,
+            height: 480,
+            fx: 450.0,
+            fy: 450.0,
+            cx: 320.0,
+            cy: 240.0,
+            baseline_m: 0.1,
+            doffs_px: 0.0,
+            max_disparity: Some(64),
+            mount: None,
+        }
+    }
+
+    #[test]
+    fn matches_paper_eq6_without_roll() {
+        let cam = camera();
+        let mount = Mount::from_degrees(30.0, 0.5, 0.0);
+        let frame = GroundFrame::new(&cam, &mount);
+        let theta = std::f64::consts::FRAC_PI_2 - mount.pitch_rad;
+        for v in [250.0, 300.0, 479.0] {
+            let vp = v - cam.cy;
+            // eq. 6 with the paper's Θ measured from the vertical: cos Θ term is the
+            // optical axis' downward part.
+            let eq6 = cam.fx * cam.baseline_m / mount.height_m
+                * (theta.cos() + theta.sin() * vp / cam.fy);
+            let d = frame
+                .floor_disparity(100.0, v)
+                .expect("floor below horizon");
+            assert!((d - eq6).abs() < 1e-9, "v={v}: {d} vs {eq6}");
+        }
+    }
+
+    #[test]
+    fn floor_points_have_zero_height_and_roundtrip() {
+        let cam = camera();
+        let mount = Mount::from_degrees(25.0, 0.45, 4.0);
+        let frame = GroundFrame::new(&cam, &mount);
+        let plane = frame.floor_plane();
+        for &(u, v) in &[(10.0, 470.0), (600.0, 300.0), (320.0, 400.0)] {
+            let d = frame.floor_disparity(u, v).expect("floor");
+            assert!((plane.at(u, v) - d).abs() < 1e-9);
+            assert!(frame.height_above_floor(u, v, d).abs() < 1e-9);
+            let g = frame.camera_to_ground(cam.point_from_pixel(u, v, d));
+            assert!(g[2].abs() < 1e-9);
+            let back = frame.ground_to_camera(g);
+            let p = cam.point_from_pixel(u, v, d);
+            for k in 0..3 {
+                assert!((back[k] - p[k]).abs() < 1e-9);
+            }
+        }
+        let m = mount_from_plane(frame.normal(), mount.height_m);
+        assert!((m.pitch_rad - mount.pitch_rad).abs() < 1e-12);
+        assert!((m.roll_rad - mount.roll_rad).abs() < 1e-12);
+    }
+
+    #[test]
+    fn right_side_lower_for_positive_roll() {
+        let cam = camera();
+        let frame = GroundFrame::new(&cam, &Mount::from_degrees(20.0, 0.5, 5.0));
+        // The right side of the image is nearer the floor, so its floor disparity is larger.
+        let left = frame.floor_disparity(0.0, 400.0).expect("floor");
+        let right = frame.floor_disparity(639.0, 400.0).expect("floor");
+        assert!(right > left, "{right} <= {left}");
+        // The optical axis projects onto +x.
+        let g = frame.camera_to_ground([0.0, 0.0, 1.0]);
+        assert!(g[0] > 0.0 && g[1].abs() < 1e-12);
+    }
+}

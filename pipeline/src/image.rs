@@ -1,0 +1,228 @@
+//! Grey images and PNG decoding: 8- or 16-bit, grey or RGB(A), converted to 16-bit luma
+//! (Rec. 601 weights) so that 16-bit sensors keep their precision.
+
+/// Errors of image decoding and checking.
+#[derive(Debug, thiserror::Error)]
+pub enum ImageError {
+    #[error("cannot read image {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("cannot decode {what} as PNG: {source}")]
+    Decode {
+        what: String,
+        source: ::image::ImageError,
+    },
+    #[error("{what}: unsupported pixel format {format}")]
+    Format { what: String, format: String },
+    #[error("{what} is {width}x{height} pixels, expected {expected_width}x{expected_height}")]
+    Size {
+        what: String,
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
+    #[error("image buffer holds {len} values, {width}x{height} needs {needed}")]
+    Buffer {
+        len: usize,
+        width: u32,
+        height: u32,
+        needed: usize,
+    },
+    #[error("cannot encode PNG: {message}")]
+    Encode { message: String },
+}
+
+/// A 16-bit grey image, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GrayImage {
+    width: u32,
+    height: u32,
+    data: Vec<u16>,
+}
+
+impl GrayImage {
+    /// An image from its pixels, row-major.
+    pub fn from_vec(width: u32, height: u32, data: Vec<u16>) -> Result<Self, ImageError> {
+        let needed = width as usize * height as usize;
+        if data.len() != needed {
+            return Err(ImageError::Buffer {
+                len: data.len(),
+                width,
+                height,
+                needed,
+            });
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    /// An image from 8-bit pixels, scaled to 16 bits.
+    pub fn from_u8(width: u32, height: u32, data: &[u8]) -> Result<Self, ImageError> {
+        Self::from_vec(
+            width,
+            height,
+            data.iter().map(|&p| u16::from(p) * 257).collect(),
+        )
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// The pixels, row-major.
+    pub fn pixels(&self) -> &[u16] {
+        &self.data
+    }
+
+    /// Pixel (u, v).
+    #[inline]
+    pub fn get(&self, u: u32, v: u32) -> u16 {
+        self.data[v as usize * self.width as usize + u as usize]
+    }
+
+    /// The image as 8-bit grey (high byte).
+    pub fn to_u8(&self) -> Vec<u8> {
+        self.data.iter().map(|&p| (p >> 8) as u8).collect()
+    }
+
+    /// Checks the size against what the camera expects.
+    pub fn expect_size(&self, what: &str, width: u32, height: u32) -> Result<(), ImageError> {
+        if self.width == width && self.height == height {
+            Ok(())
+        } else {
+            Err(ImageError::Size {
+                what: what.to_owned(),
+                width: self.width,
+                height: self.height,
+                expected_width: width,
+                expected_height: height,
+            })
+        }
+    }
+}
+
+fn luma(r: u32, g: u32, b: u32) -> u16 {
+    // Rec. 601 in fixed point (weights sum to 1000).
+    ((r * 299 + g * 587 + b * 114 + 500) / 1000) as u16
+}
+
+/// Decodes PNG bytes to 16-bit luma; `what` names the source in errors.
+pub fn decode_png(bytes: &[u8], what: &str) -> Result<GrayImage, ImageError> {
+    use ::image::DynamicImage as D;
+    let img = ::image::load_from_memory_with_format(bytes, ::image::ImageFormat::Png).map_err(
+        |source| ImageError::Decode {
+            what: what.to_owned(),
+            source,
+        },
+    )?;
+    let (w, h) = (img.width(), img.height());
+    let data: Vec<u16> = match &img {
+        D::ImageLuma8(b) => b.as_raw().iter().map(|&p| u16::from(p) * 257).collect(),
+        D::ImageLumaA8(b) => b
+            .as_raw()
+            .chunks_exact(2)
+            .map(|p| u16::from(p[0]) * 257)
+            .collect(),
+        D::ImageLuma16(b) => b.as_raw().clone(),
+        D::ImageLumaA16(b) => b.as_raw().chunks_exact(2).map(|p| p[0]).collect(),
+        D::ImageRgb8(b) => b
+            .as_raw()
+            .chunks_exact(3)
+            .map(|p| luma(u32::from(p[0]), u32::from(p[1]), u32::from(p[2])) * 257)
+            .collect(),
+        D::ImageRgba8(b) => b
+            .as_raw()
+            .chunks_exact(4)
+            .map(|p| luma(u32::from(p[0]), u32::from(p[1]), u32::from(p[2])) * 257)
+            .collect(),
+        D::ImageRgb16(b) => b
+            .as_raw()
+            .chunks_exact(3)
+            .map(|p| luma(u32::from(p[0]), u32::from(p[1]), u32::from(p[2])))
+            .collect(),
+        D::ImageRgba16(b) => b
+            .as_raw()
+            .chunks_exact(4)
+            .map(|p| luma(u32::from(p[0]), u32::from(p[1]), u32::from(p[2])))
+            .collect(),
+        other => {
+            return Err(ImageError::Format {
+                what: what.to_owned(),
+                format: format!("{:?}", other.color()),
+            });
+        }
+    };
+    GrayImage::from_vec(w, h, data)
+}
+
+/// Encodes 8-bit grey, 16-bit grey or 8-bit RGB pixels as PNG bytes.
+pub fn encode_png(width: u32, height: u32, pixels: PngPixels<'_>) -> Result<Vec<u8>, ImageError> {
+    use ::image::ImageEncoder;
+    let (bytes, color): (std::borrow::Cow<'_, [u8]>, _) = match pixels {
+        PngPixels::Gray8(p) => (p.into(), ::image::ExtendedColorType::L8),
+        // The encoder takes 16-bit samples in native byte order.
+        PngPixels::Gray16(p) => (
+            p.iter()
+                .flat_map(|v| v.to_ne_bytes())
+                .collect::<Vec<u8>>()
+                .into(),
+            ::image::ExtendedColorType::L16,
+        ),
+        PngPixels::Rgb8(p) => (p.into(), ::image::ExtendedColorType::Rgb8),
+    };
+    let mut out = Vec::new();
+    ::image::codecs::png::PngEncoder::new(&mut out)
+        .write_image(&bytes, width, height, color)
+        .map_err(|e| ImageError::Encode {
+            message: e.to_string(),
+        })?;
+    Ok(out)
+}
+
+/// Pixel buffers `encode_png` writes.
+#[derive(Debug, Clone, Copy)]
+pub enum PngPixels<'a> {
+    Gray8(&'a [u8]),
+    Gray16(&'a [u16]),
+    Rgb8(&'a [u8]),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_round_trip_16_bit() -> Result<(), ImageError> {
+        let px: Vec<u16> = (0..12).map(|i| i * 5000).collect();
+        let bytes = encode_png(4, 3, PngPixels::Gray16(&px))?;
+        let img = decode_png(&bytes, "test")?;
+        assert_eq!((img.width(), img.height()), (4, 3));
+        assert_eq!(img.pixels(), &px[..]);
+        Ok(())
+    }
+
+    #[test]
+    fn rgb_becomes_luma() -> Result<(), ImageError> {
+        let px = [255u8, 0, 0, 0, 255, 0];
+        let img = decode_png(&encode_png(2, 1, PngPixels::Rgb8(&px))?, "rgb")?;
+        assert_eq!(img.get(0, 0), 76 * 257);
+        assert_eq!(img.get(1, 0), 150 * 257);
+        Ok(())
+    }
+
+    #[test]
+    fn garbage_is_an_error_naming_the_source() {
+        let err = decode_png(b"not a png", "left.png").expect_err("must fail");
+        assert!(err.to_string().contains("left.png"), "{err}");
+    }
+}

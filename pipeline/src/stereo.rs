@@ -1,0 +1,941 @@
+//! Dense stereo: census transform, semi-global matching, sub-pixel refinement and checks.
+//!
+//! The paper (section 2, ref. [7]) uses a correlation stereo machine; we use the census /
+//! semi-global matching family (Zabih & Woodfill's census cost, Hirschmüller's SGM
+//! aggregation), which is the dense, robust matcher of today:
+//!
+//! 1. 9×7 census transform of both images (a 62-bit signature per pixel);
+//! 2. matching cost `C(p, d)` = Hamming distance of the signatures of `p` and `p − d`;
+//! 3. SGM aggregation along 4 or 8 image paths,
+//!    `L_r(p, d) = C(p, d) + min(L_r(p−r, d), L_r(p−r, d±1) + P1, min_k L_r(p−r, k) + P2)
+//!    − min_k L_r(p−r, k)`, summed over the paths;
+//! 4. winner-take-all with a uniqueness test, parabola sub-pixel fit, a left-right
+//!    consistency check (the right view's disparity from the same aggregated volume), and
+//!    removal of small speckles. Invalid pixels are marked, never guessed.
+//!
+//! Speed: the forward paths (top-left to bottom-right) and the backward paths run on two
+//! threads; each stores the aggregated costs of the half it sweeps first and, in its second
+//! half, adds the other thread's stored sums and runs the winner-take-all at once, so the
+//! aggregated volume is written and read only once. Inner loops run over the disparity axis
+//! on contiguous `i16` slices, which the compiler vectorises.
+
+use crate::image::GrayImage;
+
+/// Census window half-width (9 columns) and half-height (7 rows): 62 comparison bits.
+const CENSUS_HALF_W: usize = 4;
+const CENSUS_HALF_H: usize = 3;
+/// Cost of a disparity with no matching pixel in the right image (off its left edge): above
+/// any Hamming distance of the 62-bit census.
+const COST_OUT_OF_VIEW: u8 = 64;
+
+/// Padding value around path-cost vectors: larger than any path cost (at most 64 + P2 ≤ 319)
+/// and safe to add P1 to.
+const PATH_SENTINEL: i16 = i16::MAX / 4;
+
+/// Marks a pixel without disparity in [`DisparityImage`].
+pub const INVALID_DISPARITY: f32 = -1.0;
+
+/// Errors of the stereo matcher.
+#[derive(Debug, thiserror::Error)]
+pub enum StereoError {
+    #[error("image size {width}x{height} is too small for the {window} census window")]
+    TooSmall {
+        width: u32,
+        height: u32,
+        window: &'static str,
+    },
+    #[error(
+        "max_disparity {max_disparity} px must be a positive multiple of 16 below the image width {width} px"
+    )]
+    Range { max_disparity: u32, width: u32 },
+    #[error("penalties must satisfy 0 < p1 < p2 <= 255, got p1 = {p1}, p2 = {p2}")]
+    Penalties { p1: u16, p2: u16 },
+    #[error("{field} = {value} is out of range: {expected}")]
+    Config {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error(
+        "{which} image is {width}x{height}, the matcher was built for {expected_width}x{expected_height}"
+    )]
+    Size {
+        which: &'static str,
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
+}
+
+/// Which aggregation paths SGM sums.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SgmPaths {
+    /// Left, right, up, down.
+    Four,
+    /// The four axes and the four diagonals.
+    Eight,
+}
+
+/// Configuration of [`StereoMatcher`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct StereoConfig {
+    /// Disparity search range, pixels (0..max_disparity); a multiple of 16.
+    pub max_disparity: u32,
+    /// SGM penalty for a disparity step of one pixel, in census cost units (bits).
+    pub p1: u16,
+    /// SGM penalty for larger disparity jumps, in census cost units (bits).
+    pub p2: u16,
+    /// Aggregation paths.
+    pub paths: SgmPaths,
+    /// Uniqueness margin, percent: the best cost must beat every non-neighbouring
+    /// disparity's cost by this much.
+    pub uniqueness_percent: u16,
+    /// Largest left-right disagreement accepted, pixels.
+    pub lr_max_diff_px: f32,
+    /// Connected regions of similar disparity smaller than this many pixels are removed.
+    pub speckle_max_pixels: u32,
+    /// Disparity step that still joins two neighbours into one speckle region, pixels.
+    pub speckle_max_step_px: f32,
+    /// Least texture for a match: mean absolute horizontal intensity step over the 9×7
+    /// census window, in 8-bit grey levels. Below it a pixel is marked invalid instead of
+    /// being filled in by the aggregation (the paper's "white plane").
+    pub min_texture: f32,
+}
+
+impl Default for StereoConfig {
+    fn default() -> Self {
+        Self {
+            max_disparity: 64,
+            p1: 10,
+            p2: 80,
+            // Four paths score within 0.1 point of eight on the motorcycle pair (bad-2) at
+            // three quarters of the time.
+            paths: SgmPaths::Four,
+            uniqueness_percent: 5,
+            lr_max_diff_px: 1.0,
+            speckle_max_pixels: 100,
+            speckle_max_step_px: 1.0,
+            min_texture: 0.5,
+        }
+    }
+}
+
+/// A disparity image: `f32` pixels, [`INVALID_DISPARITY`] where there is none.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DisparityImage {
+    width: u32,
+    height: u32,
+    data: Vec<f32>,
+}
+
+impl DisparityImage {
+    /// An image with every pixel invalid.
+    pub fn new_invalid(width: u32, height: u32) -> Self {
+        Self {
+            width,
+            height,
+            data: vec![INVALID_DISPARITY; width as usize * height as usize],
+        }
+    }
+
+    /// An image from raw values (negative = invalid).
+    pub fn from_vec(width: u32, height: u32, data: Vec<f32>) -> Option<Self> {
+        (data.len() == width as usize * height as usize).then_some(Self {
+            width,
+            height,
+            data,
+        })
+    }
+
+    pub fn width(&self) -> u32 {
+        self.width
+    }
+
+    pub fn height(&self) -> u32 {
+        self.height
+    }
+
+    /// Raw values, row-major (negative = invalid).
+    pub fn values(&self) -> &[f32] {
+        &self.data
+    }
+
+    /// Mutable raw values, row-major.
+    pub fn values_mut(&mut self) -> &mut [f32] {
+        &mut self.data
+    }
+
+    /// Disparity at (u, v), `None` where invalid.
+    #[inline]
+    pub fn get(&self, u: u32, v: u32) -> Option<f32> {
+        let d = self.data[v as usize * self.width as usize + u as usize];
+        (d >= 0.0).then_some(d)
+    }
+
+    /// Fraction of valid pixels.
+    pub fn valid_fraction(&self) -> f64 {
+        let n = self.data.iter().filter(|&&d| d >= 0.0).count();
+        n as f64 / self.data.len().max(1) as f64
+    }
+
+    /// KITTI 16-bit encoding: disparity × 256, 0 = invalid.
+    pub fn to_kitti_u16(&self) -> Vec<u16> {
+        self.data
+            .iter()
+            .map(|&d| {
+                if d >= 0.0 {
+                    (d * 256.0).round().clamp(1.0, 65535.0) as u16
+                } else {
+                    0
+                }
+            })
+            .collect()
+    }
+}
+
+/// Per-sweep scratch: the previous row's path costs and the current row's.
+#[derive(Debug)]
+struct SweepState {
+    /// Path costs of the previous row for the vertical path and the two diagonals, W × D each.
+    prev: [Vec<i16>; 3],
+    cur: [Vec<i16>; 3],
+    /// Minimum over d of each pixel's path cost, for `prev` and `cur`.
+    prev_min: [Vec<i16>; 3],
+    cur_min: [Vec<i16>; 3],
+    /// Horizontal path cost of the previous pixel in the row.
+    horiz: Vec<i16>,
+    horiz_next: Vec<i16>,
+    /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
+    total: Vec<i16>,
+    /// Right-image integer disparities of the row.
+    right: Vec<i16>,
+}
+
+impl SweepState {
+    fn new(width: usize, d: usize) -> Self {
+        // Path-cost vectors are padded by one sentinel on each side (see `path_step`).
+        let padded = || vec![PATH_SENTINEL; width * (d + 2)];
+        let mins = || vec![0i16; width];
+        Self {
+            prev: [padded(), padded(), padded()],
+            cur: [padded(), padded(), padded()],
+            prev_min: [mins(), mins(), mins()],
+            cur_min: [mins(), mins(), mins()],
+            horiz: vec![PATH_SENTINEL; d + 2],
+            horiz_next: vec![PATH_SENTINEL; d + 2],
+            total: vec![0; width * d],
+            right: vec![0; width],
+        }
+    }
+}
+
+/// Census/SGM stereo matcher for one image size and disparity range; buffers are allocated
+/// once in [`StereoMatcher::new`].
+#[derive(Debug)]
+pub struct StereoMatcher {
+    config: StereoConfig,
+    width: usize,
+    height: usize,
+    d: usize,
+    census_left: Vec<u64>,
+    census_right: Vec<u64>,
+    /// Matching cost volume, H × W × D.
+    cost: Vec<u8>,
+    /// Path-cost sums of the half each sweep covers first, H × W × D.
+    stored: Vec<i16>,
+    forward: SweepState,
+    backward: SweepState,
+    disparity: DisparityImage,
+    speckle_label: Vec<u32>,
+    speckle_stack: Vec<u32>,
+    /// Summed-area table of the left image's absolute horizontal steps, (W+1) × (H+1).
+    texture_sat: Vec<u64>,
+    timing: StereoTiming,
+}
+
+/// Milliseconds spent in each step of one disparity computation.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct StereoTiming {
+    pub census_ms: f64,
+    pub cost_ms: f64,
+    /// SGM aggregation, winner-take-all and left-right check.
+    pub aggregate_ms: f64,
+    /// Texture and speckle filters.
+    pub filter_ms: f64,
+}
+
+impl StereoMatcher {
+    /// A matcher for `width` × `height` images.
+    pub fn new(width: u32, height: u32, config: StereoConfig) -> Result<Self, StereoError> {
+        if (width as usize) < 2 * CENSUS_HALF_W + 2 || (height as usize) < 2 * CENSUS_HALF_H + 2 {
+            return Err(StereoError::TooSmall {
+                width,
+                height,
+                window: "9x7",
+            });
+        }
+        if config.max_disparity == 0
+            || config.max_disparity % 16 != 0
+            || config.max_disparity >= width
+        {
+            return Err(StereoError::Range {
+                max_disparity: config.max_disparity,
+                width,
+            });
+        }
+        if config.p1 == 0 || config.p1 >= config.p2 || config.p2 > 255 {
+            return Err(StereoError::Penalties {
+                p1: config.p1,
+                p2: config.p2,
+            });
+        }
+        if !(config.lr_max_diff_px.is_finite() && config.lr_max_diff_px >= 0.0) {
+            return Err(StereoError::Config {
+                field: "lr_max_diff_px",
+                value: f64::from(config.lr_max_diff_px),
+                expected: "a finite value >= 0",
+            });
+        }
+        if !(config.speckle_max_step_px.is_finite() && config.speckle_max_step_px >= 0.0) {
+            return Err(StereoError::Config {
+                field: "speckle_max_step_px",
+                value: f64::from(config.speckle_max_step_px),
+                expected: "a finite value >= 0",
+            });
+        }
+        if !(config.min_texture.is_finite() && config.min_texture >= 0.0) {
+            return Err(StereoError::Config {
+                field: "min_texture",
+                value: f64::from(config.min_texture),
+                expected: "a finite value >= 0 grey levels",
+            });
+        }
+        if config.uniqueness_percent > 100 {
+            return Err(StereoError::Config {
+                field: "uniqueness_percent",
+                value: f64::from(config.uniqueness_percent),
+                expected: "0 to 100",
+            });
+        }
+        let (w, h, d) = (
+            width as usize,
+            height as usize,
+            config.max_disparity as usize,
+        );
+        Ok(Self {
+            width: w,
+            height: h,
+            d,
+            census_left: vec![0; w * h],
+            census_right: vec![0; w * h],
+            cost: vec![0; w * h * d],
+            stored: vec![0; w * h * d],
+            forward: SweepState::new(w, d),
+            backward: SweepState::new(w, d),
+            disparity: DisparityImage::new_invalid(width, height),
+            speckle_label: vec![0; w * h],
+            speckle_stack: Vec::with_capacity(w * h),
+            texture_sat: vec![0; (w + 1) * (h + 1)],
+            timing: StereoTiming::default(),
+            config,
+        })
+    }
+
+    /// Time spent in each step of the last [`Self::disparity_from_stereo`] call.
+    pub fn timing(&self) -> StereoTiming {
+        self.timing
+    }
+
+    /// The configuration the matcher was built with.
+    pub fn config(&self) -> &StereoConfig {
+        &self.config
+    }
+
+    /// Dense disparity of the left image from a rectified pair.
+    pub fn disparity_from_stereo(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<&DisparityImage, StereoError> {
+        for (which, img) in [("left", left), ("right", right)] {
+            if img.width() as usize != self.width || img.height() as usize != self.height {
+                return Err(StereoError::Size {
+                    which,
+                    width: img.width(),
+                    height: img.height(),
+                    expected_width: self.width as u32,
+                    expected_height: self.height as u32,
+                });
+            }
+        }
+        let (w, h) = (self.width, self.height);
+        let t0 = std::time::Instant::now();
+        rayon::join(
+            || census_transform(left.pixels(), w, h, &mut self.census_left),
+            || census_transform(right.pixels(), w, h, &mut self.census_right),
+        );
+        let t1 = std::time::Instant::now();
+        self.compute_costs();
+        let t2 = std::time::Instant::now();
+        self.aggregate_and_select();
+        let t3 = std::time::Instant::now();
+        self.remove_untextured(left.pixels());
+        self.remove_speckles();
+        let t4 = std::time::Instant::now();
+        let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
+        self.timing = StereoTiming {
+            census_ms: ms(t0, t1),
+            cost_ms: ms(t1, t2),
+            aggregate_ms: ms(t2, t3),
+            filter_ms: ms(t3, t4),
+        };
+        Ok(&self.disparity)
+    }
+
+    /// Marks pixels whose census window has too little horizontal texture to match.
+    fn remove_untextured(&mut self, left: &[u16]) {
+        if self.config.min_texture <= 0.0 {
+            return;
+        }
+        let (w, h) = (self.width, self.height);
+        let sat = &mut self.texture_sat;
+        let stride = w + 1;
+        for y in 0..h {
+            let row = &left[y * w..(y + 1) * w];
+            let mut acc = 0u64;
+            for x in 0..w {
+                if x + 1 < w {
+                    acc += u64::from(row[x + 1].abs_diff(row[x]));
+                }
+                sat[(y + 1) * stride + x + 1] = sat[y * stride + x + 1] + acc;
+            }
+        }
+        // Threshold in 16-bit units summed over the window.
+        let area = ((2 * CENSUS_HALF_W + 1) * (2 * CENSUS_HALF_H + 1)) as f64;
+        let limit = (f64::from(self.config.min_texture) * 257.0 * area) as u64;
+        let data = &mut self.disparity.data;
+        for y in 0..h {
+            let y0 = y.saturating_sub(CENSUS_HALF_H);
+            let y1 = (y + CENSUS_HALF_H + 1).min(h);
+            for x in 0..w {
+                let x0 = x.saturating_sub(CENSUS_HALF_W);
+                let x1 = (x + CENSUS_HALF_W + 1).min(w);
+                let sum = sat[y1 * stride + x1] + sat[y0 * stride + x0]
+                    - sat[y0 * stride + x1]
+                    - sat[y1 * stride + x0];
+                // Scale windows clipped at the border to the full window's area.
+                let n = ((y1 - y0) * (x1 - x0)) as f64;
+                if (sum as f64) * area / n < limit as f64 {
+                    data[y * w + x] = INVALID_DISPARITY;
+                }
+            }
+        }
+    }
+
+    fn compute_costs(&mut self) {
+        use rayon::prelude::*;
+        let (w, d) = (self.width, self.d);
+        let (cl, cr) = (&self.census_left, &self.census_right);
+        self.cost
+            .par_chunks_mut(w * d)
+            .enumerate()
+            .for_each(|(y, row)| {
+                let l = &cl[y * w..(y + 1) * w];
+                let r = &cr[y * w..(y + 1) * w];
+                for (x, px) in row.chunks_exact_mut(d).enumerate() {
+                    let lx = l[x];
+                    let reach = d.min(x + 1);
+                    // d = 0..reach: right pixel x - d; r[x+1-reach..=x] reversed.
+                    for (c, &rv) in px[..reach]
+                        .iter_mut()
+                        .zip(r[x + 1 - reach..=x].iter().rev())
+                    {
+                        *c = (lx ^ rv).count_ones() as u8;
+                    }
+                    px[reach..].fill(COST_OUT_OF_VIEW);
+                }
+            });
+    }
+
+    fn aggregate_and_select(&mut self) {
+        let (w, h, d) = (self.width, self.height, self.d);
+        let mid = h / 2;
+        let params = SweepParams {
+            width: w,
+            d,
+            p1: self.config.p1 as i16,
+            p2: self.config.p2 as i16,
+            diagonals: self.config.paths == SgmPaths::Eight,
+            uniqueness: self.config.uniqueness_percent,
+            lr_max_diff: self.config.lr_max_diff_px,
+        };
+        let cost = &self.cost;
+        let (stored_top, stored_bottom) = self.stored.split_at_mut(mid * w * d);
+        let (disp_top, disp_bottom) = self.disparity.data.split_at_mut(mid * w);
+        let (fwd, bwd) = (&mut self.forward, &mut self.backward);
+        // First halves: forward sweeps rows 0..mid, backward sweeps rows h-1..mid; each
+        // stores its sums.
+        rayon::join(
+            || {
+                for y in 0..mid {
+                    let out = &mut stored_top[y * w * d..(y + 1) * w * d];
+                    sweep_row(
+                        &params,
+                        fwd,
+                        cost_row(cost, y, w, d),
+                        y == 0,
+                        false,
+                        RowSink::Store(out),
+                    );
+                }
+            },
+            || {
+                for y in (mid..h).rev() {
+                    let o = (y - mid) * w * d;
+                    let out = &mut stored_bottom[o..o + w * d];
+                    sweep_row(
+                        &params,
+                        bwd,
+                        cost_row(cost, y, w, d),
+                        y == h - 1,
+                        true,
+                        RowSink::Store(out),
+                    );
+                }
+            },
+        );
+        // Second halves: each adds the other's stored sums and selects disparities.
+        rayon::join(
+            || {
+                for y in mid..h {
+                    let o = (y - mid) * w * d;
+                    let other = &stored_bottom[o..o + w * d];
+                    let out = &mut disp_bottom[(y - mid) * w..(y - mid + 1) * w];
+                    sweep_row(
+                        &params,
+                        fwd,
+                        cost_row(cost, y, w, d),
+                        y == 0,
+                        false,
+                        RowSink::Select { other, out },
+                    );
+                }
+            },
+            || {
+                for y in (0..mid).rev() {
+                    let other = &stored_top[y * w * d..(y + 1) * w * d];
+                    let out = &mut disp_top[y * w..(y + 1) * w];
+                    sweep_row(
+                        &params,
+                        bwd,
+                        cost_row(cost, y, w, d),
+                        y == h - 1,
+                        true,
+                        RowSink::Select { other, out },
+                    );
+                }
+            },
+        );
+    }
+
+    /// Invalidates connected regions of similar disparity smaller than the configured size
+    /// (4-connected, neighbours within `speckle_max_step_px`).
+    fn remove_speckles(&mut self) {
+        let max_size = self.config.speckle_max_pixels as usize;
+        if max_size == 0 {
+            return;
+        }
+        let step = self.config.speckle_max_step_px;
+        let (w, h) = (self.width, self.height);
+        let data = &mut self.disparity.data;
+        let label = &mut self.speckle_label;
+        label.fill(0);
+        let stack = &mut self.speckle_stack;
+        // Members of the region being filled are pushed on `stack`; `start` marks the region.
+        let mut next_label: u32 = 1;
+        for seed in 0..w * h {
+            if label[seed] != 0 || data[seed] < 0.0 {
+                continue;
+            }
+            stack.clear();
+            stack.push(seed as u32);
+            label[seed] = next_label;
+            let mut i = 0;
+            while i < stack.len() {
+                let p = stack[i] as usize;
+                i += 1;
+                let (x, y) = (p % w, p / w);
+                let dp = data[p];
+                let mut visit = |q: usize| {
+                    if label[q] == 0 && data[q] >= 0.0 && (data[q] - dp).abs() <= step {
+                        label[q] = next_label;
+                        stack.push(q as u32);
+                    }
+                };
+                if x > 0 {
+                    visit(p - 1);
+                }
+                if x + 1 < w {
+                    visit(p + 1);
+                }
+                if y > 0 {
+                    visit(p - w);
+                }
+                if y + 1 < h {
+                    visit(p + w);
+                }
+            }
+            if stack.len() < max_size {
+                for &p in stack.iter() {
+                    data[p as usize] = INVALID_DISPARITY;
+                }
+            }
+            next_label = next_label.wrapping_add(1).max(1);
+        }
+    }
+}
+
+#[inline]
+fn cost_row(cost: &[u8], y: usize, w: usize, d: usize) -> &[u8] {
+    &cost[y * w * d..(y + 1) * w * d]
+}
+
+/// Census transform with a 9×7 window, borders clamped. Interior pixels are built one
+/// window offset at a time across the whole row, which vectorises.
+fn census_transform(img: &[u16], w: usize, h: usize, out: &mut [u64]) {
+    use rayon::prelude::*;
+    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        let rows: [&[u16]; 2 * CENSUS_HALF_H + 1] = std::array::from_fn(|k| {
+            let yy = (y + k).saturating_sub(CENSUS_HALF_H).min(h - 1);
+            &img[yy * w..(yy + 1) * w]
+        });
+        let centre_row = rows[CENSUS_HALF_H];
+        let (x0, x1) = (CENSUS_HALF_W, w - CENSUS_HALF_W);
+        let sig = &mut row[x0..x1];
+        sig.fill(0);
+        let centre = &centre_row[x0..x1];
+        for (k, r) in rows.iter().enumerate() {
+            for j in 0..=2 * CENSUS_HALF_W {
+                if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
+                    continue;
+                }
+                let nb = &r[j..j + (x1 - x0)];
+                for ((s, &p), &c) in sig.iter_mut().zip(nb).zip(centre) {
+                    *s = (*s << 1) | u64::from(p < c);
+                }
+            }
+        }
+        // Border columns, with clamped coordinates, in the same bit order.
+        for x in (0..x0).chain(x1..w) {
+            let c = centre_row[x];
+            let mut bits = 0u64;
+            for (k, r) in rows.iter().enumerate() {
+                for j in 0..=2 * CENSUS_HALF_W {
+                    if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
+                        continue;
+                    }
+                    let xx = (x + j).saturating_sub(CENSUS_HALF_W).min(w - 1);
+                    bits = (bits << 1) | u64::from(r[xx] < c);
+                }
+            }
+            row[x] = bits;
+        }
+    });
+}
+
+#[derive(Debug, Clone, Copy)]
+struct SweepParams {
+    width: usize,
+    d: usize,
+    p1: i16,
+    p2: i16,
+    diagonals: bool,
+    uniqueness: u16,
+    lr_max_diff: f32,
+}
+
+/// What a sweep does with a finished row's path sums.
+enum RowSink<'a> {
+    /// Store them for the other sweep.
+    Store(&'a mut [i16]),
+    /// Add the other sweep's stored sums and select the row's disparities.
+    Select {
+        other: &'a [i16],
+        out: &'a mut [f32],
+    },
+}
+
+/// One SGM path step over exactly `out.len()` disparities:
+/// `out(d) = C(d) + min(prev(d), prev(d±1) + P1, min prev + P2) − min prev`.
+/// `prev` is padded: `prev[0]` and `prev[D + 1]` hold [`PATH_SENTINEL`], disparity `d` sits
+/// at `prev[d + 1]`, so the loop has no edge cases and vectorises without a remainder.
+/// Returns `min_d out(d)`.
+#[inline(always)]
+fn path_step(cost: &[u8], prev: &[i16], prev_min: i16, p1: i16, p2: i16, out: &mut [i16]) -> i16 {
+    let n = out.len();
+    let cost = &cost[..n];
+    let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
+    let cap = prev_min + p2;
+    for ((((o, &c), &a), &b), &e) in out.iter_mut().zip(cost).zip(lo).zip(here).zip(hi) {
+        *o = i16::from(c) + b.min(a.min(e) + p1).min(cap) - prev_min;
+    }
+    out.iter().copied().fold(i16::MAX, i16::min)
+}
+
+/// First pixel of a path: the path cost is the matching cost.
+#[inline(always)]
+fn path_start(cost: &[u8], out: &mut [i16]) -> i16 {
+    for (o, &c) in out.iter_mut().zip(cost) {
+        *o = i16::from(c);
+    }
+    out.iter().copied().fold(i16::MAX, i16::min)
+}
+
+/// Runs one row of a sweep: the horizontal path along the row (left to right for the
+/// forward sweep, right to left for the backward one), the vertical path from the previous
+/// row, and with 8 paths the two diagonals from the previous row.
+fn sweep_row(
+    p: &SweepParams,
+    st: &mut SweepState,
+    cost: &[u8],
+    first_row: bool,
+    reverse: bool,
+    sink: RowSink<'_>,
+) {
+    let (w, d) = (p.width, p.d);
+    let dp = d + 2;
+    let n_vertical = if p.diagonals { 3 } else { 1 };
+    let mut horiz_min = 0i16;
+    let (dest, select): (&mut [i16], Option<(&[i16], &mut [f32])>) = match sink {
+        RowSink::Store(out) => (out, None),
+        RowSink::Select { other, out } => (&mut st.total[..], Some((other, out))),
+    };
+    for i in 0..w {
+        let x = if reverse { w - 1 - i } else { i };
+        let c = &cost[x * d..(x + 1) * d];
+        let acc = &mut dest[x * d..(x + 1) * d];
+        // Horizontal path.
+        {
+            let out = &mut st.horiz_next[1..d + 1];
+            horiz_min = if i == 0 {
+                path_start(c, out)
+            } else {
+                path_step(c, &st.horiz, horiz_min, p.p1, p.p2, out)
+            };
+            acc.copy_from_slice(out);
+        }
+        std::mem::swap(&mut st.horiz, &mut st.horiz_next);
+        // Vertical path (k = 0) and diagonals (k = 1: from x−1, k = 2: from x+1).
+        for k in 0..n_vertical {
+            let src = match k {
+                0 => Some(x),
+                1 => x.checked_sub(1),
+                _ => (x + 1 < w).then_some(x + 1),
+            };
+            let out = &mut st.cur[k][x * dp + 1..x * dp + 1 + d];
+            let m = match (first_row, src) {
+                (false, Some(sx)) => path_step(
+                    c,
+                    &st.prev[k][sx * dp..(sx + 1) * dp],
+                    st.prev_min[k][sx],
+                    p.p1,
+                    p.p2,
+                    out,
+                ),
+                _ => path_start(c, out),
+            };
+            st.cur_min[k][x] = m;
+            for (s, &l) in acc.iter_mut().zip(out.iter()) {
+                *s += l;
+            }
+        }
+        if let Some((other, _)) = &select {
+            for (s, &o) in acc.iter_mut().zip(&other[x * d..(x + 1) * d]) {
+                *s += o;
+            }
+        }
+    }
+    for k in 0..n_vertical {
+        std::mem::swap(&mut st.prev[k], &mut st.cur[k]);
+        std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
+    }
+    if let Some((_, out)) = select {
+        select_row(p, &st.total, &mut st.right, out);
+    }
+}
+
+/// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
+fn select_row(p: &SweepParams, total: &[i16], right: &mut [i16], out: &mut [f32]) {
+    let (w, d) = (p.width, p.d);
+    // Right image: d_R(xr) = argmin_d S(xr + d, d).
+    for (xr, r) in right.iter_mut().enumerate() {
+        let mut best = i16::MAX;
+        let mut best_d = 0i16;
+        for k in 0..d.min(w - xr) {
+            let s = total[(xr + k) * d + k];
+            if s < best {
+                best = s;
+                best_d = k as i16;
+            }
+        }
+        *r = best_d;
+    }
+    let u = i32::from(p.uniqueness);
+    for (x, o) in out.iter_mut().enumerate() {
+        let s = &total[x * d..(x + 1) * d];
+        let reach = d.min(x + 1);
+        let s = &s[..reach];
+        let best = s.iter().copied().fold(i16::MAX, i16::min);
+        let Some(bd) = s.iter().position(|&v| v == best) else {
+            *o = INVALID_DISPARITY;
+            continue;
+        };
+        // Second best away from the winner's neighbours.
+        let below = s[..bd.saturating_sub(1)]
+            .iter()
+            .copied()
+            .fold(i16::MAX, i16::min);
+        let above = s
+            .get(bd + 2..)
+            .unwrap_or(&[])
+            .iter()
+            .copied()
+            .fold(i16::MAX, i16::min);
+        let second = below.min(above);
+        if i32::from(second) * 100 <= i32::from(best) * (100 + u) {
+            *o = INVALID_DISPARITY;
+            continue;
+        }
+        let mut disp = bd as f32;
+        if bd > 0 && bd + 1 < reach {
+            let (a, b, c) = (f32::from(s[bd - 1]), f32::from(s[bd]), f32::from(s[bd + 1]));
+            let denom = a - 2.0 * b + c;
+            if denom > 0.0 {
+                disp += (a - c) / (2.0 * denom);
+            }
+        }
+        let xr = x as isize - disp.round() as isize;
+        let consistent =
+            xr >= 0 && (f32::from(right[xr as usize]) - disp).abs() <= p.lr_max_diff + 0.5;
+        *o = if consistent { disp } else { INVALID_DISPARITY };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A random-dot pair with a known constant disparity.
+    fn shifted_pair(w: u32, h: u32, shift: usize) -> (GrayImage, GrayImage) {
+        let mut seed = 12345u32;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            (seed >> 16) as u16
+        };
+        let wide = w as usize + shift;
+        let base: Vec<u16> = (0..wide * h as usize).map(|_| rnd()).collect();
+        let mut l = Vec::new();
+        let mut r = Vec::new();
+        for y in 0..h as usize {
+            for x in 0..w as usize {
+                l.push(base[y * wide + x]);
+                // left x sees scene point x; right sees it at x - shift.
+                r.push(base[y * wide + x + shift]);
+            }
+        }
+        (
+            GrayImage::from_vec(w, h, l).expect("size"),
+            GrayImage::from_vec(w, h, r).expect("size"),
+        )
+    }
+
+    #[test]
+    fn recovers_constant_shift() -> Result<(), StereoError> {
+        let (l, r) = shifted_pair(160, 60, 9);
+        let mut m = StereoMatcher::new(
+            160,
+            60,
+            StereoConfig {
+                max_disparity: 32,
+                ..Default::default()
+            },
+        )?;
+        let disp = m.disparity_from_stereo(&l, &r)?;
+        let mut good = 0;
+        let mut valid = 0;
+        for v in 0..60 {
+            for u in 40..160 {
+                if let Some(d) = disp.get(u, v) {
+                    valid += 1;
+                    if (d - 9.0).abs() < 0.5 {
+                        good += 1;
+                    }
+                }
+            }
+        }
+        assert!(valid > 120 * 60 * 9 / 10, "valid {valid}");
+        assert!(good as f64 > 0.99 * valid as f64, "good {good} of {valid}");
+        Ok(())
+    }
+
+    #[test]
+    fn rejects_wrong_size_and_bad_config() {
+        assert!(
+            StereoMatcher::new(
+                100,
+                50,
+                StereoConfig {
+                    max_disparity: 20,
+                    ..Default::default()
+                }
+            )
+            .is_err()
+        );
+        assert!(
+            StereoMatcher::new(
+                100,
+                50,
+                StereoConfig {
+                    p1: 50,
+                    p2: 40,
+                    ..Default::default()
+                }
+            )
+            .is_err()
+        );
+        let mut m = StereoMatcher::new(
+            100,
+            50,
+            StereoConfig {
+                max_disparity: 32,
+                ..Default::default()
+            },
+        )
+        .expect("valid");
+        let a = GrayImage::from_vec(100, 50, vec![0; 5000]).expect("size");
+        let b = GrayImage::from_vec(90, 50, vec![0; 4500]).expect("size");
+        let err = m.disparity_from_stereo(&a, &b).expect_err("size mismatch");
+        assert!(err.to_string().contains("right image is 90x50"), "{err}");
+    }
+
+    #[test]
+    fn textureless_pair_is_marked_invalid() -> Result<(), StereoError> {
+        let img = GrayImage::from_vec(120, 40, vec![30000; 4800]).expect("size");
+        let mut m = StereoMatcher::new(
+            120,
+            40,
+            StereoConfig {
+                max_disparity: 32,
+                ..Default::default()
+            },
+        )?;
+        let disp = m.disparity_from_stereo(&img, &img)?;
+        assert!(disp.valid_fraction() < 0.01, "{}", disp.valid_fraction());
+        Ok(())
+    }
+}

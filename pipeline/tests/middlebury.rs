@@ -1,0 +1,176 @@
+//! Stereo quality on the real Middlebury motorcycle pair (`../shared/data`).
+
+use std::path::PathBuf;
+use stereonav_pipeline::camera::CameraModel;
+use stereonav_pipeline::image::decode_png;
+use stereonav_pipeline::stereo::{StereoConfig, StereoMatcher};
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+fn data_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/middlebury-motorcycle")
+}
+
+/// OpenCV StereoSGBM's bad-2 on this pair, measured on this machine kind (shared notes).
+const SGBM_BAD2: f64 = 0.19;
+
+#[test]
+fn motorcycle_bad2_beats_sgbm() -> TestResult {
+    let dir = data_dir();
+    let text = std::fs::read_to_string(dir.join("camera.json"))?;
+    let cam = CameraModel::from_json(&text, "camera.json")?;
+    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
+    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
+    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let config = StereoConfig {
+        max_disparity: cam.disparity_range(),
+        ..Default::default()
+    };
+    let mut matcher = StereoMatcher::new(cam.width, cam.height, config)?;
+    let t = std::time::Instant::now();
+    let disp = matcher.disparity_from_stereo(&left, &right)?;
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let (mut total, mut bad, mut missing) = (0usize, 0usize, 0usize);
+    for v in 0..cam.height {
+        for u in 0..cam.width {
+            let g = gt.get(u, v);
+            if g == 0 {
+                continue;
+            }
+            total += 1;
+            let g = f32::from(g) / 256.0;
+            match disp.get(u, v) {
+                Some(d) if (d - g).abs() <= 2.0 => {}
+                Some(_) => bad += 1,
+                None => {
+                    bad += 1;
+                    missing += 1;
+                }
+            }
+        }
+    }
+    let bad2 = bad as f64 / total as f64;
+    println!(
+        "motorcycle: bad-2 {:.2}% (missing {:.2}%), valid {:.1}%, {ms:.1} ms",
+        100.0 * bad2,
+        100.0 * missing as f64 / total as f64,
+        100.0 * disp.valid_fraction()
+    );
+    assert!(total > 300_000, "ground truth has {total} pixels");
+    assert!(
+        bad2 < SGBM_BAD2,
+        "bad-2 {bad2:.4} not below SGBM's {SGBM_BAD2}"
+    );
+    Ok(())
+}
+
+#[test]
+#[ignore = "diagnostic: prints bad-2 for several settings"]
+fn motorcycle_settings_sweep() -> TestResult {
+    let dir = data_dir();
+    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
+    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
+    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let base = StereoConfig {
+        max_disparity: 64,
+        ..Default::default()
+    };
+    use stereonav_pipeline::stereo::SgmPaths;
+    let four = StereoConfig {
+        paths: SgmPaths::Four,
+        ..base.clone()
+    };
+    let variants = [
+        (
+            "8 tex 0",
+            StereoConfig {
+                min_texture: 0.0,
+                ..base.clone()
+            },
+        ),
+        (
+            "8 tex 0.5",
+            StereoConfig {
+                min_texture: 0.5,
+                ..base.clone()
+            },
+        ),
+        (
+            "8 tex 1.0",
+            StereoConfig {
+                min_texture: 1.0,
+                ..base.clone()
+            },
+        ),
+        (
+            "4 tex 0",
+            StereoConfig {
+                min_texture: 0.0,
+                ..four.clone()
+            },
+        ),
+        (
+            "4 tex 0.5",
+            StereoConfig {
+                min_texture: 0.5,
+                ..four.clone()
+            },
+        ),
+        (
+            "4 tex 1.0",
+            StereoConfig {
+                min_texture: 1.0,
+                ..four.clone()
+            },
+        ),
+        (
+            "4 tex .5 p2 80",
+            StereoConfig {
+                min_texture: 0.5,
+                p2: 80,
+                ..four.clone()
+            },
+        ),
+        (
+            "4 tex .5 u10",
+            StereoConfig {
+                min_texture: 0.5,
+                uniqueness_percent: 10,
+                ..four.clone()
+            },
+        ),
+    ];
+    for (name, cfg) in variants {
+        let mut m = StereoMatcher::new(741, 500, cfg)?;
+        m.disparity_from_stereo(&left, &right)?;
+        let t = std::time::Instant::now();
+        let disp = m.disparity_from_stereo(&left, &right)?.clone();
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let (mut total, mut bad, mut missing, mut gtmax) = (0usize, 0usize, 0usize, 0f32);
+        for v in 0..500 {
+            for u in 0..741 {
+                let g = gt.get(u, v);
+                if g == 0 {
+                    continue;
+                }
+                total += 1;
+                let g = f32::from(g) / 256.0;
+                gtmax = gtmax.max(g);
+                match disp.get(u, v) {
+                    Some(d) if (d - g).abs() <= 2.0 => {}
+                    Some(_) => bad += 1,
+                    None => {
+                        bad += 1;
+                        missing += 1;
+                    }
+                }
+            }
+        }
+        println!(
+            "{name:12}: bad-2 {:.2}% missing {:.2}% gtmax {gtmax:.1} {ms:.1} ms",
+            100.0 * bad as f64 / total as f64,
+            100.0 * missing as f64 / total as f64
+        );
+    }
+    Ok(())
+}
