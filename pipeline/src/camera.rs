@@ -123,7 +123,7 @@ pub struct CameraJson {
 }
 
 /// The mount in `camera.json`.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MountJson {
     pub pitch_deg: f64,

@@ -8,6 +8,12 @@
 //! (clusters in image and disparity space, paper 2.4–2.5). [`pipeline`] runs them in order.
 
 pub mod camera;
+pub mod floor;
 pub mod geometry;
+pub mod ground;
 pub mod image;
+pub mod pipeline;
+pub mod segment;
 pub mod stereo;
+
+pub use pipeline::{FrameOutput, FrameReport, Pipeline, PipelineConfig, PipelineError};

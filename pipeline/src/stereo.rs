@@ -24,6 +24,8 @@ use crate::image::GrayImage;
 /// Census window half-width (9 columns) and half-height (7 rows): 62 comparison bits.
 const CENSUS_HALF_W: usize = 4;
 const CENSUS_HALF_H: usize = 3;
+/// Rows at the top and bottom whose census window is clipped by the border.
+pub const CENSUS_MARGIN_ROWS: u32 = CENSUS_HALF_H as u32;
 /// Cost of a disparity with no matching pixel in the right image (off its left edge): above
 /// any Hamming distance of the 62-bit census.
 const COST_OUT_OF_VIEW: u8 = 64;
@@ -342,6 +344,11 @@ impl StereoMatcher {
             timing: StereoTiming::default(),
             config,
         })
+    }
+
+    /// The disparity image of the last [`Self::disparity_from_stereo`] call.
+    pub fn disparity_image(&self) -> &DisparityImage {
+        &self.disparity
     }
 
     /// Time spent in each step of the last [`Self::disparity_from_stereo`] call.

@@ -1,0 +1,349 @@
+//! Floor suppression and pixel classification (paper 2.3, Fig. 2), with the paper's future
+//! work: an adaptive tolerance.
+//!
+//! The floor's disparity is predicted per pixel from the floor model (eq. 6 generalised with
+//! roll, see [`crate::geometry`]). A point at pixel (u, v) with disparity d stands
+//! `h = H · (d − d_floor) / (d + doffs)` above the floor, so a height band of `band_m` metres
+//! around the floor is a disparity band that widens with the floor's disparity: near rows
+//! get a wide band, far rows a narrow one (the fixed disparity range of the paper made small
+//! far objects vanish). The band never gets narrower than the matcher's noise,
+//! `disparity_noise_px`.
+//!
+//! Classes (Fig. 2): region III floor and flat things on it; region I above the robot
+//! (ignored); region II positive obstacles; region IV below the floor (negative obstacles:
+//! a stair going down, a hole). Texture gaps: connected regions without disparity where the
+//! floor should be seen, whose floor area exceeds the robot's footprint (the paper's
+//! white-plane alarm).
+
+use crate::camera::CameraModel;
+use crate::ground::FloorModel;
+use crate::stereo::DisparityImage;
+
+/// Errors of the floor stage.
+#[derive(Debug, thiserror::Error)]
+pub enum FloorError {
+    #[error("floor config {field} = {value} is out of range: {expected}")]
+    Config {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error(
+        "disparity image is {width}x{height}, the camera is {expected_width}x{expected_height}"
+    )]
+    Size {
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
+}
+
+/// Configuration of [`FloorClassifier`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FloorConfig {
+    /// Half-height of the floor band, metres: a newspaper is floor, a 5 cm book is not.
+    pub band_m: f64,
+    /// Disparity noise of the matcher, pixels: the band is never narrower.
+    pub disparity_noise_px: f64,
+    /// Robot height, metres: anything higher is region I and ignored.
+    pub robot_height_m: f64,
+    /// Robot diameter, metres (default: the Nomad Scout).
+    pub robot_diameter_m: f64,
+    /// Farthest obstacle considered, metres along the floor.
+    pub max_range_m: f64,
+    /// Farthest floor checked for texture gaps, metres along the floor.
+    pub gap_max_range_m: f64,
+}
+
+impl Default for FloorConfig {
+    fn default() -> Self {
+        Self {
+            band_m: 0.03,
+            disparity_noise_px: 0.35,
+            robot_height_m: 0.6,
+            robot_diameter_m: 0.41,
+            max_range_m: 5.0,
+            gap_max_range_m: 3.0,
+        }
+    }
+}
+
+/// The class of a pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum PixelClass {
+    /// No disparity.
+    NoData = 0,
+    /// Region III: floor and flat things on it.
+    Floor = 1,
+    /// Region I (above the robot) or beyond the range.
+    Ignored = 2,
+    /// Region II: positive obstacle.
+    Positive = 3,
+    /// Region IV: below the floor (negative obstacle).
+    Negative = 4,
+}
+
+/// A region without disparity where the floor should be visible.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TextureGap {
+    /// Image box, pixels: [u0, v0, u1, v1] inclusive.
+    pub bbox_px: [u32; 4],
+    /// Floor area it covers, square metres.
+    pub area_m2: f64,
+    /// Nearest floor distance it covers, metres.
+    pub nearest_m: f64,
+}
+
+/// Classifies pixels against the floor and finds texture gaps; buffers allocated once.
+#[derive(Debug)]
+pub struct FloorClassifier {
+    config: FloorConfig,
+    camera: CameraModel,
+    classes: Vec<PixelClass>,
+    gap_mask: Vec<u8>,
+    stack: Vec<u32>,
+    gaps: Vec<TextureGap>,
+    obstacle_pixels: usize,
+}
+
+impl FloorClassifier {
+    pub fn new(config: FloorConfig, camera: &CameraModel) -> Result<Self, FloorError> {
+        let c = &config;
+        for (field, v, lo, hi, expected) in [
+            ("band_m", c.band_m, 0.0, 1.0, "0 to 1 metre"),
+            (
+                "disparity_noise_px",
+                c.disparity_noise_px,
+                0.0,
+                16.0,
+                "0 to 16 pixels",
+            ),
+            (
+                "robot_height_m",
+                c.robot_height_m,
+                0.01,
+                10.0,
+                "0.01 to 10 metres",
+            ),
+            (
+                "robot_diameter_m",
+                c.robot_diameter_m,
+                0.01,
+                10.0,
+                "0.01 to 10 metres",
+            ),
+            (
+                "max_range_m",
+                c.max_range_m,
+                0.1,
+                100.0,
+                "0.1 to 100 metres",
+            ),
+            (
+                "gap_max_range_m",
+                c.gap_max_range_m,
+                0.0,
+                100.0,
+                "0 to 100 metres",
+            ),
+        ] {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(FloorError::Config {
+                    field,
+                    value: v,
+                    expected,
+                });
+            }
+        }
+        let n = camera.width as usize * camera.height as usize;
+        Ok(Self {
+            config,
+            camera: camera.clone(),
+            classes: vec![PixelClass::NoData; n],
+            gap_mask: vec![0; n],
+            stack: Vec::with_capacity(n),
+            gaps: Vec::new(),
+            obstacle_pixels: 0,
+        })
+    }
+
+    pub fn config(&self) -> &FloorConfig {
+        &self.config
+    }
+
+    /// Per-pixel classes of the last frame, row-major.
+    pub fn classes(&self) -> &[PixelClass] {
+        &self.classes
+    }
+
+    /// Texture gaps of the last frame.
+    pub fn gaps(&self) -> &[TextureGap] {
+        &self.gaps
+    }
+
+    /// Fraction of the image's pixels classified as obstacle (II or IV) in the last frame.
+    pub fn obstacle_fraction(&self) -> f64 {
+        self.obstacle_pixels as f64 / self.classes.len().max(1) as f64
+    }
+
+    /// Classifies every pixel of `disparity` against `floor`.
+    pub fn classify(
+        &mut self,
+        disparity: &DisparityImage,
+        floor: &FloorModel<'_>,
+    ) -> Result<(), FloorError> {
+        let (w, h) = (self.camera.width, self.camera.height);
+        if disparity.width() != w || disparity.height() != h {
+            return Err(FloorError::Size {
+                width: disparity.width(),
+                height: disparity.height(),
+                expected_width: w,
+                expected_height: h,
+            });
+        }
+        let frame = floor.frame();
+        let plane = frame.floor_plane();
+        let height = frame.height_m();
+        let doffs = self.camera.doffs_px;
+        let c = &self.config;
+        let fb = self.camera.fx * self.camera.baseline_m;
+        // Disparity of the farthest obstacle considered.
+        let d_far = fb / c.max_range_m - doffs;
+        let d_gap_far = if c.gap_max_range_m > 0.0 {
+            fb / c.gap_max_range_m - doffs
+        } else {
+            f64::INFINITY
+        };
+        let mut obstacles = 0;
+        for v in 0..h {
+            let learned = match floor {
+                FloorModel::Learned { profile, .. } => Some(f64::from(profile[v as usize])),
+                FloorModel::Plane(_) => None,
+            };
+            let row = v as usize * w as usize;
+            for u in 0..w {
+                let i = row + u as usize;
+                let d_floor = learned.unwrap_or_else(|| plane.at(f64::from(u), f64::from(v)));
+                // Floor expected and matchable here (not off the right image's edge).
+                let floor_visible = d_floor > 0.0 && f64::from(u) >= d_floor;
+                let Some(d) = disparity.get(u, v) else {
+                    self.classes[i] = PixelClass::NoData;
+                    self.gap_mask[i] = u8::from(floor_visible && d_floor >= d_gap_far);
+                    continue;
+                };
+                self.gap_mask[i] = 0;
+                let d = f64::from(d);
+                let class = if d_floor > 0.0 {
+                    // h = H (d − d_f) / (d + doffs), or from the ray where no floor is known.
+                    let above = height * (d - d_floor) / (d + doffs);
+                    let noise_h = height * c.disparity_noise_px / (d + doffs);
+                    let band = c.band_m.max(noise_h);
+                    if above.abs() <= band {
+                        PixelClass::Floor
+                    } else if d < d_far {
+                        PixelClass::Ignored
+                    } else if above > c.robot_height_m {
+                        PixelClass::Ignored
+                    } else if above > 0.0 {
+                        PixelClass::Positive
+                    } else {
+                        PixelClass::Negative
+                    }
+                } else {
+                    // Above the horizon (or no learned floor in this row): height from the ray.
+                    let above = frame.height_above_floor(f64::from(u), f64::from(v), d);
+                    if d < d_far || above > c.robot_height_m {
+                        PixelClass::Ignored
+                    } else if above > c.band_m {
+                        PixelClass::Positive
+                    } else {
+                        PixelClass::Floor
+                    }
+                };
+                obstacles +=
+                    usize::from(matches!(class, PixelClass::Positive | PixelClass::Negative));
+                self.classes[i] = class;
+            }
+        }
+        self.obstacle_pixels = obstacles;
+        self.find_gaps(floor);
+        Ok(())
+    }
+
+    /// Connected regions of `gap_mask` whose floor area is at least the robot's footprint.
+    fn find_gaps(&mut self, floor: &FloorModel<'_>) {
+        self.gaps.clear();
+        let (w, h) = (self.camera.width as usize, self.camera.height as usize);
+        let frame = *floor.frame();
+        let r = self.config.robot_diameter_m / 2.0;
+        let footprint = std::f64::consts::PI * r * r;
+        let (fx, fy) = (self.camera.fx, self.camera.fy);
+        let height = frame.height_m();
+        for seed in 0..w * h {
+            if self.gap_mask[seed] != 1 {
+                continue;
+            }
+            self.stack.clear();
+            self.stack.push(seed as u32);
+            self.gap_mask[seed] = 2;
+            let mut i = 0;
+            let (mut u0, mut v0, mut u1, mut v1) = (usize::MAX, usize::MAX, 0, 0);
+            let mut area = 0.0;
+            let mut nearest = f64::INFINITY;
+            let (mut xmin, mut xmax, mut ymin, mut ymax) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
+            while i < self.stack.len() {
+                let p = self.stack[i] as usize;
+                i += 1;
+                let (x, y) = (p % w, p / w);
+                (u0, v0, u1, v1) = (u0.min(x), v0.min(y), u1.max(x), v1.max(y));
+                if let Some(z) = frame.floor_depth(x as f64, y as f64) {
+                    // Floor area seen by one pixel: Z³ / (fx · fy · H).
+                    area += z * z * z / (fx * fy * height);
+                }
+                if let Some(g) = frame.floor_point_of_ray(x as f64, y as f64) {
+                    nearest = nearest.min(g[0].hypot(g[1]));
+                    (xmin, xmax, ymin, ymax) = (
+                        xmin.min(g[0]),
+                        xmax.max(g[0]),
+                        ymin.min(g[1]),
+                        ymax.max(g[1]),
+                    );
+                }
+                let mut visit = |q: usize| {
+                    if self.gap_mask[q] == 1 {
+                        self.gap_mask[q] = 2;
+                        self.stack.push(q as u32);
+                    }
+                };
+                if x > 0 {
+                    visit(p - 1);
+                }
+                if x + 1 < w {
+                    visit(p + 1);
+                }
+                if y > 0 {
+                    visit(p - w);
+                }
+                if y + 1 < h {
+                    visit(p + w);
+                }
+            }
+            // Larger than the robot's footprint: the area, and wide and deep enough to hide it.
+            if area >= footprint && (xmax - xmin) >= r && (ymax - ymin) >= r {
+                self.gaps.push(TextureGap {
+                    bbox_px: [u0 as u32, v0 as u32, u1 as u32, v1 as u32],
+                    area_m2: area,
+                    nearest_m: nearest,
+                });
+            }
+        }
+    }
+}

@@ -1,0 +1,362 @@
+//! The whole perception pipeline for one camera: stereo → ground re-calibration → floor
+//! suppression → segmentation, with per-stage timing and the JSON report of the CLI contract.
+
+use crate::camera::{CameraModel, MountJson};
+use crate::floor::{FloorClassifier, FloorConfig, FloorError, PixelClass, TextureGap};
+use crate::ground::{GroundCalibrator, GroundConfig, GroundError, GroundEstimate};
+use crate::image::GrayImage;
+use crate::segment::{Cluster, ClusterKind, SegmentConfig, SegmentError, Segmenter};
+use crate::stereo::{DisparityImage, StereoConfig, StereoError, StereoMatcher, StereoTiming};
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// Errors of the pipeline: a stage's error, or input that does not fit the camera.
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("stereo: {0}")]
+    Stereo(#[from] StereoError),
+    #[error("ground: {0}")]
+    Ground(#[from] GroundError),
+    #[error("floor: {0}")]
+    Floor(#[from] FloorError),
+    #[error("segmentation: {0}")]
+    Segment(#[from] SegmentError),
+    #[error("camera: {0}")]
+    Camera(#[from] crate::camera::CameraError),
+    #[error("{which} image is {width}x{height}, the camera is {expected_width}x{expected_height}")]
+    ImageSize {
+        which: &'static str,
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
+    #[error("config: {0}")]
+    Config(String),
+}
+
+/// The robot the pipeline plans for; it overrides the robot fields of the stage configs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Diameter, metres (default: Nomad Scout, 0.41 m).
+    pub diameter_m: f64,
+    /// Height, metres: anything higher is ignored.
+    pub height_m: f64,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        Self {
+            diameter_m: 0.41,
+            height_m: 0.6,
+        }
+    }
+}
+
+/// Configuration of the whole pipeline (the CLI's `--config CONFIG.toml`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PipelineConfig {
+    pub robot: RobotConfig,
+    /// Disparity search range override, pixels; default from the camera.
+    pub max_disparity: Option<u32>,
+    pub stereo: StereoConfig,
+    pub ground: GroundConfig,
+    pub floor: FloorConfig,
+    pub segment: SegmentConfig,
+}
+
+impl PipelineConfig {
+    /// Parses TOML; `what` names the source in errors.
+    pub fn from_toml(text: &str, what: &str) -> Result<Self, PipelineError> {
+        toml::from_str(text).map_err(|e| PipelineError::Config(format!("{what}: {e}")))
+    }
+}
+
+/// Milliseconds per stage of one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct StageTiming {
+    pub stereo_ms: f64,
+    pub census_ms: f64,
+    pub cost_ms: f64,
+    pub aggregate_ms: f64,
+    pub disparity_filter_ms: f64,
+    pub ground_ms: f64,
+    pub floor_ms: f64,
+    pub segment_ms: f64,
+    pub total_ms: f64,
+}
+
+/// The stages, built once per camera.
+#[derive(Debug)]
+pub struct Pipeline {
+    camera: CameraModel,
+    stereo: StereoMatcher,
+    ground: GroundCalibrator,
+    floor: FloorClassifier,
+    segment: Segmenter,
+    no_mount_labels: Vec<u16>,
+}
+
+/// One frame's results, borrowed from the pipeline's buffers.
+#[derive(Debug)]
+pub struct FrameOutput<'a> {
+    pub disparity: &'a DisparityImage,
+    pub calibration: GroundEstimate,
+    pub classes: Option<&'a [PixelClass]>,
+    pub clusters: &'a [Cluster],
+    /// Per-pixel labels (see [`crate::segment::label`]).
+    pub labels: &'a [u16],
+    pub gaps: &'a [TextureGap],
+    /// Fraction of the image's pixels left as obstacle after floor suppression.
+    pub floor_residual_fraction: f64,
+    pub timing: StageTiming,
+}
+
+impl Pipeline {
+    pub fn new(camera: &CameraModel, config: &PipelineConfig) -> Result<Self, PipelineError> {
+        camera.validate()?;
+        let mut stereo_cfg = config.stereo.clone();
+        stereo_cfg.max_disparity = config
+            .max_disparity
+            .unwrap_or_else(|| camera.disparity_range());
+        let mut floor_cfg = config.floor.clone();
+        floor_cfg.robot_diameter_m = config.robot.diameter_m;
+        floor_cfg.robot_height_m = config.robot.height_m;
+        let mut seg_cfg = config.segment.clone();
+        seg_cfg.robot_diameter_m = config.robot.diameter_m;
+        Ok(Self {
+            stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
+            ground: GroundCalibrator::new(config.ground.clone(), camera)?,
+            floor: FloorClassifier::new(floor_cfg, camera)?,
+            segment: Segmenter::new(seg_cfg, camera)?,
+            no_mount_labels: vec![0; camera.width as usize * camera.height as usize],
+            camera: camera.clone(),
+        })
+    }
+
+    pub fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    /// The re-calibration state.
+    pub fn calibrator(&mut self) -> &mut GroundCalibrator {
+        &mut self.ground
+    }
+
+    /// The disparity stage alone.
+    pub fn disparity(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<&DisparityImage, PipelineError> {
+        self.check_images(left, right)?;
+        Ok(self.stereo.disparity_from_stereo(left, right)?)
+    }
+
+    fn check_images(&self, left: &GrayImage, right: &GrayImage) -> Result<(), PipelineError> {
+        for (which, img) in [("left", left), ("right", right)] {
+            if img.width() != self.camera.width || img.height() != self.camera.height {
+                return Err(PipelineError::ImageSize {
+                    which,
+                    width: img.width(),
+                    height: img.height(),
+                    expected_width: self.camera.width,
+                    expected_height: self.camera.height,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs every stage on one rectified pair.
+    pub fn process(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<FrameOutput<'_>, PipelineError> {
+        self.check_images(left, right)?;
+        let t0 = Instant::now();
+        self.stereo.disparity_from_stereo(left, right)?;
+        let st: StereoTiming = self.stereo.timing();
+        let disparity = self.stereo.disparity_image();
+        let t1 = Instant::now();
+        let calibration = self.ground.estimate(disparity)?;
+        let t2 = Instant::now();
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        let mut timing = StageTiming {
+            stereo_ms: ms(t0, t1),
+            census_ms: st.census_ms,
+            cost_ms: st.cost_ms,
+            aggregate_ms: st.aggregate_ms,
+            disparity_filter_ms: st.filter_ms,
+            ground_ms: ms(t1, t2),
+            ..Default::default()
+        };
+        let Some(mount) = calibration.mount else {
+            // No floor found and no nominal mount: nothing can be told from the floor.
+            for (l, &d) in self.no_mount_labels.iter_mut().zip(disparity.values()) {
+                *l = if d >= 0.0 {
+                    crate::segment::label::IGNORED
+                } else {
+                    crate::segment::label::NO_DISPARITY
+                };
+            }
+            timing.total_ms = ms(t0, Instant::now());
+            return Ok(FrameOutput {
+                disparity,
+                calibration,
+                classes: None,
+                clusters: &[],
+                labels: &self.no_mount_labels,
+                gaps: &[],
+                floor_residual_fraction: 0.0,
+                timing,
+            });
+        };
+        let model = self.ground.floor_model(&mount);
+        self.floor.classify(disparity, &model)?;
+        let t3 = Instant::now();
+        self.segment
+            .segment(disparity, self.floor.classes(), &model)?;
+        let t4 = Instant::now();
+        timing.floor_ms = ms(t2, t3);
+        timing.segment_ms = ms(t3, t4);
+        timing.total_ms = ms(t0, t4);
+        Ok(FrameOutput {
+            disparity,
+            calibration,
+            classes: Some(self.floor.classes()),
+            clusters: self.segment.clusters(),
+            labels: self.segment.labels(),
+            gaps: self.floor.gaps(),
+            floor_residual_fraction: self.floor.obstacle_fraction(),
+            timing,
+        })
+    }
+}
+
+/// `calibration` in RESULT.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationReport {
+    pub pitch_deg: Option<f64>,
+    pub height_m: Option<f64>,
+    pub roll_deg: Option<f64>,
+    pub accepted: bool,
+    pub inliers: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+    /// This frame's own measurement, when it differs from the mount in use (rejected).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub measured: Option<MountJson>,
+}
+
+/// One entry of `clusters` in RESULT.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClusterReport {
+    pub id: u32,
+    pub kind: ClusterKind,
+    pub centroid_m: [f64; 3],
+    pub min_m: [f64; 3],
+    pub max_m: [f64; 3],
+    pub nearest_m: f64,
+    pub pixels: u32,
+    pub bbox_px: [u32; 4],
+    pub disparity_range: [f32; 2],
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unsafe_min_m: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unsafe_max_m: Option<[f64; 2]>,
+}
+
+/// One entry of `warnings` in RESULT.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WarningReport {
+    pub kind: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bbox_px: Option<[u32; 4]>,
+    pub message: String,
+}
+
+/// RESULT.json.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameReport {
+    pub calibration: CalibrationReport,
+    pub clusters: Vec<ClusterReport>,
+    pub warnings: Vec<WarningReport>,
+    pub floor_residual_fraction: f64,
+    pub timing_ms: StageTiming,
+}
+
+fn round_to(x: f64, digits: i32) -> f64 {
+    let k = 10f64.powi(digits);
+    (x * k).round() / k
+}
+
+fn round3(p: [f64; 3]) -> [f64; 3] {
+    p.map(|x| round_to(x, 4))
+}
+
+impl FrameOutput<'_> {
+    /// The frame's results in the CLI/JSON contract's shape (degrees at this edge).
+    pub fn report(&self) -> FrameReport {
+        let c = &self.calibration;
+        let calibration = CalibrationReport {
+            pitch_deg: c.mount.map(|m| round_to(m.pitch_rad.to_degrees(), 4)),
+            height_m: c.mount.map(|m| round_to(m.height_m, 5)),
+            roll_deg: c.mount.map(|m| round_to(m.roll_rad.to_degrees(), 4)),
+            accepted: c.accepted(),
+            inliers: c.inliers,
+            reason: c.rejected.as_ref().map(|r| r.to_string()),
+            measured: if c.accepted() {
+                None
+            } else {
+                c.measured.map(MountJson::from)
+            },
+        };
+        let clusters = self
+            .clusters
+            .iter()
+            .map(|k| ClusterReport {
+                id: k.id,
+                kind: k.kind,
+                centroid_m: round3(k.centroid_m),
+                min_m: round3(k.min_m),
+                max_m: round3(k.max_m),
+                nearest_m: round_to(k.nearest_m, 4),
+                pixels: k.pixels,
+                bbox_px: k.bbox_px,
+                disparity_range: k.disparity_range.map(|d| (d * 100.0).round() / 100.0),
+                unsafe_min_m: k.unsafe_area_m.map(|(a, _)| a.map(|x| round_to(x, 4))),
+                unsafe_max_m: k.unsafe_area_m.map(|(_, b)| b.map(|x| round_to(x, 4))),
+            })
+            .collect();
+        let mut warnings: Vec<WarningReport> = self
+            .gaps
+            .iter()
+            .map(|g| WarningReport {
+                kind: "texture_gap".into(),
+                bbox_px: Some(g.bbox_px),
+                message: format!(
+                    "no disparity over {:.2} m² of floor from {:.2} m ahead (larger than the robot's footprint): untextured floor or an unseen obstacle",
+                    g.area_m2, g.nearest_m
+                ),
+            })
+            .collect();
+        if c.mount.is_none() {
+            warnings.push(WarningReport {
+                kind: "no_calibration".into(),
+                bbox_px: None,
+                message: "no floor found and no nominal mount in camera.json: obstacles cannot be told from the floor".into(),
+            });
+        }
+        FrameReport {
+            calibration,
+            clusters,
+            warnings,
+            floor_residual_fraction: self.floor_residual_fraction,
+            timing_ms: self.timing,
+        }
+    }
+}

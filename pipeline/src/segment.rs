@@ -1,0 +1,447 @@
+//! Region segmentation into obstacle clusters (paper 2.4–2.5).
+//!
+//! The paper connects obstacle pixels that are close in the image (gap ε_c, eq. 7) and in
+//! space (gap ε_d, the disparity constraint), both half the robot's size. ε_c is the image
+//! projection of ε_d at the local depth (`ε_c = ε_d · fx / Z`), so two points within ε_d in
+//! space at a similar depth are also within ε_c in the image; the spatial test is the one
+//! that decides. We evaluate it on a voxel grid in the ground frame whose cells are ε_d / 2:
+//! obstacle pixels mark their cell, and 26-connected occupied cells form a cluster. Points
+//! closer than ε_d are joined across texture gaps, while objects that overlap in the image
+//! but lie more than ε_d apart in depth (the paper's desk and box) stay apart. Positive and
+//! negative obstacles are segmented separately.
+//!
+//! Each cluster carries its centroid, extent and nearest distance in the ground frame
+//! (section 2.5: middle point, extension d_x, d_y, depth range d_z), its image box and
+//! disparity range; negative clusters also carry the floor area that is unsafe: where the
+//! rays through the hole meet the floor plane.
+
+use crate::camera::CameraModel;
+use crate::floor::PixelClass;
+use crate::ground::FloorModel;
+use crate::stereo::DisparityImage;
+
+/// Errors of the segmentation stage.
+#[derive(Debug, thiserror::Error)]
+pub enum SegmentError {
+    #[error("segment config {field} = {value} is out of range: {expected}")]
+    Config {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error(
+        "inputs are {width}x{height} ({classes} classes), the camera is {expected_width}x{expected_height}"
+    )]
+    Size {
+        width: u32,
+        height: u32,
+        classes: usize,
+        expected_width: u32,
+        expected_height: u32,
+    },
+}
+
+/// Configuration of [`Segmenter`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SegmentConfig {
+    /// Robot diameter, metres: ε_d is half of it.
+    pub robot_diameter_m: f64,
+    /// Clusters with fewer pixels are dropped (label 2).
+    pub min_pixels: u32,
+    /// Extent of the grid ahead and to each side, metres.
+    pub range_m: f64,
+    /// Lowest and highest point kept, metres above the floor.
+    pub min_z_m: f64,
+    pub max_z_m: f64,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        Self {
+            robot_diameter_m: 0.41,
+            min_pixels: 60,
+            range_m: 6.0,
+            min_z_m: -1.5,
+            max_z_m: 2.5,
+        }
+    }
+}
+
+/// Positive (region II) or negative (region IV) obstacle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClusterKind {
+    Positive,
+    Negative,
+}
+
+/// One obstacle cluster. Ground frame, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cluster {
+    pub id: u32,
+    pub kind: ClusterKind,
+    pub centroid_m: [f64; 3],
+    pub min_m: [f64; 3],
+    pub max_m: [f64; 3],
+    /// Distance from the robot (ground-frame origin) to the nearest point, on the floor.
+    pub nearest_m: f64,
+    pub pixels: u32,
+    /// [u0, v0, u1, v1], inclusive.
+    pub bbox_px: [u32; 4],
+    pub disparity_range: [f32; 2],
+    /// Negative clusters: the floor area (min and max corners, z = 0) that is unsafe.
+    pub unsafe_area_m: Option<([f64; 2], [f64; 2])>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Accum {
+    kind: ClusterKind,
+    pixels: u32,
+    sum: [f64; 3],
+    min: [f64; 3],
+    max: [f64; 3],
+    nearest: f64,
+    bbox: [u32; 4],
+    drange: [f32; 2],
+    unsafe_min: [f64; 2],
+    unsafe_max: [f64; 2],
+}
+
+impl Accum {
+    fn new(kind: ClusterKind) -> Self {
+        Self {
+            kind,
+            pixels: 0,
+            sum: [0.0; 3],
+            min: [f64::INFINITY; 3],
+            max: [f64::NEG_INFINITY; 3],
+            nearest: f64::INFINITY,
+            bbox: [u32::MAX, u32::MAX, 0, 0],
+            drange: [f32::INFINITY, f32::NEG_INFINITY],
+            unsafe_min: [f64::INFINITY; 2],
+            unsafe_max: [f64::NEG_INFINITY; 2],
+        }
+    }
+}
+
+/// No voxel / no component.
+const NONE: u32 = u32::MAX;
+/// Occupancy bits of a voxel, per obstacle kind.
+const BIT_POSITIVE: u8 = 1;
+const BIT_NEGATIVE: u8 = 2;
+
+/// The segmentation stage; the voxel grid and label buffers are allocated once.
+#[derive(Debug)]
+pub struct Segmenter {
+    config: SegmentConfig,
+    camera: CameraModel,
+    cell_m: f64,
+    dims: [usize; 3],
+    occupancy: Vec<u8>,
+    component: [Vec<u32>; 2],
+    touched: Vec<u32>,
+    pixel_voxel: Vec<u32>,
+    stack: Vec<u32>,
+    accums: Vec<Accum>,
+    cluster_of_component: Vec<u32>,
+    clusters: Vec<Cluster>,
+    labels: Vec<u16>,
+}
+
+/// Label values of [`Segmenter::labels`] (the CLI's LABELS.png).
+pub mod label {
+    pub const NO_DISPARITY: u16 = 0;
+    pub const FLOOR: u16 = 1;
+    pub const IGNORED: u16 = 2;
+    /// Cluster k has label `CLUSTER_BASE + k`.
+    pub const CLUSTER_BASE: u16 = 3;
+}
+
+impl Segmenter {
+    pub fn new(config: SegmentConfig, camera: &CameraModel) -> Result<Self, SegmentError> {
+        let c = &config;
+        for (field, v, ok, expected) in [
+            (
+                "robot_diameter_m",
+                c.robot_diameter_m,
+                c.robot_diameter_m > 0.02 && c.robot_diameter_m < 10.0,
+                "0.02 to 10 metres",
+            ),
+            (
+                "range_m",
+                c.range_m,
+                c.range_m > 0.1 && c.range_m <= 50.0,
+                "0.1 to 50 metres",
+            ),
+            ("min_z_m", c.min_z_m, c.min_z_m < 0.0, "below 0"),
+            (
+                "max_z_m",
+                c.max_z_m,
+                c.max_z_m > 0.0 && c.max_z_m <= 20.0,
+                "0 to 20 metres",
+            ),
+        ] {
+            if !(v.is_finite() && ok) {
+                return Err(SegmentError::Config {
+                    field,
+                    value: v,
+                    expected,
+                });
+            }
+        }
+        let cell_m = c.robot_diameter_m / 4.0;
+        let dims = [
+            (c.range_m / cell_m).ceil() as usize + 1,
+            (2.0 * c.range_m / cell_m).ceil() as usize + 1,
+            ((c.max_z_m - c.min_z_m) / cell_m).ceil() as usize + 1,
+        ];
+        let voxels = dims[0] * dims[1] * dims[2];
+        if voxels > 64_000_000 {
+            return Err(SegmentError::Config {
+                field: "range_m",
+                value: c.range_m,
+                expected: "a grid under 64M voxels (shorter range or larger robot)",
+            });
+        }
+        let n = camera.width as usize * camera.height as usize;
+        Ok(Self {
+            cell_m,
+            dims,
+            occupancy: vec![0; voxels],
+            component: [vec![NONE; voxels], vec![NONE; voxels]],
+            touched: Vec::new(),
+            pixel_voxel: vec![NONE; n],
+            stack: Vec::new(),
+            accums: Vec::new(),
+            cluster_of_component: Vec::new(),
+            clusters: Vec::new(),
+            labels: vec![0; n],
+            camera: camera.clone(),
+            config,
+        })
+    }
+
+    /// Clusters of the last frame.
+    pub fn clusters(&self) -> &[Cluster] {
+        &self.clusters
+    }
+
+    /// Per-pixel labels of the last frame (see [`label`]).
+    pub fn labels(&self) -> &[u16] {
+        &self.labels
+    }
+
+    fn voxel_of(&self, g: [f64; 3]) -> Option<usize> {
+        let c = &self.config;
+        let ix = g[0] / self.cell_m;
+        let iy = (g[1] + c.range_m) / self.cell_m;
+        let iz = (g[2] - c.min_z_m) / self.cell_m;
+        if ix < 0.0 || iy < 0.0 || iz < 0.0 {
+            return None;
+        }
+        let (ix, iy, iz) = (ix as usize, iy as usize, iz as usize);
+        (ix < self.dims[0] && iy < self.dims[1] && iz < self.dims[2])
+            .then(|| (ix * self.dims[1] + iy) * self.dims[2] + iz)
+    }
+
+    /// Segments the obstacle pixels of `classes` into clusters.
+    pub fn segment(
+        &mut self,
+        disparity: &DisparityImage,
+        classes: &[PixelClass],
+        floor: &FloorModel<'_>,
+    ) -> Result<&[Cluster], SegmentError> {
+        let (w, h) = (self.camera.width, self.camera.height);
+        if disparity.width() != w || disparity.height() != h || classes.len() != (w * h) as usize {
+            return Err(SegmentError::Size {
+                width: disparity.width(),
+                height: disparity.height(),
+                classes: classes.len(),
+                expected_width: w,
+                expected_height: h,
+            });
+        }
+        let frame = *floor.frame();
+        // Clear what the last frame touched.
+        for &v in &self.touched {
+            let v = v as usize;
+            self.occupancy[v] = 0;
+            self.component[0][v] = NONE;
+            self.component[1][v] = NONE;
+        }
+        self.touched.clear();
+        // 1. Mark voxels.
+        for v in 0..h {
+            for u in 0..w {
+                let i = (v * w + u) as usize;
+                self.pixel_voxel[i] = NONE;
+                let bit = match classes[i] {
+                    PixelClass::Positive => BIT_POSITIVE,
+                    PixelClass::Negative => BIT_NEGATIVE,
+                    _ => continue,
+                };
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let p = self
+                    .camera
+                    .point_from_pixel(f64::from(u), f64::from(v), f64::from(d));
+                let g = frame.camera_to_ground(p);
+                if let Some(vx) = self.voxel_of(g) {
+                    if self.occupancy[vx] == 0 {
+                        self.touched.push(vx as u32);
+                    }
+                    self.occupancy[vx] |= bit;
+                    self.pixel_voxel[i] = vx as u32;
+                }
+            }
+        }
+        // 2. 26-connected components per kind.
+        let mut components = 0u32;
+        self.accums.clear();
+        for t in 0..self.touched.len() {
+            let start = self.touched[t] as usize;
+            for (k, (bit, kind)) in [
+                (BIT_POSITIVE, ClusterKind::Positive),
+                (BIT_NEGATIVE, ClusterKind::Negative),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                if self.occupancy[start] & bit == 0 || self.component[k][start] != NONE {
+                    continue;
+                }
+                let id = components;
+                components += 1;
+                self.accums.push(Accum::new(kind));
+                self.component[k][start] = id;
+                self.stack.clear();
+                self.stack.push(start as u32);
+                while let Some(cur) = self.stack.pop() {
+                    let cur = cur as usize;
+                    let iz = cur % self.dims[2];
+                    let iy = (cur / self.dims[2]) % self.dims[1];
+                    let ix = cur / (self.dims[2] * self.dims[1]);
+                    for dx in -1i64..=1 {
+                        for dy in -1i64..=1 {
+                            for dz in -1i64..=1 {
+                                let (nx, ny, nz) = (ix as i64 + dx, iy as i64 + dy, iz as i64 + dz);
+                                if nx < 0 || ny < 0 || nz < 0 {
+                                    continue;
+                                }
+                                let (nx, ny, nz) = (nx as usize, ny as usize, nz as usize);
+                                if nx >= self.dims[0] || ny >= self.dims[1] || nz >= self.dims[2] {
+                                    continue;
+                                }
+                                let q = (nx * self.dims[1] + ny) * self.dims[2] + nz;
+                                if self.occupancy[q] & bit != 0 && self.component[k][q] == NONE {
+                                    self.component[k][q] = id;
+                                    self.stack.push(q as u32);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // 3. Accumulate cluster statistics over the pixels.
+        for v in 0..h {
+            for u in 0..w {
+                let i = (v * w + u) as usize;
+                let vx = self.pixel_voxel[i];
+                if vx == NONE {
+                    continue;
+                }
+                let k = usize::from(classes[i] == PixelClass::Negative);
+                let comp = self.component[k][vx as usize];
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let Some(a) = self.accums.get_mut(comp as usize) else {
+                    continue;
+                };
+                let g = frame.camera_to_ground(self.camera.point_from_pixel(
+                    f64::from(u),
+                    f64::from(v),
+                    f64::from(d),
+                ));
+                a.pixels += 1;
+                for j in 0..3 {
+                    a.sum[j] += g[j];
+                    a.min[j] = a.min[j].min(g[j]);
+                    a.max[j] = a.max[j].max(g[j]);
+                }
+                a.bbox = [
+                    a.bbox[0].min(u),
+                    a.bbox[1].min(v),
+                    a.bbox[2].max(u),
+                    a.bbox[3].max(v),
+                ];
+                a.drange = [a.drange[0].min(d), a.drange[1].max(d)];
+                if a.kind == ClusterKind::Negative {
+                    if let Some(f) = frame.floor_point_of_ray(f64::from(u), f64::from(v)) {
+                        a.unsafe_min = [a.unsafe_min[0].min(f[0]), a.unsafe_min[1].min(f[1])];
+                        a.unsafe_max = [a.unsafe_max[0].max(f[0]), a.unsafe_max[1].max(f[1])];
+                        a.nearest = a.nearest.min(f[0].hypot(f[1]));
+                    }
+                } else {
+                    a.nearest = a.nearest.min(g[0].hypot(g[1]));
+                }
+            }
+        }
+        // 4. Keep clusters large enough; label the pixels.
+        self.clusters.clear();
+        self.cluster_of_component.clear();
+        for a in &self.accums {
+            if a.pixels >= self.config.min_pixels
+                && self.clusters.len() < usize::from(u16::MAX - label::CLUSTER_BASE)
+            {
+                let id = self.clusters.len() as u32;
+                self.cluster_of_component.push(id);
+                let n = f64::from(a.pixels);
+                self.clusters.push(Cluster {
+                    id,
+                    kind: a.kind,
+                    centroid_m: [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n],
+                    min_m: a.min,
+                    max_m: a.max,
+                    nearest_m: a.nearest,
+                    pixels: a.pixels,
+                    bbox_px: a.bbox,
+                    disparity_range: a.drange,
+                    unsafe_area_m: (a.kind == ClusterKind::Negative && a.unsafe_min[0].is_finite())
+                        .then_some((a.unsafe_min, a.unsafe_max)),
+                });
+            } else {
+                self.cluster_of_component.push(NONE);
+            }
+        }
+        for (i, lab) in self.labels.iter_mut().enumerate() {
+            *lab = match classes[i] {
+                PixelClass::NoData => label::NO_DISPARITY,
+                PixelClass::Floor => label::FLOOR,
+                PixelClass::Ignored => label::IGNORED,
+                PixelClass::Positive | PixelClass::Negative => {
+                    let vx = self.pixel_voxel[i];
+                    let k = usize::from(classes[i] == PixelClass::Negative);
+                    let cluster = if vx == NONE {
+                        NONE
+                    } else {
+                        let comp = self.component[k][vx as usize];
+                        self.cluster_of_component
+                            .get(comp as usize)
+                            .copied()
+                            .unwrap_or(NONE)
+                    };
+                    if cluster == NONE {
+                        label::IGNORED
+                    } else {
+                        label::CLUSTER_BASE + cluster as u16
+                    }
+                }
+            };
+        }
+        Ok(&self.clusters)
+    }
+}
