@@ -1,1 +1,405 @@
-fn main() {}
+//! `stereonav`: the perception pipeline on the command line (process, disparity, bench, demo).
+//!
+//! Every error is printed on stderr and exits with status 2 (bad input: unreadable or
+//! mismatched files, invalid camera or config).
+
+mod draw;
+mod picture;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use std::path::{Path, PathBuf};
+use stereonav_pipeline::camera::CameraModel;
+use stereonav_pipeline::image::{GrayImage, PngPixels, decode_png, encode_png};
+use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "stereonav",
+    version,
+    about = "Stereo obstacle detection for small robots"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Args)]
+struct PairArgs {
+    /// camera.json of the rectified pair.
+    #[arg(long)]
+    camera: PathBuf,
+    /// Left (reference) image, PNG.
+    #[arg(long)]
+    left: PathBuf,
+    /// Right image, PNG.
+    #[arg(long)]
+    right: PathBuf,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the whole pipeline on one pair and print RESULT.json.
+    Process {
+        #[command(flatten)]
+        pair: PairArgs,
+        /// Goal X,Y in the ground frame, metres (planning arrives with the planner).
+        #[arg(long, value_parser = parse_xy)]
+        goal: Option<[f64; 2]>,
+        /// Write RESULT.json here instead of stdout.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write the per-pixel labels as a 16-bit PNG.
+        #[arg(long)]
+        labels: Option<PathBuf>,
+        /// Pipeline configuration, TOML.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Compute the disparity image (KITTI 16-bit PNG: disparity × 256, 0 = invalid).
+    Disparity {
+        #[command(flatten)]
+        pair: PairArgs,
+        #[arg(long)]
+        out: PathBuf,
+        /// Recompute the disparity N times (for timing from outside).
+        #[arg(long, default_value_t = 1)]
+        repeat: u32,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Time every stage over N runs: min/median/max milliseconds.
+    Bench {
+        #[command(flatten)]
+        pair: PairArgs,
+        #[arg(short = 'n', default_value_t = 20)]
+        n: u32,
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Render the built-in room, run the pipeline and write a picture.
+    Demo {
+        /// Folder for demo.png, the rendered pair and camera.json.
+        #[arg(long, default_value = "out/demo")]
+        out_dir: PathBuf,
+        /// A scene file instead of the built-in room.
+        #[arg(long)]
+        scene: Option<PathBuf>,
+    },
+}
+
+fn parse_xy(s: &str) -> std::result::Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [x, y] = parts.as_slice() else {
+        return Err(format!("expected X,Y in metres, got {s:?}"));
+    };
+    let x: f64 = x
+        .trim()
+        .parse()
+        .map_err(|_| format!("X {x:?} is not a number"))?;
+    let y: f64 = y
+        .trim()
+        .parse()
+        .map_err(|_| format!("Y {y:?} is not a number"))?;
+    if !(x.is_finite() && y.is_finite()) {
+        return Err(format!("goal {s:?} must be finite"));
+    }
+    Ok([x, y])
+}
+
+fn main() {
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(2);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Process {
+            pair,
+            goal,
+            out,
+            labels,
+            config,
+        } => process(
+            &pair,
+            goal,
+            out.as_deref(),
+            labels.as_deref(),
+            config.as_deref(),
+        ),
+        Command::Disparity {
+            pair,
+            out,
+            repeat,
+            config,
+        } => disparity(&pair, &out, repeat, config.as_deref()),
+        Command::Bench { pair, n, config } => bench(&pair, n, config.as_deref()),
+        Command::Demo { out_dir, scene } => demo(&out_dir, scene.as_deref()),
+    }
+}
+
+fn load_config(path: Option<&Path>) -> Result<PipelineConfig> {
+    match path {
+        None => Ok(PipelineConfig::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            Ok(PipelineConfig::from_toml(&text, &p.display().to_string())?)
+        }
+    }
+}
+
+fn load_image(path: &Path) -> Result<GrayImage> {
+    let bytes =
+        std::fs::read(path).with_context(|| format!("cannot read image {}", path.display()))?;
+    Ok(decode_png(&bytes, &path.display().to_string())?)
+}
+
+/// Loads the camera and both images and checks that they fit together.
+fn load_pair(pair: &PairArgs) -> Result<(CameraModel, GrayImage, GrayImage)> {
+    let text = std::fs::read_to_string(&pair.camera)
+        .with_context(|| format!("cannot read camera file {}", pair.camera.display()))?;
+    let camera = CameraModel::from_json(&text, &pair.camera.display().to_string())?;
+    let left = load_image(&pair.left)?;
+    let right = load_image(&pair.right)?;
+    if (left.width(), left.height()) != (right.width(), right.height()) {
+        bail!(
+            "{} is {}x{} pixels but {} is {}x{}: a rectified pair has one size",
+            pair.left.display(),
+            left.width(),
+            left.height(),
+            pair.right.display(),
+            right.width(),
+            right.height()
+        );
+    }
+    for (path, img) in [(&pair.left, &left), (&pair.right, &right)] {
+        img.expect_size(&path.display().to_string(), camera.width, camera.height)
+            .with_context(|| {
+                format!(
+                    "{} does not match {}",
+                    path.display(),
+                    pair.camera.display()
+                )
+            })?;
+    }
+    Ok((camera, left, right))
+}
+
+fn write_json(report: &serde_json::Value, out: Option<&Path>) -> Result<()> {
+    let text = serde_json::to_string_pretty(report)?;
+    match out {
+        Some(p) => {
+            std::fs::write(p, text + "\n").with_context(|| format!("cannot write {}", p.display()))
+        }
+        None => {
+            println!("{text}");
+            Ok(())
+        }
+    }
+}
+
+fn write_png(path: &Path, width: u32, height: u32, pixels: PngPixels<'_>) -> Result<()> {
+    let bytes = encode_png(width, height, pixels)?;
+    std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn process(
+    pair: &PairArgs,
+    goal: Option<[f64; 2]>,
+    out: Option<&Path>,
+    labels: Option<&Path>,
+    config: Option<&Path>,
+) -> Result<()> {
+    let config = load_config(config)?;
+    let (camera, left, right) = load_pair(pair)?;
+    let mut pipeline = Pipeline::new(&camera, &config)?;
+    let frame = pipeline.process(&left, &right)?;
+    let report = frame.report();
+    if let Some(path) = labels {
+        write_png(
+            path,
+            camera.width,
+            camera.height,
+            PngPixels::Gray16(frame.labels),
+        )?;
+    }
+    let mut value = serde_json::to_value(&report)?;
+    if let Some([x, y]) = goal {
+        // The planner is not built yet: say so in the result rather than invent a path.
+        if let Some(w) = value.get_mut("warnings").and_then(|w| w.as_array_mut()) {
+            w.push(serde_json::json!({
+                "kind": "planner_unavailable",
+                "message": format!("goal ({x}, {y}) m received; path planning is not part of this build yet"),
+            }));
+        }
+    }
+    write_json(&value, out)
+}
+
+fn disparity(pair: &PairArgs, out: &Path, repeat: u32, config: Option<&Path>) -> Result<()> {
+    let config = load_config(config)?;
+    let (camera, left, right) = load_pair(pair)?;
+    let mut pipeline = Pipeline::new(&camera, &config)?;
+    for _ in 1..repeat.max(1) {
+        pipeline.disparity(&left, &right)?;
+    }
+    let disp = pipeline.disparity(&left, &right)?;
+    write_png(
+        out,
+        camera.width,
+        camera.height,
+        PngPixels::Gray16(&disp.to_kitti_u16()),
+    )
+}
+
+fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
+    let config = load_config(config)?;
+    let (camera, left, right) = load_pair(pair)?;
+    let mut pipeline = Pipeline::new(&camera, &config)?;
+    // One warm-up frame: first-touch page faults of the buffers and the thread pool.
+    pipeline.process(&left, &right)?;
+    let mut runs: Vec<stereonav_pipeline::pipeline::StageTiming> = Vec::new();
+    for _ in 0..n.max(1) {
+        runs.push(pipeline.process(&left, &right)?.timing);
+    }
+    println!(
+        "{}x{}, {} disparities, {} runs ({} threads)",
+        camera.width,
+        camera.height,
+        config
+            .max_disparity
+            .unwrap_or_else(|| camera.disparity_range()),
+        runs.len(),
+        rayon_threads()
+    );
+    println!(
+        "{:<22} {:>8} {:>8} {:>8}",
+        "stage (ms)", "min", "median", "max"
+    );
+    let stages: [(&str, fn(&stereonav_pipeline::pipeline::StageTiming) -> f64); 9] = [
+        ("stereo", |t| t.stereo_ms),
+        ("  census", |t| t.census_ms),
+        ("  cost", |t| t.cost_ms),
+        ("  aggregate+select", |t| t.aggregate_ms),
+        ("  texture+speckle", |t| t.disparity_filter_ms),
+        ("ground", |t| t.ground_ms),
+        ("floor", |t| t.floor_ms),
+        ("segment", |t| t.segment_ms),
+        ("total", |t| t.total_ms),
+    ];
+    for (name, f) in stages {
+        let mut v: Vec<f64> = runs.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        println!(
+            "{:<22} {:>8.2} {:>8.2} {:>8.2}",
+            name,
+            v[0],
+            v[v.len() / 2],
+            v[v.len() - 1]
+        );
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+}
+
+fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
+    let scene = match scene_path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read scene {}", p.display()))?;
+            stereonav_sim::Scene::from_toml(&text, &p.display().to_string())?
+        }
+        None => stereonav_sim::scenes::room(),
+    };
+    let camera = scene.camera_model()?;
+    let rendered = stereonav_sim::render(&scene)?;
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
+    let (w, h) = (camera.width, camera.height);
+    write_png(
+        &out_dir.join("left.png"),
+        w,
+        h,
+        PngPixels::Gray8(&rendered.left.to_u8()),
+    )?;
+    write_png(
+        &out_dir.join("right.png"),
+        w,
+        h,
+        PngPixels::Gray8(&rendered.right.to_u8()),
+    )?;
+    let camera_json =
+        serde_json::to_string_pretty(&stereonav_pipeline::camera::CameraJson::from(&camera))?;
+    std::fs::write(out_dir.join("camera.json"), camera_json + "\n")?;
+    let mut pipeline = Pipeline::new(&camera, &PipelineConfig::default())?;
+    let frame = pipeline.process(&rendered.left, &rendered.right)?;
+    let report: FrameReport = frame.report();
+    let picture = picture::demo_picture(&rendered.left, &frame, camera.disparity_range());
+    let picture_path = out_dir.join("demo.png");
+    write_png(
+        &picture_path,
+        picture.width,
+        picture.height,
+        PngPixels::Rgb8(&picture.pixels),
+    )?;
+    write_json(
+        &serde_json::to_value(&report)?,
+        Some(&out_dir.join("result.json")),
+    )?;
+    print_summary(&report, &scene);
+    println!("picture: {}", picture_path.display());
+    Ok(())
+}
+
+fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) {
+    let c = &report.calibration;
+    let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+    println!(
+        "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} inliers); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
+        fmt(c.pitch_deg),
+        fmt(c.height_m),
+        fmt(c.roll_deg),
+        if c.accepted { "accepted" } else { "rejected" },
+        c.inliers,
+        scene.mount.pitch_deg,
+        scene.mount.height_m,
+        scene.mount.roll_deg
+    );
+    println!("clusters: {}", report.clusters.len());
+    for k in &report.clusters {
+        println!(
+            "  #{} {:?}: nearest {:.2} m, centroid ({:.2}, {:.2}, {:.2}) m, x {:.2}..{:.2}, y {:.2}..{:.2}, z {:.2}..{:.2}, {} px",
+            k.id,
+            k.kind,
+            k.nearest_m,
+            k.centroid_m[0],
+            k.centroid_m[1],
+            k.centroid_m[2],
+            k.min_m[0],
+            k.max_m[0],
+            k.min_m[1],
+            k.max_m[1],
+            k.min_m[2],
+            k.max_m[2],
+            k.pixels
+        );
+    }
+    for w in &report.warnings {
+        println!("warning {}: {}", w.kind, w.message);
+    }
+    println!(
+        "floor residual: {:.3}% of pixels; total {:.1} ms (stereo {:.1} ms)",
+        100.0 * report.floor_residual_fraction,
+        report.timing_ms.total_ms,
+        report.timing_ms.stereo_ms
+    );
+}
