@@ -130,6 +130,8 @@ const NONE: u32 = u32::MAX;
 /// Occupancy bits of a voxel, per obstacle kind.
 const BIT_POSITIVE: u8 = 1;
 const BIT_NEGATIVE: u8 = 2;
+/// A voxel counts towards a cluster's extent when it holds at least this many pixels.
+const MIN_EXTENT_VOXEL_PIXELS: u32 = 8;
 
 /// The segmentation stage; the voxel grid and label buffers are allocated once.
 #[derive(Debug)]
@@ -141,6 +143,8 @@ pub struct Segmenter {
     occupancy: Vec<u8>,
     component: [Vec<u32>; 2],
     touched: Vec<u32>,
+    /// Obstacle pixels per voxel.
+    voxel_pixels: Vec<u32>,
     pixel_voxel: Vec<u32>,
     stack: Vec<u32>,
     accums: Vec<Accum>,
@@ -211,6 +215,7 @@ impl Segmenter {
             occupancy: vec![0; voxels],
             component: [vec![NONE; voxels], vec![NONE; voxels]],
             touched: Vec::new(),
+            voxel_pixels: vec![0; voxels],
             pixel_voxel: vec![NONE; n],
             stack: Vec::new(),
             accums: Vec::new(),
@@ -267,6 +272,7 @@ impl Segmenter {
         for &v in &self.touched {
             let v = v as usize;
             self.occupancy[v] = 0;
+            self.voxel_pixels[v] = 0;
             self.component[0][v] = NONE;
             self.component[1][v] = NONE;
         }
@@ -293,6 +299,7 @@ impl Segmenter {
                         self.touched.push(vx as u32);
                     }
                     self.occupancy[vx] |= bit;
+                    self.voxel_pixels[vx] += 1;
                     self.pixel_voxel[i] = vx as u32;
                 }
             }
@@ -367,10 +374,15 @@ impl Segmenter {
                     f64::from(d),
                 ));
                 a.pixels += 1;
+                // Extents only from voxels that several pixels agree on: single stray
+                // points at occlusion edges would otherwise stretch the box.
+                let dense = self.voxel_pixels[vx as usize] >= MIN_EXTENT_VOXEL_PIXELS;
                 for j in 0..3 {
                     a.sum[j] += g[j];
-                    a.min[j] = a.min[j].min(g[j]);
-                    a.max[j] = a.max[j].max(g[j]);
+                    if dense {
+                        a.min[j] = a.min[j].min(g[j]);
+                        a.max[j] = a.max[j].max(g[j]);
+                    }
                 }
                 a.bbox = [
                     a.bbox[0].min(u),
@@ -385,7 +397,7 @@ impl Segmenter {
                         a.unsafe_max = [a.unsafe_max[0].max(f[0]), a.unsafe_max[1].max(f[1])];
                         a.nearest = a.nearest.min(f[0].hypot(f[1]));
                     }
-                } else {
+                } else if dense {
                     a.nearest = a.nearest.min(g[0].hypot(g[1]));
                 }
             }
@@ -404,8 +416,17 @@ impl Segmenter {
                     id,
                     kind: a.kind,
                     centroid_m: [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n],
-                    min_m: a.min,
-                    max_m: a.max,
+                    // A cluster of sparse voxels only: fall back to its centroid.
+                    min_m: if a.min[0].is_finite() {
+                        a.min
+                    } else {
+                        [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n]
+                    },
+                    max_m: if a.max[0].is_finite() {
+                        a.max
+                    } else {
+                        [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n]
+                    },
                     nearest_m: a.nearest,
                     pixels: a.pixels,
                     bbox_px: a.bbox,

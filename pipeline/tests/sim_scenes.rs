@@ -1,0 +1,376 @@
+//! Pipeline behaviour on rendered scenes with ground truth (paper 2.2–2.5).
+
+use stereonav_pipeline::camera::MountJson;
+use stereonav_pipeline::ground::FloorModelKind;
+use stereonav_pipeline::segment::ClusterKind;
+use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
+use stereonav_sim::{BoxSpec, DropSpec, FlatSpec, PatchSpec, Scene, render, scenes};
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+fn run(scene: &Scene, config: &PipelineConfig) -> Result<FrameReport, Box<dyn std::error::Error>> {
+    let r = render(scene)?;
+    let mut p = Pipeline::new(&scene.camera_model()?, config)?;
+    Ok(p.process(&r.left, &r.right)?.report())
+}
+
+fn assert_mount(report: &FrameReport, truth: &MountJson) {
+    let c = &report.calibration;
+    assert!(c.accepted, "rejected: {:?}", c.reason);
+    let (p, h, r) = (
+        c.pitch_deg.unwrap_or(f64::NAN),
+        c.height_m.unwrap_or(f64::NAN),
+        c.roll_deg.unwrap_or(f64::NAN),
+    );
+    assert!(
+        (p - truth.pitch_deg).abs() < 0.5,
+        "pitch {p} vs {}",
+        truth.pitch_deg
+    );
+    assert!(
+        (h - truth.height_m).abs() < 0.01,
+        "height {h} vs {}",
+        truth.height_m
+    );
+    assert!(
+        (r - truth.roll_deg).abs() < 1.0,
+        "roll {r} vs {}",
+        truth.roll_deg
+    );
+}
+
+fn box_at(x: f64, y: f64, size: [f64; 3]) -> BoxSpec {
+    BoxSpec {
+        center: [x, y],
+        size,
+        yaw_deg: 0.0,
+        base_z: 0.0,
+        albedo: 0.6,
+        textured: true,
+    }
+}
+
+#[test]
+fn recalibrates_a_mount_off_by_8_degrees_and_8_cm() -> TestResult {
+    for (pitch, height, roll, nominal) in [
+        (
+            20.0,
+            0.45,
+            0.0,
+            MountJson {
+                pitch_deg: 28.0,
+                height_m: 0.53,
+                roll_deg: 0.0,
+            },
+        ),
+        (
+            30.0,
+            0.50,
+            3.0,
+            MountJson {
+                pitch_deg: 22.0,
+                height_m: 0.42,
+                roll_deg: 0.0,
+            },
+        ),
+        (
+            15.0,
+            0.35,
+            -4.0,
+            MountJson {
+                pitch_deg: 23.0,
+                height_m: 0.43,
+                roll_deg: 0.0,
+            },
+        ),
+    ] {
+        let mut s = scenes::empty_floor();
+        s.mount = MountJson {
+            pitch_deg: pitch,
+            height_m: height,
+            roll_deg: roll,
+        };
+        s.nominal_mount = Some(nominal);
+        let report = run(&s, &PipelineConfig::default())?;
+        assert_mount(&report, &s.mount);
+    }
+    Ok(())
+}
+
+#[test]
+fn sanity_check_rejects_an_implausible_jump() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.nominal_mount = Some(MountJson {
+        pitch_deg: 40.0,
+        height_m: 0.45,
+        roll_deg: 0.0,
+    });
+    let report = run(&s, &PipelineConfig::default())?;
+    let c = &report.calibration;
+    assert!(!c.accepted);
+    assert_eq!(c.pitch_deg, Some(40.0), "the reference stays in use");
+    let reason = c.reason.clone().unwrap_or_default();
+    assert!(reason.contains("pitch changed by"), "{reason}");
+    let measured = c.measured.ok_or("measurement reported")?;
+    assert!((measured.pitch_deg - 20.0).abs() < 0.5);
+    Ok(())
+}
+
+#[test]
+fn without_nominal_mount_the_first_estimate_is_the_reference() -> TestResult {
+    let s = scenes::empty_floor();
+    let r = render(&s)?;
+    let mut cam = s.camera_model()?;
+    cam.mount = None;
+    cam.max_disparity = Some(96);
+    let mut p = Pipeline::new(&cam, &PipelineConfig::default())?;
+    let first = p.process(&r.left, &r.right)?.report();
+    assert_mount(&first, &s.mount);
+    assert!(p.calibrator().reference().is_some());
+    Ok(())
+}
+
+#[test]
+fn empty_textured_floor_leaves_few_obstacle_pixels_and_no_warning() -> TestResult {
+    for seed in [1, 2, 3] {
+        let mut s = scenes::empty_floor();
+        s.seed = seed;
+        let report = run(&s, &PipelineConfig::default())?;
+        assert!(
+            report.floor_residual_fraction < 0.003,
+            "seed {seed}: {}",
+            report.floor_residual_fraction
+        );
+        assert!(
+            report.clusters.is_empty(),
+            "seed {seed}: {:?}",
+            report.clusters
+        );
+        assert!(
+            report.warnings.is_empty(),
+            "seed {seed}: {:?}",
+            report.warnings
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn a_newspaper_is_floor_and_a_5_cm_book_is_not() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.flats = vec![FlatSpec {
+        center: [1.2, 0.3],
+        size: [0.4, 0.3],
+        yaw_deg: 0.0,
+        thickness: 0.004,
+        albedo: 0.85,
+    }];
+    s.boxes = vec![box_at(1.3, -0.3, [0.25, 0.2, 0.05])];
+    let report = run(&s, &PipelineConfig::default())?;
+    assert_eq!(report.clusters.len(), 1, "{:?}", report.clusters);
+    let book = &report.clusters[0];
+    assert_eq!(book.kind, ClusterKind::Positive);
+    assert!(
+        (book.centroid_m[0] - 1.3).abs() < 0.15 && (book.centroid_m[1] + 0.3).abs() < 0.1,
+        "{book:?}"
+    );
+    Ok(())
+}
+
+#[test]
+fn clusters_match_the_true_boxes() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.boxes = vec![
+        box_at(1.5, 0.4, [0.3, 0.3, 0.3]),
+        box_at(2.2, -0.5, [0.4, 0.4, 0.5]),
+    ];
+    let report = run(&s, &PipelineConfig::default())?;
+    let truth = s.obstacles_in_ground_frame();
+    assert_eq!(report.clusters.len(), truth.len(), "{:?}", report.clusters);
+    for t in &truth {
+        let centre = [(t.min[0] + t.max[0]) / 2.0, (t.min[1] + t.max[1]) / 2.0];
+        let k = report
+            .clusters
+            .iter()
+            .find(|k| (k.centroid_m[1] - centre[1]).abs() < 0.15)
+            .ok_or("no cluster for a box")?;
+        // The visible faces are the front and the top: the nearest point is the front face,
+        // within 5 cm plus one pixel of disparity at its depth (Z² / (fx·B)).
+        let one_px = t.min[0] * t.min[0] / (450.0 * 0.075);
+        assert!(
+            (k.min_m[0] - t.min[0]).abs() < 0.05 + one_px,
+            "front {} vs {}",
+            k.min_m[0],
+            t.min[0]
+        );
+        assert!(
+            (k.max_m[2] - t.max[2]).abs() < 0.05,
+            "top {} vs {}",
+            k.max_m[2],
+            t.max[2]
+        );
+        assert!(
+            k.min_m[1] > t.min[1] - 0.08 && k.max_m[1] < t.max[1] + 0.08,
+            "{k:?} vs {t:?}"
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn disparity_constraint_separates_overlapping_objects_at_different_depths() -> TestResult {
+    // The paper's desk and box: a wide, tall "desk" front at 2.6 m and a box at 1.5 m that
+    // overlaps it in the image.
+    let mut s = scenes::empty_floor();
+    s.boxes = vec![
+        box_at(2.6, 0.0, [0.1, 1.4, 0.55]),
+        box_at(1.5, 0.1, [0.3, 0.3, 0.35]),
+    ];
+    let report = run(&s, &PipelineConfig::default())?;
+    assert_eq!(report.clusters.len(), 2, "{:?}", report.clusters);
+    let (a, b) = (&report.clusters[0], &report.clusters[1]);
+    let overlap_u = a.bbox_px[0].max(b.bbox_px[0]) < a.bbox_px[2].min(b.bbox_px[2]);
+    let overlap_v = a.bbox_px[1].max(b.bbox_px[1]) < a.bbox_px[3].min(b.bbox_px[3]);
+    assert!(
+        overlap_u && overlap_v,
+        "the test needs overlapping image boxes: {a:?} {b:?}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_stair_going_down_is_a_negative_obstacle_at_its_edge() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.drops = vec![DropSpec {
+        min: [1.8, -3.0],
+        max: [6.0, 3.0],
+        depth: 0.17,
+    }];
+    let report = run(&s, &PipelineConfig::default())?;
+    let neg: Vec<_> = report
+        .clusters
+        .iter()
+        .filter(|k| k.kind == ClusterKind::Negative)
+        .collect();
+    assert!(!neg.is_empty(), "{:?}", report.clusters);
+    let k = neg[0];
+    let umin = k.unsafe_min_m.ok_or("unsafe area")?;
+    // The unsafe floor area starts at the edge (1.8 m), where the upper floor ends.
+    assert!(
+        (umin[0] - 1.8).abs() < 0.12,
+        "unsafe area starts at {}",
+        umin[0]
+    );
+    assert!(k.min_m[2] < -0.1, "points below the floor: {k:?}");
+    assert!(
+        report
+            .clusters
+            .iter()
+            .all(|k| k.kind == ClusterKind::Negative),
+        "{:?}",
+        report.clusters
+    );
+    Ok(())
+}
+
+#[test]
+fn a_hole_is_a_negative_obstacle() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.drops = vec![DropSpec {
+        min: [1.2, -0.3],
+        max: [1.7, 0.3],
+        depth: 0.2,
+    }];
+    let report = run(&s, &PipelineConfig::default())?;
+    let k = report
+        .clusters
+        .iter()
+        .find(|k| k.kind == ClusterKind::Negative)
+        .ok_or("no negative cluster")?;
+    let (umin, umax) = (
+        k.unsafe_min_m.ok_or("unsafe")?,
+        k.unsafe_max_m.ok_or("unsafe")?,
+    );
+    assert!(
+        umin[0] > 1.1 && umax[0] < 1.8 && umin[1] > -0.4 && umax[1] < 0.4,
+        "{umin:?} {umax:?}"
+    );
+    Ok(())
+}
+
+#[test]
+fn a_textureless_floor_patch_raises_a_texture_gap_warning() -> TestResult {
+    let mut s = scenes::empty_floor();
+    s.textureless = vec![PatchSpec {
+        min: [1.0, -0.5],
+        max: [1.8, 0.5],
+        albedo: 0.9,
+    }];
+    let r = render(&s)?;
+    let report = run(&s, &PipelineConfig::default())?;
+    let gap = report
+        .warnings
+        .iter()
+        .find(|w| w.kind == "texture_gap")
+        .ok_or("no warning")?;
+    let [u0, v0, u1, v1] = gap.bbox_px.ok_or("bbox")?;
+    // The patch's image box, from the ground truth render, overlaps the warning's box.
+    let cam = s.camera_model()?;
+    let frame = stereonav_pipeline::geometry::GroundFrame::new(&cam, &s.mount());
+    let centre = frame.ground_to_camera([1.4, 0.0, 0.0]);
+    let (uc, vc) = (
+        cam.fx * centre[0] / centre[2] + cam.cx,
+        cam.fy * centre[1] / centre[2] + cam.cy,
+    );
+    assert!(
+        (f64::from(u0)..=f64::from(u1)).contains(&uc)
+            && (f64::from(v0)..=f64::from(v1)).contains(&vc),
+        "{gap:?} vs ({uc}, {vc})"
+    );
+    assert!(r.left.width() == 640);
+    Ok(())
+}
+
+#[test]
+fn learned_floor_profile_suppresses_the_floor() -> TestResult {
+    let s = scenes::empty_floor();
+    let r = render(&s)?;
+    let config = PipelineConfig {
+        ground: stereonav_pipeline::ground::GroundConfig {
+            model: FloorModelKind::Learned,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let mut p = Pipeline::new(&s.camera_model()?, &config)?;
+    for _ in 0..3 {
+        p.process(&r.left, &r.right)?;
+    }
+    let report = p.process(&r.left, &r.right)?.report();
+    assert!(
+        report.floor_residual_fraction < 0.003,
+        "{}",
+        report.floor_residual_fraction
+    );
+    // With a box, the learned floor still lets the box through.
+    let mut with_box = s.clone();
+    with_box.boxes = vec![box_at(1.5, 0.0, [0.3, 0.3, 0.3])];
+    let rb = render(&with_box)?;
+    let report = p.process(&rb.left, &rb.right)?.report();
+    assert_eq!(report.clusters.len(), 1, "{:?}", report.clusters);
+    Ok(())
+}
+
+#[test]
+fn too_few_floor_points_is_reported_not_an_error() -> TestResult {
+    // A wall right in front of the camera hides the floor.
+    let mut s = scenes::empty_floor();
+    s.boxes = vec![box_at(0.35, 0.0, [0.1, 4.0, 2.0])];
+    let report = run(&s, &PipelineConfig::default())?;
+    assert!(!report.calibration.accepted);
+    let reason = report.calibration.reason.clone().unwrap_or_default();
+    assert!(reason.contains("too few floor points"), "{reason}");
+    // The nominal mount stays in use.
+    assert_eq!(report.calibration.pitch_deg, Some(s.mount.pitch_deg));
+    Ok(())
+}
