@@ -81,6 +81,12 @@ pub struct GroundConfig {
     pub max_roll_jump_deg: f64,
     /// Learned mode: weight of a new frame in the per-row running mean (0–1].
     pub learn_rate: f64,
+    /// Plausible mounts only: largest roll magnitude, degrees (robots mount cameras level).
+    pub max_abs_roll_deg: f64,
+    /// Plausible mounts only: camera height range, metres.
+    pub height_range_m: [f64; 2],
+    /// Plausible mounts only: pitch range, degrees (a robot camera sees ahead, not its feet).
+    pub pitch_range_deg: [f64; 2],
 }
 
 impl Default for GroundConfig {
@@ -101,6 +107,9 @@ impl Default for GroundConfig {
             max_height_jump_m: 0.10,
             max_roll_jump_deg: 10.0,
             learn_rate: 0.2,
+            max_abs_roll_deg: 15.0,
+            height_range_m: [0.05, 2.5],
+            pitch_range_deg: [-30.0, 70.0],
         }
     }
 }
@@ -270,6 +279,25 @@ impl GroundCalibrator {
             if !(v.is_finite() && v > 0.0) {
                 return Err(config_error(field, v, "a positive number"));
             }
+        }
+        if !(c.max_abs_roll_deg > 0.0 && c.max_abs_roll_deg <= 60.0) {
+            return Err(config_error(
+                "max_abs_roll_deg",
+                c.max_abs_roll_deg,
+                "0 to 60 degrees",
+            ));
+        }
+        let [p0, p1] = c.pitch_range_deg;
+        if !(p0.is_finite() && p1.is_finite() && p0 >= -89.0 && p0 < p1 && p1 <= 89.0) {
+            return Err(config_error(
+                "pitch_range_deg",
+                p0,
+                "-89 <= min < max <= 89 degrees",
+            ));
+        }
+        let [h0, h1] = c.height_range_m;
+        if !(h0.is_finite() && h1.is_finite() && h0 > 0.0 && h0 < h1) {
+            return Err(config_error("height_range_m", h0, "0 < min < max metres"));
         }
         if !(c.learn_rate > 0.0 && c.learn_rate <= 1.0) {
             return Err(config_error("learn_rate", c.learn_rate, "in (0, 1]"));
@@ -501,11 +529,8 @@ impl GroundCalibrator {
             let Some(normal) = orient_up(normal) else {
                 continue;
             };
-            if !plausible(&normal) {
-                continue;
-            }
             let h = -dot(normal, a);
-            if h <= 0.0 {
+            if !self.plausible(&normal, h) {
                 continue;
             }
             let count = self.mark_inliers(normal, h);
@@ -531,6 +556,17 @@ impl GroundCalibrator {
         }
         let (normal, h) = fit?;
         Some((mount_from_plane(normal, h), mask_count))
+    }
+
+    /// Floors a robot camera can face: pitch, roll and height within the config.
+    fn plausible(&self, n: &[f64; 3], h: f64) -> bool {
+        let m = mount_from_plane(*n, h);
+        let [h0, h1] = self.config.height_range_m;
+        let [p0, p1] = self.config.pitch_range_deg;
+        (p0..=p1).contains(&m.pitch_rad.to_degrees())
+            && m.roll_rad.to_degrees().abs() <= self.config.max_abs_roll_deg
+            && h >= h0
+            && h <= h1
     }
 
     fn mark_inliers(&mut self, normal: [f64; 3], h: f64) -> usize {
@@ -589,7 +625,7 @@ impl GroundCalibrator {
         };
         let normal = orient_up(normal)?;
         let h = -dot(normal, c);
-        (h > 0.0).then_some((normal, h))
+        self.plausible(&normal, h).then_some((normal, h))
     }
 
     /// Learned mode: updates the per-row floor disparity with this frame's row peaks.
@@ -634,12 +670,6 @@ fn normalize(v: [f64; 3]) -> Option<[f64; 3]> {
 fn orient_up(v: [f64; 3]) -> Option<[f64; 3]> {
     let n = normalize(v)?;
     Some(if n[1] > 0.0 { [-n[0], -n[1], -n[2]] } else { n })
-}
-
-/// Floors a robot camera can face: pitch −30°…89°, roll within ±45°.
-fn plausible(n: &[f64; 3]) -> bool {
-    let m = mount_from_plane(*n, 1.0);
-    m.pitch_rad.to_degrees() > -30.0 && m.roll_rad.to_degrees().abs() < 45.0
 }
 
 /// Eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix (cyclic Jacobi).

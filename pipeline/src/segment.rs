@@ -427,7 +427,11 @@ impl Segmenter {
                     } else {
                         [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n]
                     },
-                    nearest_m: a.nearest,
+                    nearest_m: if a.nearest.is_finite() {
+                        a.nearest
+                    } else {
+                        (a.sum[0] / n).hypot(a.sum[1] / n)
+                    },
                     pixels: a.pixels,
                     bbox_px: a.bbox,
                     disparity_range: a.drange,

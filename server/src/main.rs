@@ -55,6 +55,9 @@ enum Command {
         /// Pipeline configuration, TOML.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Also write the four-panel picture (as the demo's) here.
+        #[arg(long)]
+        picture: Option<PathBuf>,
     },
     /// Compute the disparity image (KITTI 16-bit PNG: disparity × 256, 0 = invalid).
     Disparity {
@@ -123,12 +126,14 @@ fn run(cli: Cli) -> Result<()> {
             out,
             labels,
             config,
+            picture,
         } => process(
             &pair,
             goal,
             out.as_deref(),
             labels.as_deref(),
             config.as_deref(),
+            picture.as_deref(),
         ),
         Command::Disparity {
             pair,
@@ -213,6 +218,7 @@ fn process(
     out: Option<&Path>,
     labels: Option<&Path>,
     config: Option<&Path>,
+    picture_path: Option<&Path>,
 ) -> Result<()> {
     let config = load_config(config)?;
     let (camera, left, right) = load_pair(pair)?;
@@ -227,6 +233,10 @@ fn process(
             PngPixels::Gray16(frame.labels),
         )?;
     }
+    if let Some(path) = picture_path {
+        let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config));
+        write_png(path, p.width, p.height, PngPixels::Rgb8(&p.pixels))?;
+    }
     let mut value = serde_json::to_value(&report)?;
     if let Some([x, y]) = goal {
         // The planner is not built yet: say so in the result rather than invent a path.
@@ -238,6 +248,12 @@ fn process(
         }
     }
     write_json(&value, out)
+}
+
+fn pipeline_range(camera: &CameraModel, config: &PipelineConfig) -> u32 {
+    config
+        .max_disparity
+        .unwrap_or_else(|| camera.disparity_range())
 }
 
 fn disparity(pair: &PairArgs, out: &Path, repeat: u32, config: Option<&Path>) -> Result<()> {
