@@ -243,9 +243,7 @@ impl FloorClassifier {
                     let band = c.band_m.max(noise_h);
                     if above.abs() <= band {
                         PixelClass::Floor
-                    } else if d < d_far {
-                        PixelClass::Ignored
-                    } else if above > c.robot_height_m {
+                    } else if d < d_far || above > c.robot_height_m {
                         PixelClass::Ignored
                     } else if above > 0.0 {
                         PixelClass::Positive

@@ -673,6 +673,7 @@ fn orient_up(v: [f64; 3]) -> Option<[f64; 3]> {
 }
 
 /// Eigenvector of the smallest eigenvalue of a symmetric 3×3 matrix (cyclic Jacobi).
+#[allow(clippy::needless_range_loop)] // index form mirrors the rotation formulas
 fn smallest_eigenvector(m: &[[f64; 3]; 3]) -> [f64; 3] {
     let mut a = *m;
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];

@@ -251,6 +251,7 @@ impl Segmenter {
     }
 
     /// Segments the obstacle pixels of `classes` into clusters.
+    #[allow(clippy::needless_range_loop)] // x, y, z updated together per axis
     pub fn segment(
         &mut self,
         disparity: &DisparityImage,

@@ -664,6 +664,9 @@ struct SweepParams {
     lr_max_diff: f32,
 }
 
+/// The other sweep's stored sums and the output row, when a row is selected.
+type SelectTarget<'a> = Option<(&'a [i16], &'a mut [f32])>;
+
 /// What a sweep does with a finished row's path sums.
 enum RowSink<'a> {
     /// Store them for the other sweep.
@@ -716,7 +719,7 @@ fn sweep_row(
     let dp = d + 2;
     let n_vertical = if p.diagonals { 3 } else { 1 };
     let mut horiz_min = 0i16;
-    let (dest, select): (&mut [i16], Option<(&[i16], &mut [f32])>) = match sink {
+    let (dest, select): (&mut [i16], SelectTarget<'_>) = match sink {
         RowSink::Store(out) => (out, None),
         RowSink::Select { other, out } => (&mut st.total[..], Some((other, out))),
     };

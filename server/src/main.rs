@@ -296,7 +296,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         "{:<22} {:>8} {:>8} {:>8}",
         "stage (ms)", "min", "median", "max"
     );
-    let stages: [(&str, fn(&stereonav_pipeline::pipeline::StageTiming) -> f64); 9] = [
+    let stages: [(&str, StageField); 9] = [
         ("stereo", |t| t.stereo_ms),
         ("  census", |t| t.census_ms),
         ("  cost", |t| t.cost_ms),
@@ -320,6 +320,9 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
     }
     Ok(())
 }
+
+/// Reads one stage's milliseconds from a frame's timing.
+type StageField = fn(&stereonav_pipeline::pipeline::StageTiming) -> f64;
 
 fn rayon_threads() -> usize {
     std::thread::available_parallelism()

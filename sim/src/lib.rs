@@ -268,7 +268,7 @@ impl Solid {
         }
     }
 
-    fn to_local(&self, p: [f64; 3]) -> [f64; 3] {
+    fn world_to_local(&self, p: [f64; 3]) -> [f64; 3] {
         let d = [
             p[0] - self.centre[0],
             p[1] - self.centre[1],
@@ -291,7 +291,7 @@ impl Solid {
 
     /// Nearest entry of the ray, with the entered face's axis and the local hit point.
     fn hit(&self, o: [f64; 3], r: [f64; 3]) -> Option<(f64, usize, [f64; 3])> {
-        let lo = self.to_local(o);
+        let lo = self.world_to_local(o);
         let lr = self.dir_to_local(r);
         let (t_near, axis, _) = slab(
             lo,

@@ -1,0 +1,204 @@
+//! The `stereonav` command line: the contract's commands, JSON shape and exit codes.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_stereonav"))
+}
+
+fn shared(sub: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data")
+        .join(sub)
+}
+
+fn tmp(name: &str) -> Result<PathBuf, std::io::Error> {
+    let dir = std::env::temp_dir().join(format!("stereonav-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    Ok(dir)
+}
+
+fn pair_args(dir: &Path, left: &str, right: &str) -> Vec<String> {
+    vec![
+        "--camera".into(),
+        dir.join("camera.json").display().to_string(),
+        "--left".into(),
+        dir.join(left).display().to_string(),
+        "--right".into(),
+        dir.join(right).display().to_string(),
+    ]
+}
+
+#[test]
+fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
+    let dir = tmp("demo")?;
+    let out = bin().args(["demo", "--out-dir"]).arg(&dir).output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout)?;
+    assert!(text.contains("calibration: pitch 20.0"), "{text}");
+    let png = std::fs::read(dir.join("demo.png"))?;
+    let img = stereonav_pipeline::image::decode_png(&png, "demo.png")?;
+    assert_eq!((img.width(), img.height()), (1280, 960));
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("result.json"))?)?;
+    let clusters = result["clusters"].as_array().ok_or("clusters")?;
+    assert!(
+        clusters.iter().any(|c| c["kind"] == "negative"),
+        "the stair is found"
+    );
+    assert!(clusters.iter().filter(|c| c["kind"] == "positive").count() >= 3);
+    // The demo's own pair goes through `process` to the same clusters.
+    let out = bin()
+        .arg("process")
+        .args(pair_args(&dir, "left.png", "right.png"))
+        .arg("--labels")
+        .arg(dir.join("labels.png"))
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let again: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    assert_eq!(
+        again["clusters"].as_array().map(Vec::len),
+        Some(clusters.len())
+    );
+    for key in [
+        "calibration",
+        "clusters",
+        "warnings",
+        "floor_residual_fraction",
+        "timing_ms",
+    ] {
+        assert!(!again[key].is_null(), "{key} missing");
+    }
+    for key in ["pitch_deg", "height_m", "roll_deg", "accepted", "inliers"] {
+        assert!(
+            !again["calibration"][key].is_null(),
+            "calibration.{key} missing"
+        );
+    }
+    let labels =
+        stereonav_pipeline::image::decode_png(&std::fs::read(dir.join("labels.png"))?, "labels")?;
+    assert!(
+        labels.pixels().iter().any(|&l| l >= 3),
+        "cluster labels present"
+    );
+    assert!(labels.pixels().contains(&1), "floor labels present");
+    Ok(())
+}
+
+#[test]
+fn disparity_writes_kitti_png_on_the_motorcycle_pair() -> TestResult {
+    let dir = tmp("disp")?;
+    let out_png = dir.join("disp.png");
+    let out = bin()
+        .arg("disparity")
+        .args(pair_args(
+            &shared("middlebury-motorcycle"),
+            "left.png",
+            "right.png",
+        ))
+        .arg("--out")
+        .arg(&out_png)
+        .args(["--repeat", "2"])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let img = stereonav_pipeline::image::decode_png(&std::fs::read(&out_png)?, "disp")?;
+    assert_eq!((img.width(), img.height()), (741, 500));
+    let valid = img.pixels().iter().filter(|&&p| p > 0).count();
+    assert!(valid > 741 * 500 / 2, "valid {valid}");
+    assert!(
+        img.pixels().iter().all(|&p| p <= 64 * 256),
+        "within the 64-disparity range"
+    );
+    Ok(())
+}
+
+#[test]
+fn bad_inputs_exit_2_with_a_message_naming_the_file() -> TestResult {
+    let moto = shared("middlebury-motorcycle");
+    let oak = shared("oakd-indoor");
+    // Images that do not match the camera.
+    let out = bin()
+        .arg("process")
+        .args(["--camera", &moto.join("camera.json").display().to_string()])
+        .args(["--left", &oak.join("desk_left.png").display().to_string()])
+        .args(["--right", &oak.join("desk_right.png").display().to_string()])
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr)?;
+    assert!(
+        err.contains("desk_left.png") && err.contains("640x480") && err.contains("741x500"),
+        "{err}"
+    );
+    // Left and right of different sizes.
+    let out = bin()
+        .arg("process")
+        .args(["--camera", &oak.join("camera.json").display().to_string()])
+        .args(["--left", &oak.join("desk_left.png").display().to_string()])
+        .args(["--right", &moto.join("right.png").display().to_string()])
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8(out.stderr)?.contains("one size"));
+    // A missing file and a file that is no PNG.
+    let dir = tmp("bad")?;
+    std::fs::write(
+        dir.join("camera.json"),
+        r#"{"width":64,"height":48,"fx":50,"fy":50,"cx":32,"cy":24,"baseline_m":0.1}"#,
+    )?;
+    std::fs::write(dir.join("left.png"), b"not a png")?;
+    let out = bin()
+        .arg("process")
+        .args(pair_args(&dir, "left.png", "nope.png"))
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8(out.stderr)?.contains("left.png"));
+    // An absurd camera value.
+    std::fs::write(
+        dir.join("camera.json"),
+        r#"{"width":64,"height":48,"fx":-5,"fy":50,"cx":32,"cy":24,"baseline_m":0.1}"#,
+    )?;
+    let out = bin()
+        .arg("process")
+        .args(pair_args(&dir, "left.png", "left.png"))
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8(out.stderr)?.contains("fx"));
+    Ok(())
+}
+
+#[test]
+fn bench_prints_per_stage_statistics() -> TestResult {
+    let out = bin()
+        .arg("bench")
+        .args(pair_args(
+            &shared("oakd-indoor"),
+            "corridor_left.png",
+            "corridor_right.png",
+        ))
+        .args(["-n", "2"])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout)?;
+    for stage in ["stereo", "census", "ground", "floor", "segment", "total"] {
+        assert!(text.contains(stage), "{stage} missing in {text}");
+    }
+    Ok(())
+}
