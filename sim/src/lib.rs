@@ -958,7 +958,7 @@ mod tests {
     fn drop_pixels_are_below_the_floor() -> Result<(), SimError> {
         let scene = scenes::room();
         let out = render(&scene)?;
-        assert!(out.labels.iter().any(|&l| l == label::DROP));
+        assert!(out.labels.contains(&label::DROP));
         assert_eq!(scene.obstacles_in_ground_frame().len(), 3);
         Ok(())
     }
