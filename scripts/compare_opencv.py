@@ -1,0 +1,78 @@
+#!/usr/bin/env python3
+"""Bad-2 and run time of stereonav's matcher against OpenCV StereoBM and StereoSGBM.
+
+Runs on a pair with ground truth (KITTI/Middlebury 16-bit PNG, disparity x 256, 0 = unknown).
+Bad-2: share of ground-truth pixels whose disparity is missing or off by more than 2 px.
+Needs: opencv-python-headless, numpy (not a test dependency):
+    python3 -m venv /tmp/cv && /tmp/cv/bin/pip install opencv-python-headless numpy
+    /tmp/cv/bin/python scripts/compare_opencv.py [--data ../shared/data/middlebury-motorcycle]
+"""
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+
+def bad2(disp, gt):
+    known = gt > 0
+    ok = (disp > 0) & (np.abs(disp - gt) <= 2.0)
+    return 1.0 - ok[known].sum() / known.sum()
+
+
+def timed(fn, runs):
+    fn()
+    ts = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        out = fn()
+        ts.append((time.perf_counter() - t) * 1e3)
+    return out, float(np.median(ts)), min(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default=os.path.join(os.path.dirname(__file__), "../../shared/data/middlebury-motorcycle"))
+    ap.add_argument("--bin", default=os.path.join(os.path.dirname(__file__), "../target/release/stereonav"))
+    ap.add_argument("--runs", type=int, default=10)
+    a = ap.parse_args()
+    cam = json.load(open(os.path.join(a.data, "camera.json")))
+    nd = int(cam.get("max_disparity", 64))
+    left = cv2.imread(os.path.join(a.data, "left.png"), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(os.path.join(a.data, "right.png"), cv2.IMREAD_GRAYSCALE)
+    gt = cv2.imread(os.path.join(a.data, "gt_disp.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+    rows = []
+    bm = cv2.StereoBM_create(numDisparities=nd, blockSize=15)
+    d, med, best = timed(lambda: bm.compute(left, right), a.runs)
+    rows.append(("OpenCV StereoBM (15x15)", bad2(d.astype(np.float32) / 16.0, gt), med, best))
+    sg = cv2.StereoSGBM_create(minDisparity=0, numDisparities=nd, blockSize=5, P1=8 * 25, P2=32 * 25,
+                               uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+                               disp12MaxDiff=1, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    d, med, best = timed(lambda: sg.compute(left, right), a.runs)
+    rows.append(("OpenCV StereoSGBM 3-way (5x5)", bad2(d.astype(np.float32) / 16.0, gt), med, best))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = os.path.join(tmp, "disp.png")
+        args = [a.bin, "disparity", "--camera", os.path.join(a.data, "camera.json"),
+                "--left", os.path.join(a.data, "left.png"), "--right", os.path.join(a.data, "right.png"),
+                "--out", out]
+        subprocess.run(args, check=True)
+        ours = cv2.imread(out, cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
+        bench = subprocess.run([a.bin, "bench"] + args[2:-2] + ["-n", str(a.runs)], check=True,
+                               capture_output=True, text=True).stdout
+        stereo = [l for l in bench.splitlines() if l.startswith("stereo")][0].split()
+        rows.append(("stereonav census/SGM 4-path", bad2(ours, gt), float(stereo[2]), float(stereo[1])))
+    print(f"{os.path.basename(os.path.normpath(a.data))}: {left.shape[1]}x{left.shape[0]}, {nd} disparities, "
+          f"OpenCV {cv2.__version__}, {os.cpu_count()} cores")
+    print(f"| matcher | bad-2 (all GT px, missing = bad) | median ms | min ms |")
+    print(f"|---|---|---|---|")
+    for name, b, med, best in rows:
+        print(f"| {name} | {100 * b:.1f}% | {med:.1f} | {best:.1f} |")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
