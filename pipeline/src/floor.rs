@@ -315,24 +315,13 @@ impl FloorClassifier {
                         ymax.max(g[1]),
                     );
                 }
-                let mut visit = |q: usize| {
+                let visit = |q: usize| {
                     if self.gap_mask[q] == 1 {
                         self.gap_mask[q] = 2;
                         self.stack.push(q as u32);
                     }
                 };
-                if x > 0 {
-                    visit(p - 1);
-                }
-                if x + 1 < w {
-                    visit(p + 1);
-                }
-                if y > 0 {
-                    visit(p - w);
-                }
-                if y + 1 < h {
-                    visit(p + w);
-                }
+                crate::image::for_each_neighbour4(p, w, h, visit);
             }
             // Larger than the robot's footprint: the area, and wide and deep enough to hide it.
             if area >= footprint && (xmax - xmin) >= r && (ymax - ymin) >= r {

@@ -165,6 +165,25 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<GrayImage, ImageError> {
     GrayImage::from_vec(w, h, data)
 }
 
+/// Calls `visit` with the index of each 4-connected neighbour of pixel index `p` in a
+/// `w`×`h` row-major image (the flood fills of speckle removal and texture gaps).
+#[inline]
+pub(crate) fn for_each_neighbour4(p: usize, w: usize, h: usize, mut visit: impl FnMut(usize)) {
+    let (x, y) = (p % w, p / w);
+    if x > 0 {
+        visit(p - 1);
+    }
+    if x + 1 < w {
+        visit(p + 1);
+    }
+    if y > 0 {
+        visit(p - w);
+    }
+    if y + 1 < h {
+        visit(p + w);
+    }
+}
+
 /// Encodes 8-bit grey, 16-bit grey or 8-bit RGB pixels as PNG bytes.
 pub fn encode_png(width: u32, height: u32, pixels: PngPixels<'_>) -> Result<Vec<u8>, ImageError> {
     use ::image::ImageEncoder;

@@ -574,26 +574,14 @@ impl StereoMatcher {
             while i < stack.len() {
                 let p = stack[i] as usize;
                 i += 1;
-                let (x, y) = (p % w, p / w);
                 let dp = data[p];
-                let mut visit = |q: usize| {
+                let visit = |q: usize| {
                     if label[q] == 0 && data[q] >= 0.0 && (data[q] - dp).abs() <= step {
                         label[q] = next_label;
                         stack.push(q as u32);
                     }
                 };
-                if x > 0 {
-                    visit(p - 1);
-                }
-                if x + 1 < w {
-                    visit(p + 1);
-                }
-                if y > 0 {
-                    visit(p - w);
-                }
-                if y + 1 < h {
-                    visit(p + w);
-                }
+                crate::image::for_each_neighbour4(p, w, h, visit);
             }
             if stack.len() < max_size {
                 for &p in stack.iter() {
