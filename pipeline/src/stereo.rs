@@ -34,6 +34,10 @@ const COST_OUT_OF_VIEW: u8 = 64;
 /// and safe to add P1 to.
 const PATH_SENTINEL: i16 = i16::MAX / 4;
 
+/// Bits of a disparity index in packed `cost << DISPARITY_BITS | d` values (range ≤ 512).
+const DISPARITY_BITS: u32 = 10;
+const DISPARITY_MASK: i32 = (1 << DISPARITY_BITS) - 1;
+
 /// Marks a pixel without disparity in [`DisparityImage`].
 pub const INVALID_DISPARITY: f32 = -1.0;
 
@@ -212,8 +216,10 @@ struct SweepState {
     horiz_next: Vec<i16>,
     /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
     total: Vec<i16>,
-    /// Right-image integer disparities of the row.
-    right: Vec<i16>,
+    /// Right-image packed best cost and disparity of the row, mirrored.
+    right: Vec<i32>,
+    /// 0, 1, …, D − 1.
+    iota: Vec<i32>,
 }
 
 impl SweepState {
@@ -230,6 +236,7 @@ impl SweepState {
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
             right: vec![0; width],
+            iota: (0..d as i32).collect(),
         }
     }
 }
@@ -244,6 +251,8 @@ pub struct StereoMatcher {
     d: usize,
     census_left: Vec<u64>,
     census_right: Vec<u64>,
+    /// 16-bit census groups of the left and right image, 4 × W × H each.
+    census_scratch: [Vec<u16>; 2],
     /// Matching cost volume, H × W × D.
     cost: Vec<u8>,
     /// Path-cost sums of the half each sweep covers first, H × W × D.
@@ -333,6 +342,10 @@ impl StereoMatcher {
             d,
             census_left: vec![0; w * h],
             census_right: vec![0; w * h],
+            census_scratch: [
+                vec![0; CENSUS_GROUPS * w * h],
+                vec![0; CENSUS_GROUPS * w * h],
+            ],
             cost: vec![0; w * h * d],
             stored: vec![0; w * h * d],
             forward: SweepState::new(w, d),
@@ -380,9 +393,28 @@ impl StereoMatcher {
         }
         let (w, h) = (self.width, self.height);
         let t0 = std::time::Instant::now();
+        let [scratch_left, scratch_right] = &mut self.census_scratch;
         rayon::join(
-            || census_transform(left.pixels(), w, h, &mut self.census_left),
-            || census_transform(right.pixels(), w, h, &mut self.census_right),
+            || {
+                census_transform(
+                    left.pixels(),
+                    w,
+                    h,
+                    false,
+                    scratch_left,
+                    &mut self.census_left,
+                )
+            },
+            || {
+                census_transform(
+                    right.pixels(),
+                    w,
+                    h,
+                    true,
+                    scratch_right,
+                    &mut self.census_right,
+                )
+            },
         );
         let t1 = std::time::Instant::now();
         self.compute_costs();
@@ -451,15 +483,14 @@ impl StereoMatcher {
             .enumerate()
             .for_each(|(y, row)| {
                 let l = &cl[y * w..(y + 1) * w];
+                // The right census row is stored mirrored: right pixel x − d sits at
+                // w − 1 − x + d, so the disparity loop reads forwards and vectorises.
                 let r = &cr[y * w..(y + 1) * w];
                 for (x, px) in row.chunks_exact_mut(d).enumerate() {
                     let lx = l[x];
                     let reach = d.min(x + 1);
-                    // d = 0..reach: right pixel x - d; r[x+1-reach..=x] reversed.
-                    for (c, &rv) in px[..reach]
-                        .iter_mut()
-                        .zip(r[x + 1 - reach..=x].iter().rev())
-                    {
+                    let k0 = w - 1 - x;
+                    for (c, &rv) in px[..reach].iter_mut().zip(&r[k0..k0 + reach]) {
                         *c = (lx ^ rv).count_ones() as u8;
                     }
                     px[reach..].fill(COST_OUT_OF_VIEW);
@@ -598,47 +629,83 @@ fn cost_row(cost: &[u8], y: usize, w: usize, d: usize) -> &[u8] {
     &cost[y * w * d..(y + 1) * w * d]
 }
 
+/// Census bits are built in 16-bit groups (16 window offsets each): 16-bit lanes need no
+/// widening of the 16-bit pixel comparisons, so the row loops vectorise 4× wider than with
+/// 64-bit signatures.
+const CENSUS_GROUPS: usize = 4;
+const CENSUS_GROUP_BITS: usize = 16;
+
+/// Combines the 16-bit groups of a pixel into its 64-bit signature.
+#[inline]
+fn census_combine(g: [u16; CENSUS_GROUPS]) -> u64 {
+    (u64::from(g[0]) << 48) | (u64::from(g[1]) << 32) | (u64::from(g[2]) << 16) | u64::from(g[3])
+}
+
 /// Census transform with a 9×7 window, borders clamped. Interior pixels are built one
-/// window offset at a time across the whole row, which vectorises.
-fn census_transform(img: &[u16], w: usize, h: usize, out: &mut [u64]) {
+/// window offset at a time across the whole row, which vectorises; `scratch` holds the
+/// 16-bit groups (4 × W per row). With `mirror`, each output row is stored right to left.
+fn census_transform(
+    img: &[u16],
+    w: usize,
+    h: usize,
+    mirror: bool,
+    scratch: &mut [u16],
+    out: &mut [u64],
+) {
     use rayon::prelude::*;
-    out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        let rows: [&[u16]; 2 * CENSUS_HALF_H + 1] = std::array::from_fn(|k| {
-            let yy = (y + k).saturating_sub(CENSUS_HALF_H).min(h - 1);
-            &img[yy * w..(yy + 1) * w]
-        });
-        let centre_row = rows[CENSUS_HALF_H];
-        let (x0, x1) = (CENSUS_HALF_W, w - CENSUS_HALF_W);
-        let sig = &mut row[x0..x1];
-        sig.fill(0);
-        let centre = &centre_row[x0..x1];
-        for (k, r) in rows.iter().enumerate() {
-            for j in 0..=2 * CENSUS_HALF_W {
-                if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
-                    continue;
-                }
-                let nb = &r[j..j + (x1 - x0)];
-                for ((s, &p), &c) in sig.iter_mut().zip(nb).zip(centre) {
-                    *s = (*s << 1) | u64::from(p < c);
-                }
-            }
-        }
-        // Border columns, with clamped coordinates, in the same bit order.
-        for x in (0..x0).chain(x1..w) {
-            let c = centre_row[x];
-            let mut bits = 0u64;
+    out.par_chunks_mut(w)
+        .zip(scratch.par_chunks_mut(CENSUS_GROUPS * w))
+        .enumerate()
+        .for_each(|(y, (row, groups))| {
+            let rows: [&[u16]; 2 * CENSUS_HALF_H + 1] = std::array::from_fn(|k| {
+                let yy = (y + k).saturating_sub(CENSUS_HALF_H).min(h - 1);
+                &img[yy * w..(yy + 1) * w]
+            });
+            let centre_row = rows[CENSUS_HALF_H];
+            let (x0, x1) = (CENSUS_HALF_W, w - CENSUS_HALF_W);
+            let n = x1 - x0;
+            groups.fill(0);
+            let centre = &centre_row[x0..x1];
+            let mut offset = 0;
             for (k, r) in rows.iter().enumerate() {
                 for j in 0..=2 * CENSUS_HALF_W {
                     if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
                         continue;
                     }
-                    let xx = (x + j).saturating_sub(CENSUS_HALF_W).min(w - 1);
-                    bits = (bits << 1) | u64::from(r[xx] < c);
+                    let g = offset / CENSUS_GROUP_BITS;
+                    offset += 1;
+                    let sig = &mut groups[g * w..g * w + n];
+                    let nb = &r[j..j + n];
+                    for ((s, &p), &c) in sig.iter_mut().zip(nb).zip(centre) {
+                        *s = (*s << 1) | u16::from(p < c);
+                    }
                 }
             }
-            row[x] = bits;
-        }
-    });
+            for (i, out) in row[x0..x1].iter_mut().enumerate() {
+                *out = census_combine(std::array::from_fn(|g| groups[g * w + i]));
+            }
+            // Border columns, with clamped coordinates, in the same bit layout.
+            for x in (0..x0).chain(x1..w) {
+                let c = centre_row[x];
+                let mut bits = [0u16; CENSUS_GROUPS];
+                let mut offset = 0;
+                for (k, r) in rows.iter().enumerate() {
+                    for j in 0..=2 * CENSUS_HALF_W {
+                        if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
+                            continue;
+                        }
+                        let xx = (x + j).saturating_sub(CENSUS_HALF_W).min(w - 1);
+                        let g = offset / CENSUS_GROUP_BITS;
+                        offset += 1;
+                        bits[g] = (bits[g] << 1) | u16::from(r[xx] < c);
+                    }
+                }
+                row[x] = census_combine(bits);
+            }
+            if mirror {
+                row.reverse();
+            }
+        });
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -667,29 +734,49 @@ enum RowSink<'a> {
 }
 
 /// One SGM path step over exactly `out.len()` disparities:
-/// `out(d) = C(d) + min(prev(d), prev(d±1) + P1, min prev + P2) − min prev`.
-/// `prev` is padded: `prev[0]` and `prev[D + 1]` hold [`PATH_SENTINEL`], disparity `d` sits
-/// at `prev[d + 1]`, so the loop has no edge cases and vectorises without a remainder.
-/// Returns `min_d out(d)`.
+/// `out(d) = C(d) + min(prev(d), prev(d±1) + P1, min prev + P2) − min prev`, folded into the
+/// pixel's sum `acc` (set when `START`, else added). `prev` is padded: `prev[0]` and
+/// `prev[D + 1]` hold [`PATH_SENTINEL`], disparity `d` sits at `prev[d + 1]`, so the loop has
+/// no edge cases and vectorises without a remainder. Returns `min_d out(d)`.
 #[inline(always)]
-fn path_step(cost: &[u8], prev: &[i16], prev_min: i16, p1: i16, p2: i16, out: &mut [i16]) -> i16 {
+fn path_step<const START: bool>(
+    cost: &[u8],
+    prev: &[i16],
+    prev_min: i16,
+    p1: i16,
+    p2: i16,
+    out: &mut [i16],
+    acc: &mut [i16],
+) -> i16 {
+    // Index loops over slices cut to one length: the bounds checks vanish and the loop
+    // vectorises (a six-way `zip` chain does not).
     let n = out.len();
-    let cost = &cost[..n];
+    let (cost, acc) = (&cost[..n], &mut acc[..n]);
     let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
     let cap = prev_min + p2;
-    for ((((o, &c), &a), &b), &e) in out.iter_mut().zip(cost).zip(lo).zip(here).zip(hi) {
-        *o = i16::from(c) + b.min(a.min(e) + p1).min(cap) - prev_min;
+    let mut m = i16::MAX;
+    for i in 0..n {
+        let v = i16::from(cost[i]) + here[i].min(lo[i].min(hi[i]) + p1).min(cap) - prev_min;
+        out[i] = v;
+        m = m.min(v);
+        acc[i] = if START { v } else { acc[i] + v };
     }
-    out.iter().copied().fold(i16::MAX, i16::min)
+    m
 }
 
-/// First pixel of a path: the path cost is the matching cost.
+/// First pixel of a path: the path cost is the matching cost (folded like [`path_step`]).
 #[inline(always)]
-fn path_start(cost: &[u8], out: &mut [i16]) -> i16 {
-    for (o, &c) in out.iter_mut().zip(cost) {
-        *o = i16::from(c);
+fn path_start<const START: bool>(cost: &[u8], out: &mut [i16], acc: &mut [i16]) -> i16 {
+    let n = out.len();
+    let (cost, acc) = (&cost[..n], &mut acc[..n]);
+    let mut m = i16::MAX;
+    for i in 0..n {
+        let v = i16::from(cost[i]);
+        out[i] = v;
+        m = m.min(v);
+        acc[i] = if START { v } else { acc[i] + v };
     }
-    out.iter().copied().fold(i16::MAX, i16::min)
+    m
 }
 
 /// Runs one row of a sweep: the horizontal path along the row (left to right for the
@@ -716,15 +803,12 @@ fn sweep_row(
         let c = &cost[x * d..(x + 1) * d];
         let acc = &mut dest[x * d..(x + 1) * d];
         // Horizontal path.
-        {
-            let out = &mut st.horiz_next[1..d + 1];
-            horiz_min = if i == 0 {
-                path_start(c, out)
-            } else {
-                path_step(c, &st.horiz, horiz_min, p.p1, p.p2, out)
-            };
-            acc.copy_from_slice(out);
-        }
+        let out = &mut st.horiz_next[1..d + 1];
+        horiz_min = if i == 0 {
+            path_start::<true>(c, out, acc)
+        } else {
+            path_step::<true>(c, &st.horiz, horiz_min, p.p1, p.p2, out, acc)
+        };
         std::mem::swap(&mut st.horiz, &mut st.horiz_next);
         // Vertical path (k = 0) and diagonals (k = 1: from x−1, k = 2: from x+1).
         for k in 0..n_vertical {
@@ -734,21 +818,13 @@ fn sweep_row(
                 _ => (x + 1 < w).then_some(x + 1),
             };
             let out = &mut st.cur[k][x * dp + 1..x * dp + 1 + d];
-            let m = match (first_row, src) {
-                (false, Some(sx)) => path_step(
-                    c,
-                    &st.prev[k][sx * dp..(sx + 1) * dp],
-                    st.prev_min[k][sx],
-                    p.p1,
-                    p.p2,
-                    out,
-                ),
-                _ => path_start(c, out),
+            st.cur_min[k][x] = match (first_row, src) {
+                (false, Some(sx)) => {
+                    let prev = &st.prev[k][sx * dp..(sx + 1) * dp];
+                    path_step::<false>(c, prev, st.prev_min[k][sx], p.p1, p.p2, out, acc)
+                }
+                _ => path_start::<false>(c, out, acc),
             };
-            st.cur_min[k][x] = m;
-            for (s, &l) in acc.iter_mut().zip(out.iter()) {
-                *s += l;
-            }
         }
         if let Some((other, _)) = &select {
             for (s, &o) in acc.iter_mut().zip(&other[x * d..(x + 1) * d]) {
@@ -761,36 +837,37 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(p, &st.total, &mut st.right, out);
+        select_row(p, &st.total, &mut st.right, &st.iota, out);
     }
 }
 
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
-fn select_row(p: &SweepParams, total: &[i16], right: &mut [i16], out: &mut [f32]) {
+fn select_row(p: &SweepParams, total: &[i16], right: &mut [i32], iota: &[i32], out: &mut [f32]) {
     let (w, d) = (p.width, p.d);
-    // Right image: d_R(xr) = argmin_d S(xr + d, d).
-    for (xr, r) in right.iter_mut().enumerate() {
-        let mut best = i16::MAX;
-        let mut best_d = 0i16;
-        for k in 0..d.min(w - xr) {
-            let s = total[(xr + k) * d + k];
-            if s < best {
-                best = s;
-                best_d = k as i16;
-            }
+    // Costs and disparities are packed as `cost << DISPARITY_BITS | d`: one integer minimum
+    // then finds the best cost and, among equal costs, the smallest disparity.
+    // Right image: d_R(xr) = argmin_d S(xr + d, d). Stored mirrored (xr at w − 1 − xr) so
+    // that for a left pixel x the candidates x − d are contiguous and the loop vectorises.
+    right.fill(i32::MAX);
+    for x in 0..w {
+        let reach = d.min(x + 1);
+        let s = &total[x * d..x * d + reach];
+        let k0 = w - 1 - x;
+        for ((r, &v), &k) in right[k0..k0 + reach].iter_mut().zip(s).zip(iota) {
+            *r = (*r).min((i32::from(v) << DISPARITY_BITS) | k);
         }
-        *r = best_d;
     }
     let u = i32::from(p.uniqueness);
     for (x, o) in out.iter_mut().enumerate() {
-        let s = &total[x * d..(x + 1) * d];
         let reach = d.min(x + 1);
-        let s = &s[..reach];
-        let best = s.iter().copied().fold(i16::MAX, i16::min);
-        let Some(bd) = s.iter().position(|&v| v == best) else {
-            *o = INVALID_DISPARITY;
-            continue;
-        };
+        let s = &total[x * d..x * d + reach];
+        let packed = s
+            .iter()
+            .zip(iota)
+            .map(|(&v, &k)| (i32::from(v) << DISPARITY_BITS) | k)
+            .fold(i32::MAX, i32::min);
+        let best = packed >> DISPARITY_BITS;
+        let bd = (packed & DISPARITY_MASK) as usize;
         // Second best away from the winner's neighbours.
         let below = s[..bd.saturating_sub(1)]
             .iter()
@@ -802,8 +879,8 @@ fn select_row(p: &SweepParams, total: &[i16], right: &mut [i16], out: &mut [f32]
             .iter()
             .copied()
             .fold(i16::MAX, i16::min);
-        let second = below.min(above);
-        if i32::from(second) * 100 <= i32::from(best) * (100 + u) {
+        let second = i32::from(below.min(above));
+        if second * 100 <= best * (100 + u) {
             *o = INVALID_DISPARITY;
             continue;
         }
@@ -816,8 +893,10 @@ fn select_row(p: &SweepParams, total: &[i16], right: &mut [i16], out: &mut [f32]
             }
         }
         let xr = x as isize - disp.round() as isize;
-        let consistent =
-            xr >= 0 && (f32::from(right[xr as usize]) - disp).abs() <= p.lr_max_diff + 0.5;
+        let consistent = xr >= 0 && {
+            let rd = (right[w - 1 - xr as usize] & DISPARITY_MASK) as f32;
+            (rd - disp).abs() <= p.lr_max_diff + 0.5
+        };
         *o = if consistent { disp } else { INVALID_DISPARITY };
     }
 }
