@@ -189,11 +189,14 @@ impl FloorClassifier {
         self.obstacle_pixels as f64 / self.classes.len().max(1) as f64
     }
 
-    /// Classifies every pixel of `disparity` against `floor`.
+    /// Classifies every pixel of `disparity` against `floor`. `floor_noise_px`, the
+    /// disparity scatter measured on this frame's floor (σ), widens the band where the
+    /// matcher is noisier than `disparity_noise_px`.
     pub fn classify(
         &mut self,
         disparity: &DisparityImage,
         floor: &FloorModel<'_>,
+        floor_noise_px: Option<f64>,
     ) -> Result<(), FloorError> {
         let (w, h) = (self.camera.width, self.camera.height);
         if disparity.width() != w || disparity.height() != h {
@@ -209,6 +212,12 @@ impl FloorClassifier {
         let height = frame.height_m();
         let doffs = self.camera.doffs_px;
         let c = &self.config;
+        /// Measured σ × this covers ~99 % of floor pixels (2.5σ): floor speckle left as
+        /// obstacle would join real obstacles into one cluster.
+        const NOISE_SIGMAS: f64 = 2.5;
+        let noise_px = c
+            .disparity_noise_px
+            .max(floor_noise_px.unwrap_or(0.0) * NOISE_SIGMAS);
         let fb = self.camera.fx * self.camera.baseline_m;
         // Disparity of the farthest obstacle considered.
         let d_far = fb / c.max_range_m - doffs;
@@ -239,7 +248,7 @@ impl FloorClassifier {
                 let class = if d_floor > 0.0 {
                     // h = H (d − d_f) / (d + doffs), or from the ray where no floor is known.
                     let above = height * (d - d_floor) / (d + doffs);
-                    let noise_h = height * c.disparity_noise_px / (d + doffs);
+                    let noise_h = height * noise_px / (d + doffs);
                     let band = c.band_m.max(noise_h);
                     if above.abs() <= band {
                         PixelClass::Floor

@@ -159,6 +159,18 @@ pub struct GroundEstimate {
     pub inliers: usize,
     /// `None` when accepted.
     pub rejected: Option<RejectReason>,
+    /// The dense refinement: its floor pixels and the matcher's noise on this frame's floor.
+    pub dense: Option<DenseFit>,
+}
+
+/// The dense least-squares refinement of the floor over many pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DenseFit {
+    /// Pixels of the last least-squares pass.
+    pub pixels: usize,
+    /// Robust scatter of the floor's disparity about the fit (σ from the median absolute
+    /// residual), pixels.
+    pub noise_px: f64,
 }
 
 impl GroundEstimate {
@@ -361,8 +373,13 @@ impl GroundCalibrator {
                         found: self.samples.len(),
                         needed: self.config.min_inliers as usize,
                     }),
+                    dense: None,
                 });
             }
+        };
+        let (measured, dense) = match self.refine_dense(disparity, &measured) {
+            Some((m, fit)) => (m, Some(fit)),
+            None => (measured, None),
         };
         let rejected = self
             .reference()
@@ -378,7 +395,147 @@ impl GroundCalibrator {
             measured: Some(measured),
             inliers,
             rejected,
+            dense,
         })
+    }
+
+    /// Refines the RANSAC floor with every second pixel of every second row of the bottom
+    /// region: the floor is a plane `d = a·u + b·v + c` in (u, v, d), fitted by least squares
+    /// to the pixels near the current prediction, three times with a shrinking tolerance.
+    /// Thousands of pixels average the matcher's noise far better than the row peaks.
+    fn refine_dense(&self, disparity: &DisparityImage, start: &Mount) -> Option<(Mount, DenseFit)> {
+        /// Tolerances of the three passes, pixels of disparity; the last is also bounded by
+        /// 3× the scatter of the pass before.
+        const PASS_TOLERANCE_PX: [f64; 3] = [2.0, 1.0, 0.75];
+        /// Fewer floor pixels than this and the refinement is not trusted.
+        const MIN_DENSE_PIXELS: usize = 400;
+        let cam = &self.camera;
+        let frame = GroundFrame::new(cam, start);
+        let mut plane = frame.floor_plane();
+        let (w, h) = (cam.width, cam.height);
+        let top = self.rows.first().copied().unwrap_or(0);
+        let bottom = h.saturating_sub(1 + crate::stereo::CENSUS_MARGIN_ROWS);
+        let mut rms = f64::INFINITY;
+        let mut count = 0;
+        for (pass, &base_tol) in PASS_TOLERANCE_PX.iter().enumerate() {
+            let tol = if pass == 0 {
+                base_tol
+            } else {
+                base_tol.min(3.0 * rms).max(0.3)
+            };
+            // Normal equations of d = a u + b v + c (centred coordinates for conditioning).
+            let (uc, vc) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+            let mut m = [[0.0f64; 3]; 3];
+            let mut r = [0.0f64; 3];
+            let (mut n, mut sq) = (0usize, 0.0);
+            for v in (top..=bottom).step_by(2) {
+                for u in (0..w).step_by(2) {
+                    let Some(d) = disparity.get(u, v) else {
+                        continue;
+                    };
+                    let (uf, vf, d) = (f64::from(u), f64::from(v), f64::from(d));
+                    let pred = plane.at(uf, vf);
+                    if pred <= 0.5 || uf < pred || (d - pred).abs() > tol {
+                        continue;
+                    }
+                    let x = [
+                        if self.config.estimate_roll {
+                            uf - uc
+                        } else {
+                            0.0
+                        },
+                        vf - vc,
+                        1.0,
+                    ];
+                    for i in 0..3 {
+                        for j in 0..3 {
+                            m[i][j] += x[i] * x[j];
+                        }
+                        r[i] += x[i] * d;
+                    }
+                    n += 1;
+                    sq += (d - pred).powi(2);
+                }
+            }
+            if n < MIN_DENSE_PIXELS {
+                return None;
+            }
+            if !self.config.estimate_roll {
+                m[0][0] = 1.0;
+            }
+            let [a, b, c] = solve3(m, r)?;
+            plane = crate::geometry::FloorDisparityPlane {
+                du: a,
+                dv: b,
+                d0: c - a * uc - b * vc,
+            };
+            rms = (sq / n as f64).sqrt();
+            count = n;
+        }
+        let noise_px = self.floor_noise(disparity, &plane, top, bottom)?;
+        // Back from the disparity plane to the mount: m = (du·fx, dv·fy, d0 + doffs + du·cx
+        // + dv·cy) = −(fx·B/H)·n.
+        let mv = [
+            plane.du * cam.fx,
+            plane.dv * cam.fy,
+            plane.d0 + cam.doffs_px + plane.du * cam.cx + plane.dv * cam.cy,
+        ];
+        let norm = dot(mv, mv).sqrt();
+        if norm < 1e-9 {
+            return None;
+        }
+        let height = cam.fx * cam.baseline_m / norm;
+        let normal = orient_up([-mv[0] / norm, -mv[1] / norm, -mv[2] / norm])?;
+        if !self.plausible(&normal, height) {
+            return None;
+        }
+        Some((
+            mount_from_plane(normal, height),
+            DenseFit {
+                pixels: count,
+                noise_px,
+            },
+        ))
+    }
+
+    /// Robust disparity scatter about the floor plane: 1.4826 × the median absolute residual
+    /// of the pixels within 2 px of it (a Gaussian's σ), from a histogram of 0.02 px bins.
+    fn floor_noise(
+        &self,
+        disparity: &DisparityImage,
+        plane: &crate::geometry::FloorDisparityPlane,
+        top: u32,
+        bottom: u32,
+    ) -> Option<f64> {
+        const BIN_PX: f64 = 0.02;
+        const BINS: usize = 100;
+        let mut hist = [0u32; BINS];
+        let mut n = 0u32;
+        for v in (top..=bottom).step_by(2) {
+            for u in (0..self.camera.width).step_by(2) {
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let (uf, vf) = (f64::from(u), f64::from(v));
+                let pred = plane.at(uf, vf);
+                if pred <= 0.5 || uf < pred {
+                    continue;
+                }
+                let bin = ((f64::from(d) - pred).abs() / BIN_PX) as usize;
+                if bin < BINS {
+                    hist[bin] += 1;
+                    n += 1;
+                }
+            }
+        }
+        let mut seen = 0;
+        for (i, &c) in hist.iter().enumerate() {
+            seen += c;
+            if 2 * seen >= n && n > 0 {
+                return Some(1.4826 * (i as f64 + 0.5) * BIN_PX);
+            }
+        }
+        None
     }
 
     /// The floor model for this frame, given the estimate's mount.
@@ -643,6 +800,32 @@ impl GroundCalibrator {
             }
         }
     }
+}
+
+/// Solves the 3×3 system `m · x = r` (Gaussian elimination, partial pivoting).
+#[allow(clippy::needless_range_loop)] // index form mirrors the elimination
+fn solve3(mut m: [[f64; 3]; 3], mut r: [f64; 3]) -> Option<[f64; 3]> {
+    for col in 0..3 {
+        let pivot = (col..3).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
+        if m[pivot][col].abs() < 1e-12 {
+            return None;
+        }
+        m.swap(col, pivot);
+        r.swap(col, pivot);
+        for row in col + 1..3 {
+            let f = m[row][col] / m[col][col];
+            for k in col..3 {
+                m[row][k] -= f * m[col][k];
+            }
+            r[row] -= f * r[col];
+        }
+    }
+    let mut x = [0.0; 3];
+    for row in (0..3).rev() {
+        let s: f64 = (row + 1..3).map(|k| m[row][k] * x[k]).sum();
+        x[row] = (r[row] - s) / m[row][row];
+    }
+    Some(x)
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {

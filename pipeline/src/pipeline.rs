@@ -216,7 +216,11 @@ impl Pipeline {
             });
         };
         let model = self.ground.floor_model(&mount);
-        self.floor.classify(disparity, &model)?;
+        let noise = calibration
+            .dense
+            .filter(|_| calibration.accepted())
+            .map(|f| f.noise_px);
+        self.floor.classify(disparity, &model, noise)?;
         let t3 = Instant::now();
         self.segment
             .segment(disparity, self.floor.classes(), &model)?;
@@ -250,6 +254,12 @@ pub struct CalibrationReport {
     /// This frame's own measurement, when it differs from the mount in use (rejected).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub measured: Option<MountJson>,
+    /// Floor pixels of the dense refinement.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub floor_pixels: Option<usize>,
+    /// Robust disparity scatter of the floor about the fit (σ), pixels.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub floor_noise_px: Option<f64>,
 }
 
 /// One entry of `clusters` in RESULT.json.
@@ -314,6 +324,8 @@ impl FrameOutput<'_> {
             } else {
                 c.measured.map(MountJson::from)
             },
+            floor_pixels: c.dense.map(|f| f.pixels),
+            floor_noise_px: c.dense.map(|f| round_to(f.noise_px, 3)),
         };
         let clusters = self
             .clusters

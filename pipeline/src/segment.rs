@@ -49,6 +49,9 @@ pub struct SegmentConfig {
     pub robot_diameter_m: f64,
     /// Clusters with fewer pixels are dropped (label 2).
     pub min_pixels: u32,
+    /// A voxel takes part only when this many obstacle pixels fall in it: real surfaces
+    /// fill their voxels densely, stray floor-noise pixels scatter thinly over many.
+    pub min_voxel_pixels: u32,
     /// Extent of the grid ahead and to each side, metres.
     pub range_m: f64,
     /// Lowest and highest point kept, metres above the floor.
@@ -61,6 +64,7 @@ impl Default for SegmentConfig {
         Self {
             robot_diameter_m: 0.41,
             min_pixels: 60,
+            min_voxel_pixels: 5,
             range_m: 6.0,
             min_z_m: -1.5,
             max_z_m: 2.5,
@@ -305,7 +309,8 @@ impl Segmenter {
                 }
             }
         }
-        // 2. 26-connected components per kind.
+        // 2. 26-connected components per kind, over the voxels dense enough.
+        let min_voxel = self.config.min_voxel_pixels;
         let mut components = 0u32;
         self.accums.clear();
         for t in 0..self.touched.len() {
@@ -317,7 +322,10 @@ impl Segmenter {
             .into_iter()
             .enumerate()
             {
-                if self.occupancy[start] & bit == 0 || self.component[k][start] != NONE {
+                if self.occupancy[start] & bit == 0
+                    || self.component[k][start] != NONE
+                    || self.voxel_pixels[start] < min_voxel
+                {
                     continue;
                 }
                 let id = components;
@@ -343,7 +351,10 @@ impl Segmenter {
                                     continue;
                                 }
                                 let q = (nx * self.dims[1] + ny) * self.dims[2] + nz;
-                                if self.occupancy[q] & bit != 0 && self.component[k][q] == NONE {
+                                if self.occupancy[q] & bit != 0
+                                    && self.component[k][q] == NONE
+                                    && self.voxel_pixels[q] >= min_voxel
+                                {
                                     self.component[k][q] = id;
                                     self.stack.push(q as u32);
                                 }
