@@ -216,8 +216,10 @@ struct SweepState {
     horiz_next: Vec<i16>,
     /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
     total: Vec<i16>,
-    /// Right-image packed best cost and disparity of the row, mirrored.
+    /// Right-image packed best cost and disparity of the row.
     right: Vec<i32>,
+    /// Left winners of the row, packed.
+    winners: Vec<i32>,
     /// 0, 1, …, D − 1.
     iota: Vec<i32>,
 }
@@ -236,6 +238,7 @@ impl SweepState {
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
             right: vec![0; width],
+            winners: vec![0; width],
             iota: (0..d as i32).collect(),
         }
     }
@@ -262,8 +265,8 @@ pub struct StereoMatcher {
     disparity: DisparityImage,
     speckle_label: Vec<u32>,
     speckle_stack: Vec<u32>,
-    /// Summed-area table of the left image's absolute horizontal steps, (W+1) × (H+1).
-    texture_sat: Vec<u64>,
+    /// Row-wise window sums of the left image's absolute horizontal steps, W × H.
+    texture_rows: Vec<u32>,
     timing: StereoTiming,
 }
 
@@ -353,7 +356,7 @@ impl StereoMatcher {
             disparity: DisparityImage::new_invalid(width, height),
             speckle_label: vec![0; w * h],
             speckle_stack: Vec::with_capacity(w * h),
-            texture_sat: vec![0; (w + 1) * (h + 1)],
+            texture_rows: vec![0; w * h],
             timing: StereoTiming::default(),
             config,
         })
@@ -436,42 +439,46 @@ impl StereoMatcher {
 
     /// Marks pixels whose census window has too little horizontal texture to match.
     fn remove_untextured(&mut self, left: &[u16]) {
+        use rayon::prelude::*;
         if self.config.min_texture <= 0.0 {
             return;
         }
         let (w, h) = (self.width, self.height);
-        let sat = &mut self.texture_sat;
-        let stride = w + 1;
-        for y in 0..h {
+        // Separable box sum of |I(x+1) − I(x)| over the census window, rows in parallel:
+        // first along each row, then down the columns.
+        let hsum = &mut self.texture_rows;
+        hsum.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
             let row = &left[y * w..(y + 1) * w];
-            let mut acc = 0u64;
-            for x in 0..w {
-                if x + 1 < w {
-                    acc += u64::from(row[x + 1].abs_diff(row[x]));
-                }
-                sat[(y + 1) * stride + x + 1] = sat[y * stride + x + 1] + acc;
+            for (x, o) in out.iter_mut().enumerate() {
+                let x0 = x.saturating_sub(CENSUS_HALF_W);
+                let x1 = (x + CENSUS_HALF_W + 1).min(w - 1);
+                *o = (x0..x1)
+                    .map(|k| u32::from(row[k + 1].abs_diff(row[k])))
+                    .sum();
             }
-        }
+        });
         // Threshold in 16-bit units summed over the window.
         let area = ((2 * CENSUS_HALF_W + 1) * (2 * CENSUS_HALF_H + 1)) as f64;
-        let limit = (f64::from(self.config.min_texture) * 257.0 * area) as u64;
-        let data = &mut self.disparity.data;
-        for y in 0..h {
-            let y0 = y.saturating_sub(CENSUS_HALF_H);
-            let y1 = (y + CENSUS_HALF_H + 1).min(h);
-            for x in 0..w {
-                let x0 = x.saturating_sub(CENSUS_HALF_W);
-                let x1 = (x + CENSUS_HALF_W + 1).min(w);
-                let sum = sat[y1 * stride + x1] + sat[y0 * stride + x0]
-                    - sat[y0 * stride + x1]
-                    - sat[y1 * stride + x0];
-                // Scale windows clipped at the border to the full window's area.
-                let n = ((y1 - y0) * (x1 - x0)) as f64;
-                if (sum as f64) * area / n < limit as f64 {
-                    data[y * w + x] = INVALID_DISPARITY;
+        let limit = f64::from(self.config.min_texture) * 257.0 * area;
+        let hsum = &self.texture_rows;
+        self.disparity
+            .data
+            .par_chunks_mut(w)
+            .enumerate()
+            .for_each(|(y, drow)| {
+                let y0 = y.saturating_sub(CENSUS_HALF_H);
+                let y1 = (y + CENSUS_HALF_H + 1).min(h);
+                for (x, d) in drow.iter_mut().enumerate() {
+                    let sum: u64 = (y0..y1).map(|yy| u64::from(hsum[yy * w + x])).sum();
+                    // Scale windows clipped at the border to the full window's area.
+                    let x0 = x.saturating_sub(CENSUS_HALF_W);
+                    let x1 = (x + CENSUS_HALF_W + 1).min(w);
+                    let n = ((y1 - y0) * (x1 - x0)) as f64;
+                    if (sum as f64) * area / n < limit {
+                        *d = INVALID_DISPARITY;
+                    }
                 }
-            }
-        }
+            });
     }
 
     fn compute_costs(&mut self) {
@@ -837,28 +844,27 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(p, &st.total, &mut st.right, &st.iota, out);
+        select_row(p, &st.total, &mut st.right, &mut st.winners, &st.iota, out);
     }
 }
 
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
-fn select_row(p: &SweepParams, total: &[i16], right: &mut [i32], iota: &[i32], out: &mut [f32]) {
-    let (w, d) = (p.width, p.d);
+fn select_row(
+    p: &SweepParams,
+    total: &[i16],
+    right: &mut [i32],
+    winners: &mut [i32],
+    iota: &[i32],
+    out: &mut [f32],
+) {
+    let d = p.d;
     // Costs and disparities are packed as `cost << DISPARITY_BITS | d`: one integer minimum
     // then finds the best cost and, among equal costs, the smallest disparity.
-    // Right image: d_R(xr) = argmin_d S(xr + d, d). Stored mirrored (xr at w − 1 − xr) so
-    // that for a left pixel x the candidates x − d are contiguous and the loop vectorises.
+    // The right image's disparity comes from the left winners (as OpenCV's SGBM does): the
+    // right pixel x − d keeps the cheapest left pixel that chose it. That is O(W) per row
+    // instead of a second O(W·D) search.
     right.fill(i32::MAX);
-    for x in 0..w {
-        let reach = d.min(x + 1);
-        let s = &total[x * d..x * d + reach];
-        let k0 = w - 1 - x;
-        for ((r, &v), &k) in right[k0..k0 + reach].iter_mut().zip(s).zip(iota) {
-            *r = (*r).min((i32::from(v) << DISPARITY_BITS) | k);
-        }
-    }
-    let u = i32::from(p.uniqueness);
-    for (x, o) in out.iter_mut().enumerate() {
+    for (x, win) in winners.iter_mut().enumerate() {
         let reach = d.min(x + 1);
         let s = &total[x * d..x * d + reach];
         let packed = s
@@ -866,6 +872,14 @@ fn select_row(p: &SweepParams, total: &[i16], right: &mut [i32], iota: &[i32], o
             .zip(iota)
             .map(|(&v, &k)| (i32::from(v) << DISPARITY_BITS) | k)
             .fold(i32::MAX, i32::min);
+        *win = packed;
+        let xr = x - (packed & DISPARITY_MASK) as usize;
+        right[xr] = right[xr].min(packed);
+    }
+    let u = i32::from(p.uniqueness);
+    for (x, (o, &packed)) in out.iter_mut().zip(winners.iter()).enumerate() {
+        let reach = d.min(x + 1);
+        let s = &total[x * d..x * d + reach];
         let best = packed >> DISPARITY_BITS;
         let bd = (packed & DISPARITY_MASK) as usize;
         // Second best away from the winner's neighbours.
@@ -894,8 +908,8 @@ fn select_row(p: &SweepParams, total: &[i16], right: &mut [i32], iota: &[i32], o
         }
         let xr = x as isize - disp.round() as isize;
         let consistent = xr >= 0 && {
-            let rd = (right[w - 1 - xr as usize] & DISPARITY_MASK) as f32;
-            (rd - disp).abs() <= p.lr_max_diff + 0.5
+            let r = right[xr as usize];
+            r != i32::MAX && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
         };
         *o = if consistent { disp } else { INVALID_DISPARITY };
     }
