@@ -81,7 +81,8 @@ pub struct StageTiming {
     pub census_ms: f64,
     pub cost_ms: f64,
     pub aggregate_ms: f64,
-    pub disparity_filter_ms: f64,
+    pub texture_ms: f64,
+    pub speckle_ms: f64,
     pub ground_ms: f64,
     pub floor_ms: f64,
     pub segment_ms: f64,
@@ -190,7 +191,8 @@ impl Pipeline {
             census_ms: st.census_ms,
             cost_ms: st.cost_ms,
             aggregate_ms: st.aggregate_ms,
-            disparity_filter_ms: st.filter_ms,
+            texture_ms: st.texture_ms,
+            speckle_ms: st.speckle_ms,
             ground_ms: ms(t1, t2),
             ..Default::default()
         };

@@ -277,8 +277,10 @@ pub struct StereoTiming {
     pub cost_ms: f64,
     /// SGM aggregation, winner-take-all and left-right check.
     pub aggregate_ms: f64,
-    /// Texture and speckle filters.
-    pub filter_ms: f64,
+    /// Texture filter.
+    pub texture_ms: f64,
+    /// Speckle filter.
+    pub speckle_ms: f64,
 }
 
 impl StereoMatcher {
@@ -425,14 +427,16 @@ impl StereoMatcher {
         self.aggregate_and_select();
         let t3 = std::time::Instant::now();
         self.remove_untextured(left.pixels());
-        self.remove_speckles();
         let t4 = std::time::Instant::now();
+        self.remove_speckles();
+        let t5 = std::time::Instant::now();
         let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
         self.timing = StereoTiming {
             census_ms: ms(t0, t1),
             cost_ms: ms(t1, t2),
             aggregate_ms: ms(t2, t3),
-            filter_ms: ms(t3, t4),
+            texture_ms: ms(t3, t4),
+            speckle_ms: ms(t4, t5),
         };
         Ok(&self.disparity)
     }

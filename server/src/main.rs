@@ -296,12 +296,13 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         "{:<22} {:>8} {:>8} {:>8}",
         "stage (ms)", "min", "median", "max"
     );
-    let stages: [(&str, StageField); 9] = [
+    let stages: [(&str, StageField); 10] = [
         ("stereo", |t| t.stereo_ms),
         ("  census", |t| t.census_ms),
         ("  cost", |t| t.cost_ms),
         ("  aggregate+select", |t| t.aggregate_ms),
-        ("  texture+speckle", |t| t.disparity_filter_ms),
+        ("  texture filter", |t| t.texture_ms),
+        ("  speckle filter", |t| t.speckle_ms),
         ("ground", |t| t.ground_ms),
         ("floor", |t| t.floor_ms),
         ("segment", |t| t.segment_ms),
