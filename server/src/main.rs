@@ -110,9 +110,25 @@ fn parse_xy(s: &str) -> std::result::Result<[f64; 2], String> {
     Ok([x, y])
 }
 
+/// `println!` that returns an error instead of panicking when stdout is closed (`| head`).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)?
+    }};
+}
+
 fn main() {
     let cli = Cli::parse();
     if let Err(e) = run(cli) {
+        // A reader that went away (`stereonav bench ... | head`) is not an error.
+        let broken_pipe = e
+            .chain()
+            .filter_map(|c| c.downcast_ref::<std::io::Error>())
+            .any(|io| io.kind() == std::io::ErrorKind::BrokenPipe);
+        if broken_pipe {
+            return;
+        }
         eprintln!("error: {e:#}");
         std::process::exit(2);
     }
@@ -201,7 +217,7 @@ fn write_json(report: &serde_json::Value, out: Option<&Path>) -> Result<()> {
             std::fs::write(p, text + "\n").with_context(|| format!("cannot write {}", p.display()))
         }
         None => {
-            println!("{text}");
+            outln!("{text}");
             Ok(())
         }
     }
@@ -282,7 +298,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
     for _ in 0..n.max(1) {
         runs.push(pipeline.process(&left, &right)?.timing);
     }
-    println!(
+    outln!(
         "{}x{}, {} disparities, {} runs ({} threads)",
         camera.width,
         camera.height,
@@ -292,9 +308,12 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         runs.len(),
         rayon_threads()
     );
-    println!(
+    outln!(
         "{:<22} {:>8} {:>8} {:>8}",
-        "stage (ms)", "min", "median", "max"
+        "stage (ms)",
+        "min",
+        "median",
+        "max"
     );
     let stages: [(&str, StageField); 10] = [
         ("stereo", |t| t.stereo_ms),
@@ -311,7 +330,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
     for (name, f) in stages {
         let mut v: Vec<f64> = runs.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
-        println!(
+        outln!(
             "{:<22} {:>8.2} {:>8.2} {:>8.2}",
             name,
             v[0],
@@ -375,15 +394,15 @@ fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
         &serde_json::to_value(&report)?,
         Some(&out_dir.join("result.json")),
     )?;
-    print_summary(&report, &scene);
-    println!("picture: {}", picture_path.display());
+    print_summary(&report, &scene)?;
+    outln!("picture: {}", picture_path.display());
     Ok(())
 }
 
-fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) {
+fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) -> Result<()> {
     let c = &report.calibration;
     let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
-    println!(
+    outln!(
         "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} inliers); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
         fmt(c.pitch_deg),
         fmt(c.height_m),
@@ -394,9 +413,9 @@ fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) {
         scene.mount.height_m,
         scene.mount.roll_deg
     );
-    println!("clusters: {}", report.clusters.len());
+    outln!("clusters: {}", report.clusters.len());
     for k in &report.clusters {
-        println!(
+        outln!(
             "  #{} {:?}: nearest {:.2} m, centroid ({:.2}, {:.2}, {:.2}) m, x {:.2}..{:.2}, y {:.2}..{:.2}, z {:.2}..{:.2}, {} px",
             k.id,
             k.kind,
@@ -414,12 +433,13 @@ fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) {
         );
     }
     for w in &report.warnings {
-        println!("warning {}: {}", w.kind, w.message);
+        outln!("warning {}: {}", w.kind, w.message);
     }
-    println!(
+    outln!(
         "floor residual: {:.3}% of pixels; total {:.1} ms (stereo {:.1} ms)",
         100.0 * report.floor_residual_fraction,
         report.timing_ms.total_ms,
         report.timing_ms.stereo_ms
     );
+    Ok(())
 }
