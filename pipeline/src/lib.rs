@@ -17,3 +17,5 @@ pub mod segment;
 pub mod stereo;
 
 pub use pipeline::{FrameOutput, FrameReport, Pipeline, PipelineConfig, PipelineError};
+pub mod map;
+pub mod plan;

@@ -1,0 +1,210 @@
+//! The navigation map (paper 2.5.1): an occupancy grid in the ground frame with ROS
+//! `nav_msgs/OccupancyGrid` semantics — resolution in metres, the origin is the corner of
+//! cell (0, 0), row-major, values 0 (free) to 100 (occupied), −1 unknown. Cell (c, r) covers
+//! x from `origin_x + c·res` and y from `origin_y + r·res`.
+
+use serde::{Deserialize, Serialize};
+
+/// Cell value of an occupied cell.
+pub const OCCUPIED: i8 = 100;
+/// Cell value of a free cell.
+pub const FREE: i8 = 0;
+/// Cell value of a cell never seen.
+pub const UNKNOWN: i8 = -1;
+/// Cells at or above this value are obstacles (GRID.json contract).
+pub const OCCUPIED_THRESHOLD: i8 = 50;
+/// Largest grid side accepted, cells.
+pub const MAX_GRID_SIDE: u32 = 4096;
+
+/// Errors of the map.
+#[derive(Debug, thiserror::Error)]
+pub enum MapError {
+    #[error("grid {field} = {value} is out of range: {expected}")]
+    Invalid {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error("grid data has {len} cells, width × height = {width} × {height} = {needed}")]
+    DataLength {
+        len: usize,
+        width: u32,
+        height: u32,
+        needed: usize,
+    },
+    #[error("not valid GRID.json: {message}")]
+    Json { message: String },
+    #[error("grid cell value {value} at index {index} is outside −1..=100")]
+    CellValue { value: i64, index: usize },
+}
+
+/// An occupancy grid (GRID.json).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OccupancyGrid {
+    pub resolution_m: f64,
+    pub origin_m: [f64; 2],
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<i8>,
+}
+
+/// GRID.json as read, before its values are checked.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GridJson {
+    resolution_m: f64,
+    origin_m: [f64; 2],
+    width: u32,
+    height: u32,
+    data: Vec<i64>,
+}
+
+impl OccupancyGrid {
+    /// A grid with every cell set to `value`.
+    pub fn filled(
+        resolution_m: f64,
+        origin_m: [f64; 2],
+        width: u32,
+        height: u32,
+        value: i8,
+    ) -> Result<Self, MapError> {
+        let grid = Self {
+            resolution_m,
+            origin_m,
+            width,
+            height,
+            data: vec![value; width as usize * height as usize],
+        };
+        grid.validate()?;
+        Ok(grid)
+    }
+
+    /// Parses and checks GRID.json text.
+    pub fn from_json(text: &str) -> Result<Self, MapError> {
+        let j: GridJson = serde_json::from_str(text).map_err(|e| MapError::Json {
+            message: e.to_string(),
+        })?;
+        let mut data = Vec::with_capacity(j.data.len());
+        for (index, &value) in j.data.iter().enumerate() {
+            if !(-1..=100).contains(&value) {
+                return Err(MapError::CellValue { value, index });
+            }
+            data.push(value as i8);
+        }
+        let grid = Self {
+            resolution_m: j.resolution_m,
+            origin_m: j.origin_m,
+            width: j.width,
+            height: j.height,
+            data,
+        };
+        grid.validate()?;
+        Ok(grid)
+    }
+
+    /// Checks sizes and values.
+    pub fn validate(&self) -> Result<(), MapError> {
+        if !(self.resolution_m.is_finite() && self.resolution_m > 1e-4 && self.resolution_m <= 10.0)
+        {
+            return Err(MapError::Invalid {
+                field: "resolution_m",
+                value: self.resolution_m,
+                expected: "0.0001 to 10 metres",
+            });
+        }
+        for (field, v) in [
+            ("origin_m[0]", self.origin_m[0]),
+            ("origin_m[1]", self.origin_m[1]),
+        ] {
+            if !v.is_finite() || v.abs() > 1e6 {
+                return Err(MapError::Invalid {
+                    field,
+                    value: v,
+                    expected: "a finite coordinate in metres",
+                });
+            }
+        }
+        for (field, v) in [("width", self.width), ("height", self.height)] {
+            if v == 0 || v > MAX_GRID_SIDE {
+                return Err(MapError::Invalid {
+                    field,
+                    value: f64::from(v),
+                    expected: "1 to 4096 cells",
+                });
+            }
+        }
+        let needed = self.width as usize * self.height as usize;
+        if self.data.len() != needed {
+            return Err(MapError::DataLength {
+                len: self.data.len(),
+                width: self.width,
+                height: self.height,
+                needed,
+            });
+        }
+        if let Some((index, &value)) = self
+            .data
+            .iter()
+            .enumerate()
+            .find(|(_, v)| **v < -1 || **v > 100)
+        {
+            return Err(MapError::CellValue {
+                value: i64::from(value),
+                index,
+            });
+        }
+        Ok(())
+    }
+
+    /// The cell containing ground point (x, y), `None` outside the grid.
+    pub fn cell_of(&self, x: f64, y: f64) -> Option<(u32, u32)> {
+        let c = ((x - self.origin_m[0]) / self.resolution_m).floor();
+        let r = ((y - self.origin_m[1]) / self.resolution_m).floor();
+        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
+            .then_some((c as u32, r as u32))
+    }
+
+    /// Centre of cell (c, r) in the ground frame.
+    pub fn centre_of(&self, c: u32, r: u32) -> [f64; 2] {
+        [
+            self.origin_m[0] + (f64::from(c) + 0.5) * self.resolution_m,
+            self.origin_m[1] + (f64::from(r) + 0.5) * self.resolution_m,
+        ]
+    }
+
+    /// Value of cell (c, r).
+    pub fn get(&self, c: u32, r: u32) -> i8 {
+        self.data[r as usize * self.width as usize + c as usize]
+    }
+
+    /// Sets cell (c, r).
+    pub fn set(&mut self, c: u32, r: u32, value: i8) {
+        let i = r as usize * self.width as usize + c as usize;
+        self.data[i] = value;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn json_round_trip_and_checks() -> Result<(), Box<dyn std::error::Error>> {
+        let mut g = OccupancyGrid::filled(0.05, [0.0, -1.0], 4, 3, FREE)?;
+        g.set(2, 1, OCCUPIED);
+        g.set(0, 0, UNKNOWN);
+        let text = serde_json::to_string(&g)?;
+        let back = OccupancyGrid::from_json(&text)?;
+        assert_eq!(back, g);
+        assert_eq!(back.cell_of(0.11, -0.94), Some((2, 1)));
+        assert_eq!(back.cell_of(-0.01, 0.0), None);
+        let bad =
+            r#"{"resolution_m":0.05,"origin_m":[0,0],"width":2,"height":2,"data":[0,0,0,300]}"#;
+        assert!(OccupancyGrid::from_json(bad).is_err());
+        let short = r#"{"resolution_m":0.05,"origin_m":[0,0],"width":2,"height":2,"data":[0,0,0]}"#;
+        let err = OccupancyGrid::from_json(short).expect_err("short data");
+        assert!(err.to_string().contains("3 cells"), "{err}");
+        Ok(())
+    }
+}

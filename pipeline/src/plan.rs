@@ -1,0 +1,626 @@
+//! Path planning with the unsteady diffusion equation (paper 2.5.2, eq. 8–10; Schmidt &
+//! Azarm 1992), sized by Lee's wavefront.
+//!
+//! 1. Obstacles (cells ≥ 50) are inflated by the robot radius; unknown cells are free unless
+//!    configured otherwise.
+//! 2. Lee's algorithm (breadth-first wavefront, 8-connected) from the goal tells whether a
+//!    path exists and its length L in cells; a second wavefront from the start bounds the
+//!    window the diffusion runs on: the cells on some path at most `window_slack`·L long
+//!    (the paper's Fig. 8).
+//! 3. Eq. 9–10 on the window: `u' = (Σ_neighbours u + u)/(1 + M) − τ·g·u`, the goal held at
+//!    1, blocked cells at 0, K = `iteration_factor`·L iterations (the paper's 3×).
+//! 4. Steepest ascent of u from the start, then line-of-sight shortcuts against the inflated
+//!    obstacles give the waypoints.
+//!
+//! Numeric range: far from the goal u falls roughly like e^(−L/4) after 3·L iterations (and
+//! faster with decay), which underflows `f32` beyond a few hundred cells. The field is solved
+//! rescaled, `v = u·e^(β·D)` with D the wavefront distance to the goal, which is an exact
+//! change of variables: neighbours differ in D by at most one step, so the update only
+//! needs the three factors e^(−β), 1, e^(β); v stays near 1 where u would underflow. It is
+//! kept in `f64`, which leaves ample room for a mismatched β.
+
+use crate::map::{OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// Errors of the planner: invalid input only ("no path" is a normal answer).
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("planner config {field} = {value} is out of range: {expected}")]
+    Config {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error("{what} ({x}, {y}) m is not a finite point")]
+    Point { what: &'static str, x: f64, y: f64 },
+    #[error("grid: {0}")]
+    Grid(#[from] crate::map::MapError),
+}
+
+/// Configuration of [`Planner`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlannerConfig {
+    /// Robot radius, metres (default: the Nomad Scout, 0.41 m diameter).
+    pub robot_radius_m: f64,
+    /// Diffusion iterations per cell of the Lee path length (the paper: about 3).
+    pub iteration_factor: f64,
+    /// τ·g of eq. 9: the decay per iteration (0 = pure diffusion).
+    pub decay: f64,
+    /// Unknown cells (−1) may be driven through.
+    pub unknown_is_free: bool,
+    /// The window holds the cells on paths up to this factor × the Lee length.
+    pub window_slack: f64,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            robot_radius_m: 0.205,
+            iteration_factor: 3.0,
+            decay: 0.0,
+            unknown_is_free: true,
+            window_slack: 1.3,
+        }
+    }
+}
+
+/// Outcome of a planning request (PATH.json `status`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PlanStatus {
+    Found,
+    NoPath,
+    /// The start is in an (inflated) obstacle or outside the map.
+    StartBlocked,
+    GoalBlocked,
+    GoalOutside,
+}
+
+/// A planned path (PATH.json).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Plan {
+    pub status: PlanStatus,
+    /// Waypoints in the ground frame, metres, start first, goal last.
+    pub waypoints_m: Vec<[f64; 2]>,
+    pub length_m: f64,
+    /// Lee path length, cells (8-connected steps); absent when there is none.
+    pub lee_length_cells: Option<u32>,
+    pub iterations: u32,
+    pub timing_ms: PlanTiming,
+}
+
+/// Milliseconds per planning step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct PlanTiming {
+    pub inflate_ms: f64,
+    pub lee_ms: f64,
+    pub diffusion_ms: f64,
+    pub path_ms: f64,
+    pub total_ms: f64,
+}
+
+/// Unreached cell in a wavefront.
+const UNREACHED: u32 = u32::MAX;
+/// The 8 neighbours (dc, dr).
+const NEIGHBOURS: [(i32, i32); 8] = [
+    (-1, -1),
+    (0, -1),
+    (1, -1),
+    (-1, 0),
+    (1, 0),
+    (-1, 1),
+    (0, 1),
+    (1, 1),
+];
+/// Variance per axis of one step of the 9-point average (offsets −1, 0, 1 alike).
+const STEP_VARIANCE: f64 = 2.0 / 3.0;
+
+/// The planner; buffers grow to the largest grid seen and are reused.
+#[derive(Debug, Default)]
+pub struct Planner {
+    config: PlannerConfig,
+    blocked: Vec<bool>,
+    from_goal: Vec<u32>,
+    from_start: Vec<u32>,
+    queue: VecDeque<u32>,
+    field: Vec<f64>,
+    next: Vec<f64>,
+    last_field: Vec<f64>,
+    last_window: Option<Window>,
+}
+
+/// A rectangle of cells [c0, c1) × [r0, r1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub c0: u32,
+    pub r0: u32,
+    pub c1: u32,
+    pub r1: u32,
+}
+
+impl Window {
+    fn width(&self) -> usize {
+        (self.c1 - self.c0) as usize
+    }
+}
+
+fn ms(a: std::time::Instant, b: std::time::Instant) -> f64 {
+    (b - a).as_secs_f64() * 1e3
+}
+
+impl Planner {
+    pub fn new(config: PlannerConfig) -> Result<Self, PlanError> {
+        let c = &config;
+        for (field, v, ok, expected) in [
+            (
+                "robot_radius_m",
+                c.robot_radius_m,
+                c.robot_radius_m >= 0.0 && c.robot_radius_m < 10.0,
+                "0 to 10 metres",
+            ),
+            (
+                "iteration_factor",
+                c.iteration_factor,
+                c.iteration_factor >= 1.0 && c.iteration_factor <= 100.0,
+                "1 to 100",
+            ),
+            (
+                "decay",
+                c.decay,
+                c.decay >= 0.0 && c.decay < 0.1,
+                "0 to 0.1 per iteration",
+            ),
+            (
+                "window_slack",
+                c.window_slack,
+                c.window_slack >= 1.0 && c.window_slack <= 10.0,
+                "1 to 10",
+            ),
+        ] {
+            if !(v.is_finite() && ok) {
+                return Err(PlanError::Config {
+                    field,
+                    value: v,
+                    expected,
+                });
+            }
+        }
+        Ok(Self {
+            config,
+            ..Default::default()
+        })
+    }
+
+    pub fn config(&self) -> &PlannerConfig {
+        &self.config
+    }
+
+    /// The inflated obstacle mask of the last request, row-major.
+    pub fn blocked(&self) -> &[bool] {
+        &self.blocked
+    }
+
+    /// The diffusion window and its field (rescaled back to ln u) of the last request.
+    pub fn last_field(&self) -> Option<(Window, &[f64])> {
+        self.last_window.map(|w| (w, &self.last_field[..]))
+    }
+
+    /// Plans from `start` to `goal` (ground frame, metres) on `grid`.
+    pub fn plan(
+        &mut self,
+        grid: &OccupancyGrid,
+        start: [f64; 2],
+        goal: [f64; 2],
+    ) -> Result<Plan, PlanError> {
+        grid.validate()?;
+        for (what, p) in [("start", start), ("goal", goal)] {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return Err(PlanError::Point {
+                    what,
+                    x: p[0],
+                    y: p[1],
+                });
+            }
+        }
+        let t0 = std::time::Instant::now();
+        self.last_window = None;
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        self.inflate(grid);
+        let t1 = std::time::Instant::now();
+        let mut plan = Plan {
+            status: PlanStatus::Found,
+            waypoints_m: Vec::new(),
+            length_m: 0.0,
+            lee_length_cells: None,
+            iterations: 0,
+            timing_ms: PlanTiming {
+                inflate_ms: ms(t0, t1),
+                ..Default::default()
+            },
+        };
+        let finish = |mut plan: Plan, status: PlanStatus| {
+            plan.status = status;
+            plan.timing_ms.total_ms = ms(t0, std::time::Instant::now());
+            plan
+        };
+        let Some((gc, gr)) = grid.cell_of(goal[0], goal[1]) else {
+            return Ok(finish(plan, PlanStatus::GoalOutside));
+        };
+        let Some((sc, sr)) = grid.cell_of(start[0], start[1]) else {
+            return Ok(finish(plan, PlanStatus::StartBlocked));
+        };
+        let (si, gi) = (sr as usize * w + sc as usize, gr as usize * w + gc as usize);
+        if self.blocked[si] {
+            return Ok(finish(plan, PlanStatus::StartBlocked));
+        }
+        if self.blocked[gi] {
+            return Ok(finish(plan, PlanStatus::GoalBlocked));
+        }
+        // Lee wavefronts.
+        wavefront(
+            &self.blocked,
+            w,
+            h,
+            gi,
+            &mut self.from_goal,
+            &mut self.queue,
+        );
+        let lee = self.from_goal[si];
+        let t2 = std::time::Instant::now();
+        plan.timing_ms.lee_ms = ms(t1, t2);
+        if lee == UNREACHED {
+            return Ok(finish(plan, PlanStatus::NoPath));
+        }
+        plan.lee_length_cells = Some(lee);
+        let mut cells: Vec<(u32, u32)> = vec![(sc, sr)];
+        if si != gi {
+            wavefront(
+                &self.blocked,
+                w,
+                h,
+                si,
+                &mut self.from_start,
+                &mut self.queue,
+            );
+            let window = self.window(w, h, lee);
+            let iterations = (self.config.iteration_factor * f64::from(lee)).ceil() as u32;
+            self.diffuse(window, w, gi, iterations);
+            plan.iterations = iterations;
+            let t3 = std::time::Instant::now();
+            plan.timing_ms.diffusion_ms = ms(t2, t3);
+            cells = self.ascend(window, w, si, gi);
+        }
+        let t4 = std::time::Instant::now();
+        let waypoints = self.shortcut(&cells, w, h);
+        plan.waypoints_m = waypoints
+            .iter()
+            .map(|&(c, r)| grid.centre_of(c, r))
+            .collect();
+        // Exact start and goal at the ends (both lie in their free cells).
+        if let Some(first) = plan.waypoints_m.first_mut() {
+            *first = start;
+        }
+        if plan.waypoints_m.len() == 1 {
+            plan.waypoints_m.push(goal);
+        } else if let Some(last) = plan.waypoints_m.last_mut() {
+            *last = goal;
+        }
+        plan.length_m = plan
+            .waypoints_m
+            .windows(2)
+            .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
+            .sum();
+        plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
+        Ok(finish(plan, PlanStatus::Found))
+    }
+
+    /// Marks cells within the robot radius of an obstacle (and unknown cells, if so
+    /// configured) as blocked.
+    fn inflate(&mut self, grid: &OccupancyGrid) {
+        let (w, h) = (grid.width as i64, grid.height as i64);
+        self.blocked.clear();
+        self.blocked.resize((w * h) as usize, false);
+        let rad = self.config.robot_radius_m / grid.resolution_m;
+        let reach = rad.floor() as i64;
+        // Disk offsets: a cell is blocked when its centre is within the radius of an
+        // obstacle cell's centre.
+        let r2 = rad * rad;
+        for r in 0..h {
+            for c in 0..w {
+                let v = grid.data[(r * w + c) as usize];
+                let obstacle =
+                    v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !self.config.unknown_is_free);
+                if !obstacle {
+                    continue;
+                }
+                for dr in -reach..=reach {
+                    let rr = r + dr;
+                    if rr < 0 || rr >= h {
+                        continue;
+                    }
+                    for dc in -reach..=reach {
+                        let cc = c + dc;
+                        if cc < 0 || cc >= w || ((dc * dc + dr * dr) as f64) > r2 {
+                            continue;
+                        }
+                        self.blocked[(rr * w + cc) as usize] = true;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The bounding box of the cells on paths at most `window_slack`·L long, one cell wider.
+    fn window(&self, w: usize, h: usize, lee: u32) -> Window {
+        let limit = (self.config.window_slack * f64::from(lee)).ceil() as u64 + 1;
+        let (mut c0, mut r0, mut c1, mut r1) = (w, h, 0, 0);
+        for (i, (&a, &b)) in self.from_goal.iter().zip(&self.from_start).enumerate() {
+            if a != UNREACHED && b != UNREACHED && u64::from(a) + u64::from(b) <= limit {
+                let (c, r) = (i % w, i / w);
+                (c0, r0, c1, r1) = (c0.min(c), r0.min(r), c1.max(c), r1.max(r));
+            }
+        }
+        Window {
+            c0: c0.saturating_sub(1) as u32,
+            r0: r0.saturating_sub(1) as u32,
+            c1: (c1 + 2).min(w) as u32,
+            r1: (r1 + 2).min(h) as u32,
+        }
+    }
+
+    /// Runs eq. 9–10 on the window, rescaled (see the module doc). Leaves ln u in
+    /// `last_field` (−∞ where u = 0).
+    fn diffuse(&mut self, win: Window, w: usize, goal: usize, iterations: u32) {
+        use rayon::prelude::*;
+        let ww = win.width();
+        let wh = (win.r1 - win.r0) as usize;
+        let n = ww * wh;
+        let c = &self.config;
+        // Decay rate of the transient front after K = F·L iterations, plus the steady decay.
+        let beta = 1.0 / (2.0 * STEP_VARIANCE * c.iteration_factor)
+            + (c.decay * 9.0 / STEP_VARIANCE).sqrt();
+        let factor = [(-beta).exp(), 1.0, beta.exp()];
+        let a = 1.0 / 9.0;
+        let b = c.decay;
+        // Wavefront distance to the goal inside the window; UNREACHED outside the free set.
+        let dist: Vec<u32> = (0..n)
+            .map(|k| {
+                let (x, y) = (win.c0 as usize + k % ww, win.r0 as usize + k / ww);
+                self.from_goal[y * w + x]
+            })
+            .collect();
+        let goal_local = {
+            let (gx, gy) = (goal % w - win.c0 as usize, goal / w - win.r0 as usize);
+            gy * ww + gx
+        };
+        self.field.clear();
+        self.field.resize(n, 0.0);
+        self.next.clear();
+        self.next.resize(n, 0.0);
+        self.field[goal_local] = 1.0;
+        for _ in 0..iterations {
+            let field = &self.field;
+            let dist = &dist;
+            self.next
+                .par_chunks_mut(ww)
+                .enumerate()
+                .for_each(|(y, out)| {
+                    for (x, o) in out.iter_mut().enumerate() {
+                        let k = y * ww + x;
+                        let dk = dist[k];
+                        if dk == UNREACHED {
+                            *o = 0.0;
+                            continue;
+                        }
+                        if k == goal_local {
+                            *o = 1.0;
+                            continue;
+                        }
+                        let mut sum = field[k];
+                        for &(dx, dy) in &NEIGHBOURS {
+                            let (nx, ny) = (x as i64 + i64::from(dx), y as i64 + i64::from(dy));
+                            if nx < 0 || ny < 0 || nx >= ww as i64 || ny >= wh as i64 {
+                                continue;
+                            }
+                            let j = ny as usize * ww + nx as usize;
+                            let dj = dist[j];
+                            if dj == UNREACHED {
+                                continue;
+                            }
+                            // u_j = v_j e^(−β D_j); in v_k's scale: v_j e^(β (D_k − D_j)).
+                            let diff = (i64::from(dk) - i64::from(dj)).clamp(-1, 1);
+                            sum += field[j] * factor[(diff + 1) as usize];
+                        }
+                        *o = (a * sum - b * field[k]).max(0.0);
+                    }
+                });
+            std::mem::swap(&mut self.field, &mut self.next);
+        }
+        self.last_field.clear();
+        self.last_field
+            .extend(self.field.iter().zip(&dist).map(|(&v, &d)| {
+                if v > 0.0 && d != UNREACHED {
+                    v.ln() - beta * f64::from(d)
+                } else {
+                    f64::NEG_INFINITY
+                }
+            }));
+        self.last_window = Some(win);
+    }
+
+    /// Steepest ascent of ln u from the start; falls back to descending the Lee wavefront
+    /// where the field is flat (never through a blocked cell either way).
+    fn ascend(&self, win: Window, w: usize, start: usize, goal: usize) -> Vec<(u32, u32)> {
+        let ww = win.width();
+        let wh = (win.r1 - win.r0) as usize;
+        let local = |i: usize| -> Option<usize> {
+            let (c, r) = (i % w, i / w);
+            let (c0, r0) = (win.c0 as usize, win.r0 as usize);
+            (c >= c0 && r >= r0 && c < c0 + ww && r < r0 + wh).then(|| (r - r0) * ww + (c - c0))
+        };
+        let ln_u = |i: usize| local(i).map_or(f64::NEG_INFINITY, |k| self.last_field[k]);
+        let mut path = vec![((start % w) as u32, (start / w) as u32)];
+        let mut cur = start;
+        let h = self.blocked.len() / w;
+        // A path visits each cell at most once.
+        for _ in 0..self.blocked.len() {
+            if cur == goal {
+                break;
+            }
+            let (c, r) = ((cur % w) as i64, (cur / w) as i64);
+            let mut best: Option<(f64, usize)> = None;
+            let mut lee_next: Option<usize> = None;
+            for &(dc, dr) in &NEIGHBOURS {
+                let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    continue;
+                }
+                let j = nr as usize * w + nc as usize;
+                if self.blocked[j]
+                    || self.from_goal[j] == UNREACHED
+                    || !step_clear(&self.blocked, w, c, r, i64::from(dc), i64::from(dr))
+                {
+                    continue;
+                }
+                let v = ln_u(j);
+                if v > ln_u(cur) && best.is_none_or(|(bv, _)| v > bv) {
+                    best = Some((v, j));
+                }
+                if self.from_goal[j] < self.from_goal[cur]
+                    && lee_next.is_none_or(|l| self.from_goal[j] < self.from_goal[l])
+                {
+                    lee_next = Some(j);
+                }
+            }
+            let Some(next) = best.map(|(_, j)| j).or(lee_next) else {
+                break;
+            };
+            cur = next;
+            path.push(((cur % w) as u32, (cur / w) as u32));
+        }
+        path
+    }
+
+    /// Keeps the cells of `path` needed for straight, collision-free segments between them.
+    fn shortcut(&self, path: &[(u32, u32)], w: usize, h: usize) -> Vec<(u32, u32)> {
+        let Some(&first) = path.first() else {
+            return Vec::new();
+        };
+        let mut out = vec![first];
+        let mut i = 0;
+        while i + 1 < path.len() {
+            // The farthest cell visible from path[i].
+            let mut j = path.len() - 1;
+            while j > i + 1 && !self.line_free(path[i], path[j], w, h) {
+                j -= 1;
+            }
+            out.push(path[j]);
+            i = j;
+        }
+        out
+    }
+
+    /// Whether the segment between two cell centres crosses only free cells: a grid
+    /// traversal (Amanatides & Woo) visits every cell the segment touches; through an exact
+    /// corner both side cells must be free.
+    pub fn line_free(&self, a: (u32, u32), b: (u32, u32), w: usize, h: usize) -> bool {
+        /// Crossings closer than this (in units of the segment) count as one corner.
+        const CORNER_EPS: f64 = 1e-9;
+        let free = |c: i64, r: i64| {
+            c >= 0
+                && r >= 0
+                && (c as usize) < w
+                && (r as usize) < h
+                && !self.blocked[r as usize * w + c as usize]
+        };
+        let (mut c, mut r) = (i64::from(a.0), i64::from(a.1));
+        let (tc, tr) = (i64::from(b.0), i64::from(b.1));
+        let (dx, dy) = ((tc - c) as f64, (tr - r) as f64);
+        let (sx, sy) = (dx.signum() as i64, dy.signum() as i64);
+        // From a cell centre the first boundary is half a cell away.
+        let (delta_x, delta_y) = (
+            if dx != 0.0 {
+                1.0 / dx.abs()
+            } else {
+                f64::INFINITY
+            },
+            if dy != 0.0 {
+                1.0 / dy.abs()
+            } else {
+                f64::INFINITY
+            },
+        );
+        let (mut tx, mut ty) = (0.5 * delta_x, 0.5 * delta_y);
+        if !free(c, r) {
+            return false;
+        }
+        while (c, r) != (tc, tr) {
+            if (tx - ty).abs() < CORNER_EPS {
+                if !free(c + sx, r) || !free(c, r + sy) {
+                    return false;
+                }
+                c += sx;
+                r += sy;
+                tx += delta_x;
+                ty += delta_y;
+            } else if tx < ty {
+                c += sx;
+                tx += delta_x;
+            } else {
+                r += sy;
+                ty += delta_y;
+            }
+            if !free(c, r) {
+                return false;
+            }
+        }
+        true
+    }
+}
+
+/// Whether the move from (c, r) by (dc, dr) stays clear: a diagonal step needs both cells
+/// beside it free, so a path never squeezes between two obstacles that touch at a corner.
+#[inline]
+fn step_clear(blocked: &[bool], w: usize, c: i64, r: i64, dc: i64, dr: i64) -> bool {
+    dc == 0
+        || dr == 0
+        || (!blocked[r as usize * w + (c + dc) as usize]
+            && !blocked[(r + dr) as usize * w + c as usize])
+}
+
+/// Breadth-first wavefront (Lee) over free cells, 8-connected, unit steps.
+fn wavefront(
+    blocked: &[bool],
+    w: usize,
+    h: usize,
+    from: usize,
+    dist: &mut Vec<u32>,
+    queue: &mut VecDeque<u32>,
+) {
+    dist.clear();
+    dist.resize(w * h, UNREACHED);
+    queue.clear();
+    dist[from] = 0;
+    queue.push_back(from as u32);
+    while let Some(i) = queue.pop_front() {
+        let i = i as usize;
+        let (c, r) = ((i % w) as i64, (i / w) as i64);
+        let next = dist[i] + 1;
+        for &(dc, dr) in &NEIGHBOURS {
+            let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+            if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                continue;
+            }
+            let j = nr as usize * w + nc as usize;
+            if !blocked[j]
+                && dist[j] == UNREACHED
+                && step_clear(blocked, w, c, r, i64::from(dc), i64::from(dr))
+            {
+                dist[j] = next;
+                queue.push_back(j as u32);
+            }
+        }
+    }
+}

@@ -1,0 +1,257 @@
+//! The diffusion planner against an exact shortest-path search written here (Dijkstra,
+//! 8-connected, no corner cutting) on random maps.
+
+use stereonav_pipeline::map::{FREE, OCCUPIED, OccupancyGrid};
+use stereonav_pipeline::plan::{PlanStatus, Planner, PlannerConfig};
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+const RES: f64 = 0.05;
+
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n
+    }
+}
+
+fn random_map(
+    rng: &mut Rng,
+    w: u32,
+    h: u32,
+    boxes: u32,
+) -> Result<OccupancyGrid, Box<dyn std::error::Error>> {
+    let mut g = OccupancyGrid::filled(RES, [0.0, 0.0], w, h, FREE)?;
+    for _ in 0..boxes {
+        let (bw, bh) = (
+            1 + rng.below(u64::from(w) / 4) as u32,
+            1 + rng.below(u64::from(h) / 4) as u32,
+        );
+        let (c0, r0) = (
+            rng.below(u64::from(w)) as u32,
+            rng.below(u64::from(h)) as u32,
+        );
+        for r in r0..(r0 + bh).min(h) {
+            for c in c0..(c0 + bw).min(w) {
+                g.set(c, r, OCCUPIED);
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// The test's own inflation: a cell is blocked when its centre lies within the radius of an
+/// occupied cell's centre.
+fn inflate(g: &OccupancyGrid, radius_m: f64) -> Vec<bool> {
+    let (w, h) = (g.width as i64, g.height as i64);
+    let rad = radius_m / g.resolution_m;
+    let mut out = vec![false; (w * h) as usize];
+    for r in 0..h {
+        for c in 0..w {
+            out[(r * w + c) as usize] = (0..h).any(|rr| {
+                (0..w).any(|cc| {
+                    g.get(cc as u32, rr as u32) >= 50
+                        && (((cc - c).pow(2) + (rr - r).pow(2)) as f64) <= rad * rad
+                })
+            });
+        }
+    }
+    out
+}
+
+/// Exact shortest path length in cells (1 per straight, √2 per diagonal step).
+fn dijkstra(blocked: &[bool], w: usize, h: usize, s: usize, t: usize) -> Option<f64> {
+    let mut dist = vec![f64::INFINITY; w * h];
+    let mut done = vec![false; w * h];
+    dist[s] = 0.0;
+    loop {
+        let mut best = None;
+        for i in 0..w * h {
+            if !done[i] && dist[i].is_finite() && best.is_none_or(|b: usize| dist[i] < dist[b]) {
+                best = Some(i);
+            }
+        }
+        let u = best?;
+        if u == t {
+            return Some(dist[u]);
+        }
+        done[u] = true;
+        let (c, r) = ((u % w) as i64, (u / w) as i64);
+        for dr in -1i64..=1 {
+            for dc in -1i64..=1 {
+                if dc == 0 && dr == 0 {
+                    continue;
+                }
+                let (nc, nr) = (c + dc, r + dr);
+                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    continue;
+                }
+                let j = nr as usize * w + nc as usize;
+                if blocked[j] {
+                    continue;
+                }
+                if dc != 0
+                    && dr != 0
+                    && (blocked[r as usize * w + nc as usize]
+                        || blocked[nr as usize * w + c as usize])
+                {
+                    continue;
+                }
+                let step = if dc != 0 && dr != 0 {
+                    std::f64::consts::SQRT_2
+                } else {
+                    1.0
+                };
+                if dist[u] + step < dist[j] {
+                    dist[j] = dist[u] + step;
+                }
+            }
+        }
+    }
+}
+
+/// Every point of every segment (sampled each 1/100 cell) is in a free cell.
+fn collision_free(blocked: &[bool], w: usize, pts: &[[f64; 2]]) -> bool {
+    pts.windows(2).all(|p| {
+        let n = ((p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]) / RES * 100.0)
+            .ceil()
+            .max(1.0) as usize;
+        (0..=n).all(|k| {
+            let t = k as f64 / n as f64;
+            let (x, y) = (
+                p[0][0] + t * (p[1][0] - p[0][0]),
+                p[0][1] + t * (p[1][1] - p[0][1]),
+            );
+            let (c, r) = ((x / RES).floor() as usize, (y / RES).floor() as usize);
+            !blocked[r * w + c]
+        })
+    })
+}
+
+#[test]
+fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> TestResult {
+    let mut rng = Rng(0x1234_5678_9abc_def1);
+    let config = PlannerConfig::default();
+    let mut planner = Planner::new(config.clone())?;
+    let (mut found, mut none, mut worst) = (0, 0, 0.0f64);
+    for _ in 0..60 {
+        let (w, h) = (40u32, 40u32);
+        let grid = random_map(&mut rng, w, h, 6)?;
+        let blocked = inflate(&grid, config.robot_radius_m);
+        let free: Vec<usize> = (0..(w * h) as usize).filter(|&i| !blocked[i]).collect();
+        if free.len() < 2 {
+            continue;
+        }
+        let s = free[rng.below(free.len() as u64) as usize];
+        let t = free[rng.below(free.len() as u64) as usize];
+        let centre = |i: usize| grid.centre_of((i % w as usize) as u32, (i / w as usize) as u32);
+        let plan = planner.plan(&grid, centre(s), centre(t))?;
+        assert_eq!(
+            planner.blocked(),
+            &blocked[..],
+            "inflation differs from the test's"
+        );
+        match dijkstra(&blocked, w as usize, h as usize, s, t) {
+            None => {
+                assert_eq!(plan.status, PlanStatus::NoPath);
+                none += 1;
+            }
+            Some(best) => {
+                assert_eq!(plan.status, PlanStatus::Found);
+                assert!(
+                    collision_free(&blocked, w as usize, &plan.waypoints_m),
+                    "{:?}",
+                    plan.waypoints_m
+                );
+                let ratio = if best > 0.0 {
+                    plan.length_m / (best * RES)
+                } else {
+                    1.0
+                };
+                worst = worst.max(ratio);
+                assert!(
+                    ratio <= 1.15,
+                    "path {} m vs shortest {} m",
+                    plan.length_m,
+                    best * RES
+                );
+                found += 1;
+            }
+        }
+    }
+    println!("found {found}, no path {none}, worst length ratio {worst:.3}");
+    assert!(
+        found > 20 && none > 0,
+        "the maps should give both answers: {found} found, {none} none"
+    );
+    Ok(())
+}
+
+#[test]
+fn statuses_for_blocked_and_outside_points() -> TestResult {
+    let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
+    g.set(20, 20, OCCUPIED);
+    let mut p = Planner::new(PlannerConfig::default())?;
+    let centre = g.centre_of(20, 20);
+    assert_eq!(
+        p.plan(&g, [0.1, -0.9], [5.0, 0.0])?.status,
+        PlanStatus::GoalOutside
+    );
+    assert_eq!(
+        p.plan(&g, centre, [0.1, -0.9])?.status,
+        PlanStatus::StartBlocked
+    );
+    assert_eq!(
+        p.plan(&g, [0.1, -0.9], centre)?.status,
+        PlanStatus::GoalBlocked
+    );
+    assert_eq!(
+        p.plan(&g, [-3.0, 0.0], [0.1, -0.9])?.status,
+        PlanStatus::StartBlocked
+    );
+    let ok = p.plan(&g, [0.1, -0.9], [1.9, 0.9])?;
+    assert_eq!(ok.status, PlanStatus::Found);
+    assert_eq!(ok.waypoints_m.first(), Some(&[0.1, -0.9]));
+    assert_eq!(ok.waypoints_m.last(), Some(&[1.9, 0.9]));
+    assert!(ok.iterations >= 3 * ok.lee_length_cells.unwrap_or(0));
+    assert!(p.plan(&g, [f64::NAN, 0.0], [1.0, 0.0]).is_err());
+    Ok(())
+}
+
+#[test]
+fn long_corridor_does_not_underflow() -> TestResult {
+    // A 3190-cell corridor: after 3·L iterations u at the start is about e^(−800), below
+    // even f64's smallest number (e^(−745)); only the rescaled field keeps it.
+    let (w, h) = (3200u32, 12u32);
+    let g = OccupancyGrid::filled(RES, [0.0, 0.0], w, h, FREE)?;
+    let mut p = Planner::new(PlannerConfig {
+        robot_radius_m: 0.0,
+        ..Default::default()
+    })?;
+    let start = g.centre_of(2, 6);
+    let goal = g.centre_of(3192, 6);
+    let plan = p.plan(&g, start, goal)?;
+    assert_eq!(plan.status, PlanStatus::Found);
+    let straight = (goal[0] - start[0]).hypot(goal[1] - start[1]);
+    assert!(
+        (plan.length_m - straight).abs() < 1e-9,
+        "{} vs {}",
+        plan.length_m,
+        straight
+    );
+    let (_, field) = p.last_field().ok_or("field")?;
+    let finite = field.iter().filter(|v| v.is_finite()).count();
+    assert!(
+        finite > field.len() * 9 / 10,
+        "field underflowed: {finite} of {}",
+        field.len()
+    );
+    Ok(())
+}
