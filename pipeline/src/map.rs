@@ -208,3 +208,109 @@ mod tests {
         Ok(())
     }
 }
+
+/// Configuration of [`MapBuilder`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapConfig {
+    /// Cell size, metres.
+    pub resolution_m: f64,
+    /// Extent ahead of the robot, metres.
+    pub range_m: f64,
+    /// Extent to each side, metres.
+    pub half_width_m: f64,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            resolution_m: 0.05,
+            range_m: 5.0,
+            half_width_m: 2.5,
+        }
+    }
+}
+
+/// Projects one frame's classified pixels onto an occupancy grid: floor pixels make their
+/// cell free, obstacle-cluster pixels make it occupied (negative obstacles where their rays
+/// meet the floor: the unsafe area), every other cell stays unknown (outside the view,
+/// behind obstacles, the blind zone at the robot's feet).
+#[derive(Debug)]
+pub struct MapBuilder {
+    grid: OccupancyGrid,
+}
+
+impl MapBuilder {
+    pub fn new(config: &MapConfig) -> Result<Self, MapError> {
+        for (field, v) in [
+            ("resolution_m", config.resolution_m),
+            ("range_m", config.range_m),
+            ("half_width_m", config.half_width_m),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(MapError::Invalid {
+                    field,
+                    value: v,
+                    expected: "a positive number of metres",
+                });
+            }
+        }
+        let width = (config.range_m / config.resolution_m).ceil() as u32;
+        let height = (2.0 * config.half_width_m / config.resolution_m).ceil() as u32;
+        Ok(Self {
+            grid: OccupancyGrid::filled(
+                config.resolution_m,
+                [0.0, -config.half_width_m],
+                width,
+                height,
+                UNKNOWN,
+            )?,
+        })
+    }
+
+    /// The grid of the last frame.
+    pub fn grid(&self) -> &OccupancyGrid {
+        &self.grid
+    }
+
+    /// Builds the grid from a frame's disparity, pixel labels and ground geometry.
+    pub fn build(
+        &mut self,
+        camera: &crate::camera::CameraModel,
+        frame: &crate::geometry::GroundFrame,
+        disparity: &crate::stereo::DisparityImage,
+        labels: &[u16],
+        negative: &[bool],
+    ) -> &OccupancyGrid {
+        use crate::segment::label;
+        self.grid.data.fill(UNKNOWN);
+        let w = camera.width;
+        for (i, &l) in labels.iter().enumerate() {
+            let (u, v) = ((i as u32 % w), (i as u32 / w));
+            let Some(d) = disparity.get(u, v) else {
+                continue;
+            };
+            let (uf, vf) = (f64::from(u), f64::from(v));
+            let point = if l >= label::CLUSTER_BASE
+                && negative
+                    .get(usize::from(l - label::CLUSTER_BASE))
+                    .copied()
+                    .unwrap_or(false)
+            {
+                frame.floor_point_of_ray(uf, vf)
+            } else {
+                Some(frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d))))
+            };
+            let Some(g) = point else { continue };
+            let Some((c, r)) = self.grid.cell_of(g[0], g[1]) else {
+                continue;
+            };
+            if l >= label::CLUSTER_BASE {
+                self.grid.set(c, r, OCCUPIED);
+            } else if l == label::FLOOR && self.grid.get(c, r) != OCCUPIED {
+                self.grid.set(c, r, FREE);
+            }
+        }
+        &self.grid
+    }
+}

@@ -33,6 +33,10 @@ pub enum PipelineError {
     },
     #[error("config: {0}")]
     Config(String),
+    #[error("map: {0}")]
+    Map(#[from] crate::map::MapError),
+    #[error("planner: {0}")]
+    Plan(#[from] crate::plan::PlanError),
 }
 
 /// The robot the pipeline plans for; it overrides the robot fields of the stage configs.
@@ -65,6 +69,8 @@ pub struct PipelineConfig {
     pub ground: GroundConfig,
     pub floor: FloorConfig,
     pub segment: SegmentConfig,
+    pub map: crate::map::MapConfig,
+    pub planner: crate::plan::PlannerConfig,
 }
 
 impl PipelineConfig {
@@ -86,6 +92,8 @@ pub struct StageTiming {
     pub ground_ms: f64,
     pub floor_ms: f64,
     pub segment_ms: f64,
+    pub map_ms: f64,
+    pub plan_ms: f64,
     pub total_ms: f64,
 }
 
@@ -97,6 +105,9 @@ pub struct Pipeline {
     ground: GroundCalibrator,
     floor: FloorClassifier,
     segment: Segmenter,
+    map: crate::map::MapBuilder,
+    planner: crate::plan::Planner,
+    negative: Vec<bool>,
     no_mount_labels: Vec<u16>,
 }
 
@@ -112,6 +123,13 @@ pub struct FrameOutput<'a> {
     pub gaps: &'a [TextureGap],
     /// Fraction of the image's pixels left as obstacle after floor suppression.
     pub floor_residual_fraction: f64,
+    /// The navigation map (when the floor is known).
+    pub map: Option<&'a crate::map::OccupancyGrid>,
+    /// The path to the goal, when one was asked for and the map exists.
+    pub path: Option<crate::plan::Plan>,
+    /// The planner's inflated obstacles (row-major over the map) and its diffusion window
+    /// with ln u, when a path was asked for.
+    pub planner: Option<&'a crate::plan::Planner>,
     pub timing: StageTiming,
 }
 
@@ -127,11 +145,16 @@ impl Pipeline {
         floor_cfg.robot_height_m = config.robot.height_m;
         let mut seg_cfg = config.segment.clone();
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
+        let mut plan_cfg = config.planner.clone();
+        plan_cfg.robot_radius_m = config.robot.diameter_m / 2.0;
         Ok(Self {
             stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
             ground: GroundCalibrator::new(config.ground.clone(), camera)?,
             floor: FloorClassifier::new(floor_cfg, camera)?,
             segment: Segmenter::new(seg_cfg, camera)?,
+            map: crate::map::MapBuilder::new(&config.map)?,
+            planner: crate::plan::Planner::new(plan_cfg)?,
+            negative: Vec::new(),
             no_mount_labels: vec![0; camera.width as usize * camera.height as usize],
             camera: camera.clone(),
         })
@@ -177,6 +200,17 @@ impl Pipeline {
         left: &GrayImage,
         right: &GrayImage,
     ) -> Result<FrameOutput<'_>, PipelineError> {
+        self.process_to(left, right, None)
+    }
+
+    /// Runs every stage on one rectified pair and plans from the robot (the ground-frame
+    /// origin) to `goal` (ground frame, metres) when one is given.
+    pub fn process_to(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        goal: Option<[f64; 2]>,
+    ) -> Result<FrameOutput<'_>, PipelineError> {
         self.check_images(left, right)?;
         let t0 = Instant::now();
         self.stereo.disparity_from_stereo(left, right)?;
@@ -214,6 +248,9 @@ impl Pipeline {
                 labels: &self.no_mount_labels,
                 gaps: &[],
                 floor_residual_fraction: 0.0,
+                map: None,
+                path: None,
+                planner: None,
                 timing,
             });
         };
@@ -227,9 +264,32 @@ impl Pipeline {
         self.segment
             .segment(disparity, self.floor.classes(), &model)?;
         let t4 = Instant::now();
+        self.negative.clear();
+        self.negative.extend(
+            self.segment
+                .clusters()
+                .iter()
+                .map(|k| k.kind == ClusterKind::Negative),
+        );
+        let frame = *model.frame();
+        let map = self.map.build(
+            &self.camera,
+            &frame,
+            disparity,
+            self.segment.labels(),
+            &self.negative,
+        );
+        let t5 = Instant::now();
+        let path = match goal {
+            Some(g) => Some(self.planner.plan(map, [0.0, 0.0], g)?),
+            None => None,
+        };
+        let t6 = Instant::now();
         timing.floor_ms = ms(t2, t3);
         timing.segment_ms = ms(t3, t4);
-        timing.total_ms = ms(t0, t4);
+        timing.map_ms = ms(t4, t5);
+        timing.plan_ms = ms(t5, t6);
+        timing.total_ms = ms(t0, t6);
         Ok(FrameOutput {
             disparity,
             calibration,
@@ -238,6 +298,9 @@ impl Pipeline {
             labels: self.segment.labels(),
             gaps: self.floor.gaps(),
             floor_residual_fraction: self.floor.obstacle_fraction(),
+            planner: path.as_ref().map(|_| &self.planner),
+            map: Some(map),
+            path,
             timing,
         })
     }
@@ -295,6 +358,12 @@ pub struct WarningReport {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct FrameReport {
     pub calibration: CalibrationReport,
+    /// The navigation map in GRID.json's form.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map: Option<crate::map::OccupancyGrid>,
+    /// The path to `--goal` in PATH.json's form.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path: Option<crate::plan::Plan>,
     pub clusters: Vec<ClusterReport>,
     pub warnings: Vec<WarningReport>,
     pub floor_residual_fraction: f64,
@@ -367,6 +436,8 @@ impl FrameOutput<'_> {
         }
         FrameReport {
             calibration,
+            map: self.map.cloned(),
+            path: self.path.clone(),
             clusters,
             warnings,
             floor_residual_fraction: self.floor_residual_fraction,

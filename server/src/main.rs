@@ -11,6 +11,8 @@ use clap::{Args, Parser, Subcommand};
 use std::path::{Path, PathBuf};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::{GrayImage, PngPixels, decode_png, encode_png};
+use stereonav_pipeline::map::OccupancyGrid;
+use stereonav_pipeline::plan::{Planner, PlannerConfig};
 use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
 
 #[derive(Debug, Parser)]
@@ -43,7 +45,7 @@ enum Command {
     Process {
         #[command(flatten)]
         pair: PairArgs,
-        /// Goal X,Y in the ground frame, metres (planning arrives with the planner).
+        /// Goal X,Y in the ground frame, metres: plan from the robot (the origin) to it.
         #[arg(long, value_parser = parse_xy)]
         goal: Option<[f64; 2]>,
         /// Write RESULT.json here instead of stdout.
@@ -79,6 +81,22 @@ enum Command {
         n: u32,
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Plan a path on an occupancy grid (GRID.json) and print PATH.json.
+    Plan {
+        #[arg(long)]
+        grid: PathBuf,
+        /// Start X,Y in the grid's frame, metres.
+        #[arg(long, value_parser = parse_xy)]
+        start: [f64; 2],
+        /// Goal X,Y in the grid's frame, metres.
+        #[arg(long, value_parser = parse_xy)]
+        goal: [f64; 2],
+        /// Robot radius, metres (default 0.205, the Nomad Scout).
+        #[arg(long)]
+        robot_radius: Option<f64>,
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Render the built-in room, run the pipeline and write a picture.
     Demo {
@@ -158,6 +176,13 @@ fn run(cli: Cli) -> Result<()> {
             config,
         } => disparity(&pair, &out, repeat, config.as_deref()),
         Command::Bench { pair, n, config } => bench(&pair, n, config.as_deref()),
+        Command::Plan {
+            grid,
+            start,
+            goal,
+            robot_radius,
+            out,
+        } => plan(&grid, start, goal, robot_radius, out.as_deref()),
         Command::Demo { out_dir, scene } => demo(&out_dir, scene.as_deref()),
     }
 }
@@ -239,7 +264,7 @@ fn process(
     let config = load_config(config)?;
     let (camera, left, right) = load_pair(pair)?;
     let mut pipeline = Pipeline::new(&camera, &config)?;
-    let frame = pipeline.process(&left, &right)?;
+    let frame = pipeline.process_to(&left, &right, goal)?;
     let report = frame.report();
     if let Some(path) = labels {
         write_png(
@@ -253,17 +278,27 @@ fn process(
         let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config));
         write_png(path, p.width, p.height, PngPixels::Rgb8(&p.pixels))?;
     }
-    let mut value = serde_json::to_value(&report)?;
-    if let Some([x, y]) = goal {
-        // The planner is not built yet: say so in the result rather than invent a path.
-        if let Some(w) = value.get_mut("warnings").and_then(|w| w.as_array_mut()) {
-            w.push(serde_json::json!({
-                "kind": "planner_unavailable",
-                "message": format!("goal ({x}, {y}) m received; path planning is not part of this build yet"),
-            }));
-        }
+    write_json(&serde_json::to_value(&report)?, out)
+}
+
+fn plan(
+    grid_path: &Path,
+    start: [f64; 2],
+    goal: [f64; 2],
+    robot_radius: Option<f64>,
+    out: Option<&Path>,
+) -> Result<()> {
+    let text = std::fs::read_to_string(grid_path)
+        .with_context(|| format!("cannot read grid {}", grid_path.display()))?;
+    let grid = OccupancyGrid::from_json(&text)
+        .with_context(|| format!("{} is not a valid grid", grid_path.display()))?;
+    let mut config = PlannerConfig::default();
+    if let Some(r) = robot_radius {
+        config.robot_radius_m = r;
     }
-    write_json(&value, out)
+    let mut planner = Planner::new(config)?;
+    let plan = planner.plan(&grid, start, goal)?;
+    write_json(&serde_json::to_value(&plan)?, out)
 }
 
 fn pipeline_range(camera: &CameraModel, config: &PipelineConfig) -> u32 {
@@ -315,7 +350,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         "median",
         "max"
     );
-    let stages: [(&str, StageField); 10] = [
+    let stages: [(&str, StageField); 11] = [
         ("stereo", |t| t.stereo_ms),
         ("  census", |t| t.census_ms),
         ("  cost", |t| t.cost_ms),
@@ -325,6 +360,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         ("ground", |t| t.ground_ms),
         ("floor", |t| t.floor_ms),
         ("segment", |t| t.segment_ms),
+        ("map", |t| t.map_ms),
         ("total", |t| t.total_ms),
     ];
     for (name, f) in stages {
@@ -349,6 +385,9 @@ fn rayon_threads() -> usize {
         .map(|n| n.get())
         .unwrap_or(1)
 }
+
+/// The demo's goal in the robot's ground frame: behind the right-hand box.
+const DEMO_GOAL_M: [f64; 2] = [3.2, -1.0];
 
 fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
     let scene = match scene_path {
@@ -380,7 +419,7 @@ fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
         serde_json::to_string_pretty(&stereonav_pipeline::camera::CameraJson::from(&camera))?;
     std::fs::write(out_dir.join("camera.json"), camera_json + "\n")?;
     let mut pipeline = Pipeline::new(&camera, &PipelineConfig::default())?;
-    let frame = pipeline.process(&rendered.left, &rendered.right)?;
+    let frame = pipeline.process_to(&rendered.left, &rendered.right, Some(DEMO_GOAL_M))?;
     let report: FrameReport = frame.report();
     let picture = picture::demo_picture(&rendered.left, &frame, camera.disparity_range());
     let picture_path = out_dir.join("demo.png");

@@ -45,7 +45,8 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
     assert!(text.contains("calibration: pitch 20.0"), "{text}");
     let png = std::fs::read(dir.join("demo.png"))?;
     let img = stereonav_pipeline::image::decode_png(&png, "demo.png")?;
-    assert_eq!((img.width(), img.height()), (1280, 960));
+    // Three columns: camera panels and the map with the diffusion field and path.
+    assert_eq!((img.width(), img.height()), (1920, 960));
     let result: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("result.json"))?)?;
     let clusters = result["clusters"].as_array().ok_or("clusters")?;
@@ -200,5 +201,66 @@ fn bench_prints_per_stage_statistics() -> TestResult {
     for stage in ["stereo", "census", "ground", "floor", "segment", "total"] {
         assert!(text.contains(stage), "{stage} missing in {text}");
     }
+    Ok(())
+}
+
+#[test]
+fn plan_answers_path_json_and_process_plans_to_the_goal() -> TestResult {
+    let dir = tmp("plan")?;
+    // A 2 m × 2 m room at 5 cm with a wall across the middle that leaves a gap at the top.
+    let (w, h) = (40usize, 40usize);
+    let mut data = vec![0i64; w * h];
+    for r in 0..30 {
+        data[r * w + 20] = 100;
+    }
+    let grid = serde_json::json!({"resolution_m": 0.05, "origin_m": [0.0, 0.0], "width": w, "height": h, "data": data});
+    std::fs::write(dir.join("grid.json"), grid.to_string())?;
+    let out = bin()
+        .args(["plan", "--grid"])
+        .arg(dir.join("grid.json"))
+        .args([
+            "--start",
+            "0.3,0.3",
+            "--goal",
+            "1.7,0.3",
+            "--robot-radius",
+            "0.1",
+        ])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    assert_eq!(plan["status"], "found");
+    let pts = plan["waypoints_m"].as_array().ok_or("waypoints")?;
+    // Around the wall's end at y = 1.5 m: some waypoint is above it.
+    assert!(
+        pts.iter().any(|p| p[1].as_f64().unwrap_or(0.0) > 1.5),
+        "{pts:?}"
+    );
+    assert!(plan["length_m"].as_f64().unwrap_or(0.0) > 2.8);
+    for key in ["lee_length_cells", "iterations", "timing_ms"] {
+        assert!(!plan[key].is_null(), "{key}");
+    }
+    // Blocked and outside answers, and a malformed grid is exit 2.
+    let out = bin()
+        .args(["plan", "--grid"])
+        .arg(dir.join("grid.json"))
+        .args(["--start", "0.3,0.3", "--goal", "9,9"])
+        .output()?;
+    assert!(String::from_utf8(out.stdout)?.contains("goal_outside"));
+    std::fs::write(
+        dir.join("bad.json"),
+        r#"{"resolution_m":0.05,"origin_m":[0,0],"width":3,"height":3,"data":[0]}"#,
+    )?;
+    let out = bin()
+        .args(["plan", "--grid"])
+        .arg(dir.join("bad.json"))
+        .args(["--start", "0,0", "--goal", "0.1,0.1"])
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8(out.stderr)?.contains("bad.json"));
     Ok(())
 }
