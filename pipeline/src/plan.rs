@@ -127,6 +127,10 @@ pub struct Planner {
     queue: VecDeque<u32>,
     field: Vec<f64>,
     next: Vec<f64>,
+    /// Wavefront distance to the goal over the padded window.
+    dist: Vec<i32>,
+    /// Cells the diffusion updates (reachable, not the goal).
+    active: Vec<bool>,
     last_field: Vec<f64>,
     last_window: Option<Window>,
 }
@@ -376,77 +380,97 @@ impl Planner {
         use rayon::prelude::*;
         let ww = win.width();
         let wh = (win.r1 - win.r0) as usize;
-        let n = ww * wh;
+        // Padded by one cell on every side (zero field, never updated): the stencil needs
+        // no bounds checks.
+        let pw = ww + 2;
+        let n = pw * (wh + 2);
         let c = &self.config;
         // Decay rate of the transient front after K = F·L iterations, plus the steady decay.
         let beta = 1.0 / (2.0 * STEP_VARIANCE * c.iteration_factor)
             + (c.decay * 9.0 / STEP_VARIANCE).sqrt();
-        let factor = [(-beta).exp(), 1.0, beta.exp()];
+        let (up, down) = (beta.exp() - 1.0, (-beta).exp() - 1.0);
         let a = 1.0 / 9.0;
         let b = c.decay;
-        // Wavefront distance to the goal inside the window; UNREACHED outside the free set.
-        let dist: Vec<u32> = (0..n)
-            .map(|k| {
-                let (x, y) = (win.c0 as usize + k % ww, win.r0 as usize + k / ww);
-                self.from_goal[y * w + x]
-            })
-            .collect();
-        let goal_local = {
-            let (gx, gy) = (goal % w - win.c0 as usize, goal / w - win.r0 as usize);
-            gy * ww + gx
-        };
+        // Wavefront distance to the goal; the field of unreachable cells stays 0.
+        self.dist.clear();
+        self.dist.resize(n, i32::MAX / 2);
+        self.active.clear();
+        self.active.resize(n, false);
         self.field.clear();
         self.field.resize(n, 0.0);
         self.next.clear();
         self.next.resize(n, 0.0);
+        for y in 0..wh {
+            for x in 0..ww {
+                let d = self.from_goal[(win.r0 as usize + y) * w + win.c0 as usize + x];
+                let k = (y + 1) * pw + x + 1;
+                if d != UNREACHED {
+                    self.dist[k] = d as i32;
+                    self.active[k] = true;
+                }
+            }
+        }
+        let goal_local = (goal / w - win.r0 as usize + 1) * pw + (goal % w - win.c0 as usize + 1);
+        self.active[goal_local] = false;
         self.field[goal_local] = 1.0;
+        self.next[goal_local] = 1.0;
+        let (dist, active) = (&self.dist, &self.active);
         for _ in 0..iterations {
             let field = &self.field;
-            let dist = &dist;
-            self.next
-                .par_chunks_mut(ww)
+            self.next[pw..n - pw]
+                .par_chunks_mut(pw)
                 .enumerate()
                 .for_each(|(y, out)| {
-                    for (x, o) in out.iter_mut().enumerate() {
-                        let k = y * ww + x;
-                        let dk = dist[k];
-                        if dk == UNREACHED {
-                            *o = 0.0;
+                    let y = y + 1;
+                    let rows =
+                        |v: usize| (&field[v * pw..(v + 1) * pw], &dist[v * pw..(v + 1) * pw]);
+                    let ((fu, du), (fm, dm), (fd, dd)) = (rows(y - 1), rows(y), rows(y + 1));
+                    let act = &active[y * pw..(y + 1) * pw];
+                    for x in 1..=ww {
+                        if !act[x] {
+                            out[x] = fm[x];
                             continue;
                         }
-                        if k == goal_local {
-                            *o = 1.0;
-                            continue;
-                        }
-                        let mut sum = field[k];
-                        for &(dx, dy) in &NEIGHBOURS {
-                            let (nx, ny) = (x as i64 + i64::from(dx), y as i64 + i64::from(dy));
-                            if nx < 0 || ny < 0 || nx >= ww as i64 || ny >= wh as i64 {
-                                continue;
+                        let dk = dm[x];
+                        // u_j = v_j e^(−β D_j); in v_k's scale a neighbour weighs e^(β (D_k − D_j)),
+                        // one of e^(−β), 1, e^(β) since wavefront neighbours differ by ≤ 1.
+                        let wgt = |dj: i32| {
+                            1.0 + if dk > dj {
+                                up
+                            } else if dk < dj {
+                                down
+                            } else {
+                                0.0
                             }
-                            let j = ny as usize * ww + nx as usize;
-                            let dj = dist[j];
-                            if dj == UNREACHED {
-                                continue;
-                            }
-                            // u_j = v_j e^(−β D_j); in v_k's scale: v_j e^(β (D_k − D_j)).
-                            let diff = (i64::from(dk) - i64::from(dj)).clamp(-1, 1);
-                            sum += field[j] * factor[(diff + 1) as usize];
-                        }
-                        *o = (a * sum - b * field[k]).max(0.0);
+                        };
+                        let sum = fm[x]
+                            + fm[x - 1] * wgt(dm[x - 1])
+                            + fm[x + 1] * wgt(dm[x + 1])
+                            + fu[x - 1] * wgt(du[x - 1])
+                            + fu[x] * wgt(du[x])
+                            + fu[x + 1] * wgt(du[x + 1])
+                            + fd[x - 1] * wgt(dd[x - 1])
+                            + fd[x] * wgt(dd[x])
+                            + fd[x + 1] * wgt(dd[x + 1]);
+                        out[x] = (a * sum - b * fm[x]).max(0.0);
                     }
                 });
             std::mem::swap(&mut self.field, &mut self.next);
         }
+        // ln u over the window (unpadded), −∞ where u = 0.
         self.last_field.clear();
-        self.last_field
-            .extend(self.field.iter().zip(&dist).map(|(&v, &d)| {
-                if v > 0.0 && d != UNREACHED {
-                    v.ln() - beta * f64::from(d)
+        for y in 0..wh {
+            for x in 0..ww {
+                let k = (y + 1) * pw + x + 1;
+                let v = self.field[k];
+                let reachable = self.active[k] || k == goal_local;
+                self.last_field.push(if v > 0.0 && reachable {
+                    v.ln() - beta * f64::from(self.dist[k])
                 } else {
                     f64::NEG_INFINITY
-                }
-            }));
+                });
+            }
+        }
         self.last_window = Some(win);
     }
 
