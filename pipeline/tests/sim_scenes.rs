@@ -374,3 +374,33 @@ fn too_few_floor_points_is_reported_not_an_error() -> TestResult {
     assert_eq!(report.calibration.pitch_deg, Some(s.mount.pitch_deg));
     Ok(())
 }
+
+#[test]
+fn map_marks_obstacles_floor_and_unseen_cells() -> TestResult {
+    use stereonav_pipeline::map::{FREE, OCCUPIED, UNKNOWN};
+    let mut s = scenes::empty_floor();
+    s.boxes = vec![box_at(1.5, 0.0, [0.3, 0.3, 0.4])];
+    s.drops = vec![DropSpec {
+        min: [2.5, 0.6],
+        max: [3.5, 1.4],
+        depth: 0.2,
+    }];
+    let r = render(&s)?;
+    let mut p = Pipeline::new(&s.camera_model()?, &PipelineConfig::default())?;
+    let frame = p.process_to(&r.left, &r.right, Some([2.5, -0.6]))?;
+    let map = frame.map.ok_or("map")?;
+    let at = |x: f64, y: f64| map.cell_of(x, y).map(|(c, r)| map.get(c, r));
+    // The box's front face and the floor before it.
+    assert_eq!(at(1.36, 0.0), Some(OCCUPIED));
+    assert_eq!(at(1.0, 0.0), Some(FREE));
+    // Right behind the box: hidden by it.
+    assert_eq!(at(2.2, 0.0), Some(UNKNOWN));
+    // Outside the field of view (hard left, close by) and at the robot's feet.
+    assert_eq!(at(0.6, 2.0), Some(UNKNOWN));
+    assert_eq!(at(0.1, 0.0), Some(UNKNOWN));
+    // The hole: its unsafe floor area is occupied.
+    assert_eq!(at(2.6, 1.0), Some(OCCUPIED));
+    let path = frame.path.ok_or("path")?;
+    assert_eq!(path.status, stereonav_pipeline::plan::PlanStatus::Found);
+    Ok(())
+}
