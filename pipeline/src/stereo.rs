@@ -220,6 +220,8 @@ struct SweepState {
     right: Vec<i32>,
     /// Left winners of the row, packed.
     winners: Vec<i32>,
+    /// One pixel's costs, for the masked second-best search.
+    scratch: Vec<i16>,
     /// 0, 1, …, D − 1.
     iota: Vec<i32>,
 }
@@ -239,6 +241,7 @@ impl SweepState {
             total: vec![0; width * d],
             right: vec![0; width],
             winners: vec![0; width],
+            scratch: vec![0; d],
             iota: (0..d as i32).collect(),
         }
     }
@@ -848,7 +851,15 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(p, &st.total, &mut st.right, &mut st.winners, &st.iota, out);
+        select_row(
+            p,
+            &st.total,
+            &mut st.right,
+            &mut st.winners,
+            &st.iota,
+            &mut st.scratch,
+            out,
+        );
     }
 }
 
@@ -859,6 +870,7 @@ fn select_row(
     right: &mut [i32],
     winners: &mut [i32],
     iota: &[i32],
+    scratch: &mut [i16],
     out: &mut [f32],
 ) {
     let d = p.d;
@@ -886,18 +898,28 @@ fn select_row(
         let s = &total[x * d..x * d + reach];
         let best = packed >> DISPARITY_BITS;
         let bd = (packed & DISPARITY_MASK) as usize;
-        // Second best away from the winner's neighbours.
-        let below = s[..bd.saturating_sub(1)]
-            .iter()
-            .copied()
-            .fold(i16::MAX, i16::min);
-        let above = s
-            .get(bd + 2..)
-            .unwrap_or(&[])
-            .iter()
-            .copied()
-            .fold(i16::MAX, i16::min);
-        let second = i32::from(below.min(above));
+        // Second best away from the winner's neighbours: the costs with the winner and its
+        // neighbours masked out, one full-length minimum (a fixed trip count vectorises; two
+        // slices of data-dependent length leave scalar remainders).
+        let second = if reach == d {
+            scratch.copy_from_slice(s);
+            for k in bd.saturating_sub(1)..(bd + 2).min(d) {
+                scratch[k] = i16::MAX;
+            }
+            i32::from(scratch.iter().copied().fold(i16::MAX, i16::min))
+        } else {
+            let below = s[..bd.saturating_sub(1)]
+                .iter()
+                .copied()
+                .fold(i16::MAX, i16::min);
+            let above = s
+                .get(bd + 2..)
+                .unwrap_or(&[])
+                .iter()
+                .copied()
+                .fold(i16::MAX, i16::min);
+            i32::from(below.min(above))
+        };
         if second * 100 <= best * (100 + u) {
             *o = INVALID_DISPARITY;
             continue;
