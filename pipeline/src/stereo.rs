@@ -903,9 +903,7 @@ fn select_row(
         // slices of data-dependent length leave scalar remainders).
         let second = if reach == d {
             scratch.copy_from_slice(s);
-            for k in bd.saturating_sub(1)..(bd + 2).min(d) {
-                scratch[k] = i16::MAX;
-            }
+            scratch[bd.saturating_sub(1)..(bd + 2).min(d)].fill(i16::MAX);
             i32::from(scratch.iter().copied().fold(i16::MAX, i16::min))
         } else {
             let below = s[..bd.saturating_sub(1)]
