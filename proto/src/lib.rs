@@ -1,0 +1,307 @@
+//! stereonav's protobuf messages and gRPC services (`proto/stereonav.proto`), and the
+//! conversions between them and the pipeline's types. Every missing or out-of-range field is
+//! a [`ProtoError`] naming it.
+
+use stereonav_pipeline::camera::{CameraModel, Mount};
+use stereonav_pipeline::image::{GrayImage, decode_png};
+use stereonav_pipeline::pipeline::{ClusterReport, FrameReport};
+use stereonav_pipeline::plan::{Plan, PlanStatus};
+use stereonav_pipeline::segment::ClusterKind;
+
+/// The generated messages and services.
+#[allow(clippy::all, missing_debug_implementations)]
+pub mod pb {
+    tonic::include_proto!("stereonav.v1");
+}
+
+/// Largest image side accepted, pixels.
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+
+/// Errors of decoding wire messages into pipeline types.
+#[derive(Debug, thiserror::Error)]
+pub enum ProtoError {
+    #[error("field {0} is missing")]
+    Missing(&'static str),
+    #[error("field {field} = {value} is out of range: {expected}")]
+    OutOfRange {
+        field: &'static str,
+        value: String,
+        expected: &'static str,
+    },
+    #[error("camera: {0}")]
+    Camera(#[from] stereonav_pipeline::camera::CameraError),
+    #[error("image: {0}")]
+    Image(#[from] stereonav_pipeline::image::ImageError),
+}
+
+impl TryFrom<&pb::Camera> for CameraModel {
+    type Error = ProtoError;
+
+    fn try_from(c: &pb::Camera) -> Result<Self, ProtoError> {
+        let cam = CameraModel {
+            width: c.width,
+            height: c.height,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            baseline_m: c.baseline_m,
+            doffs_px: c.doffs_px,
+            max_disparity: (c.max_disparity > 0).then_some(c.max_disparity),
+            mount: c
+                .mount
+                .as_ref()
+                .map(|m| Mount::from_degrees(m.pitch_deg, m.height_m, m.roll_deg)),
+        };
+        cam.validate()?;
+        Ok(cam)
+    }
+}
+
+impl From<&CameraModel> for pb::Camera {
+    fn from(c: &CameraModel) -> Self {
+        pb::Camera {
+            width: c.width,
+            height: c.height,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            baseline_m: c.baseline_m,
+            doffs_px: c.doffs_px,
+            max_disparity: c.max_disparity.unwrap_or(0),
+            mount: c.mount.map(|m| pb::Mount {
+                pitch_deg: m.pitch_rad.to_degrees(),
+                height_m: m.height_m,
+                roll_deg: m.roll_rad.to_degrees(),
+            }),
+        }
+    }
+}
+
+/// Decodes a wire image (raw mono8/rgb8 with stride, or PNG bytes) to grey; `what` names it
+/// in errors ("left", "right").
+pub fn decode_image(img: Option<&pb::Image>, what: &'static str) -> Result<GrayImage, ProtoError> {
+    let data = img.and_then(|i| i.data.as_ref()).ok_or(ProtoError::Missing(what))?;
+    match data {
+        pb::image::Data::Png(bytes) => Ok(decode_png(bytes, what)?),
+        pb::image::Data::Raw(raw) => {
+            let (w, h) = (raw.width, raw.height);
+            for (field, v) in [("width", w), ("height", h)] {
+                if v == 0 || v > MAX_IMAGE_SIDE {
+                    return Err(ProtoError::OutOfRange {
+                        field,
+                        value: v.to_string(),
+                        expected: "1 to 8192 pixels",
+                    });
+                }
+            }
+            let bpp = match pb::PixelFormat::try_from(raw.format) {
+                Ok(pb::PixelFormat::Mono8) => 1usize,
+                Ok(pb::PixelFormat::Rgb8) => 3,
+                _ => {
+                    return Err(ProtoError::OutOfRange {
+                        field: "format",
+                        value: raw.format.to_string(),
+                        expected: "PIXEL_FORMAT_MONO8 or PIXEL_FORMAT_RGB8",
+                    });
+                }
+            };
+            let row = w as usize * bpp;
+            let stride = if raw.stride == 0 { row } else { raw.stride as usize };
+            if stride < row {
+                return Err(ProtoError::OutOfRange {
+                    field: "stride",
+                    value: stride.to_string(),
+                    expected: "at least width × bytes per pixel",
+                });
+            }
+            let needed = stride * (h as usize - 1) + row;
+            if raw.data.len() < needed {
+                return Err(ProtoError::OutOfRange {
+                    field: "data",
+                    value: format!("{} bytes", raw.data.len()),
+                    expected: "stride × (height − 1) + width × bytes per pixel bytes",
+                });
+            }
+            let mut px = Vec::with_capacity(w as usize * h as usize);
+            for y in 0..h as usize {
+                let line = &raw.data[y * stride..y * stride + row];
+                if bpp == 1 {
+                    px.extend(line.iter().map(|&g| u16::from(g) * 257));
+                } else {
+                    px.extend(line.chunks_exact(3).map(|p| {
+                        let l = (u32::from(p[0]) * 299 + u32::from(p[1]) * 587 + u32::from(p[2]) * 114 + 500) / 1000;
+                        l as u16 * 257
+                    }));
+                }
+            }
+            Ok(GrayImage::from_vec(w, h, px)?)
+        }
+    }
+}
+
+/// A mono8 wire image of a grey image (its high bytes).
+pub fn raw_mono8(img: &GrayImage) -> pb::Image {
+    pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: img.width(),
+            height: img.height(),
+            stride: img.width(),
+            format: pb::PixelFormat::Mono8 as i32,
+            data: img.to_u8(),
+        })),
+    }
+}
+
+/// A goal point, checked finite.
+pub fn decode_goal(p: Option<&pb::Point2>) -> Result<Option<[f64; 2]>, ProtoError> {
+    match p {
+        None => Ok(None),
+        Some(p) if p.x.is_finite() && p.y.is_finite() => Ok(Some([p.x, p.y])),
+        Some(p) => Err(ProtoError::OutOfRange {
+            field: "goal",
+            value: format!("({}, {})", p.x, p.y),
+            expected: "a finite point in metres",
+        }),
+    }
+}
+
+fn point2(p: [f64; 2]) -> pb::Point2 {
+    pb::Point2 { x: p[0], y: p[1] }
+}
+
+fn vec3(p: [f64; 3]) -> pb::Vec3 {
+    pb::Vec3 { x: p[0], y: p[1], z: p[2] }
+}
+
+fn cluster(k: &ClusterReport) -> pb::Cluster {
+    pb::Cluster {
+        id: k.id,
+        kind: match k.kind {
+            ClusterKind::Positive => pb::ClusterKind::Positive,
+            ClusterKind::Negative => pb::ClusterKind::Negative,
+        } as i32,
+        centroid_m: Some(vec3(k.centroid_m)),
+        min_m: Some(vec3(k.min_m)),
+        max_m: Some(vec3(k.max_m)),
+        nearest_m: k.nearest_m,
+        pixels: k.pixels,
+        bbox_px: k.bbox_px.to_vec(),
+        disparity_min: k.disparity_range[0],
+        disparity_max: k.disparity_range[1],
+        unsafe_min_m: k.unsafe_min_m.map(point2),
+        unsafe_max_m: k.unsafe_max_m.map(point2),
+    }
+}
+
+fn path(p: &Plan) -> pb::Path {
+    pb::Path {
+        status: match p.status {
+            PlanStatus::Found => pb::PathStatus::Found,
+            PlanStatus::NoPath => pb::PathStatus::NoPath,
+            PlanStatus::StartBlocked => pb::PathStatus::StartBlocked,
+            PlanStatus::GoalBlocked => pb::PathStatus::GoalBlocked,
+            PlanStatus::GoalOutside => pb::PathStatus::GoalOutside,
+        } as i32,
+        waypoints_m: p.waypoints_m.iter().copied().map(point2).collect(),
+        length_m: p.length_m,
+        lee_length_cells: p.lee_length_cells.unwrap_or(0),
+        iterations: p.iterations,
+    }
+}
+
+/// The calibration part of a report.
+pub fn calibration(c: &stereonav_pipeline::pipeline::CalibrationReport) -> pb::Calibration {
+    pb::Calibration {
+        has_mount: c.pitch_deg.is_some(),
+        pitch_deg: c.pitch_deg.unwrap_or(0.0),
+        height_m: c.height_m.unwrap_or(0.0),
+        roll_deg: c.roll_deg.unwrap_or(0.0),
+        accepted: c.accepted,
+        inliers: c.inliers as u32,
+        reason: c.reason.clone().unwrap_or_default(),
+    }
+}
+
+impl From<&FrameReport> for pb::FrameResult {
+    fn from(r: &FrameReport) -> Self {
+        let t = &r.timing_ms;
+        let timing = [
+            ("stereo", t.stereo_ms),
+            ("census", t.census_ms),
+            ("cost", t.cost_ms),
+            ("aggregate", t.aggregate_ms),
+            ("texture", t.texture_ms),
+            ("speckle", t.speckle_ms),
+            ("ground", t.ground_ms),
+            ("floor", t.floor_ms),
+            ("segment", t.segment_ms),
+            ("map", t.map_ms),
+            ("plan", t.plan_ms),
+            ("total", t.total_ms),
+        ];
+        pb::FrameResult {
+            robot_id: String::new(),
+            sequence: 0,
+            capture_time_ns: 0,
+            calibration: Some(calibration(&r.calibration)),
+            clusters: r.clusters.iter().map(cluster).collect(),
+            warnings: r
+                .warnings
+                .iter()
+                .map(|w| pb::Warning {
+                    kind: w.kind.clone(),
+                    bbox_px: w.bbox_px.map(|b| b.to_vec()).unwrap_or_default(),
+                    message: w.message.clone(),
+                })
+                .collect(),
+            floor_residual_fraction: r.floor_residual_fraction,
+            map: r.map.as_ref().map(|g| pb::OccupancyGrid {
+                resolution_m: g.resolution_m,
+                origin_m: Some(point2(g.origin_m)),
+                width: g.width,
+                height: g.height,
+                data: g.data.iter().map(|&v| v as u8).collect(),
+            }),
+            path: r.path.as_ref().map(path),
+            timing_ms: timing.iter().map(|&(k, v)| (k.to_owned(), v)).collect(),
+            dropped_frames: 0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raw_images_with_stride_and_errors() -> Result<(), ProtoError> {
+        let raw = pb::RawImage {
+            width: 2,
+            height: 2,
+            stride: 4,
+            format: pb::PixelFormat::Mono8 as i32,
+            data: vec![10, 20, 0, 0, 30, 40],
+        };
+        let img = pb::Image { data: Some(pb::image::Data::Raw(raw.clone())) };
+        let g = decode_image(Some(&img), "left")?;
+        assert_eq!(g.pixels(), &[10 * 257, 20 * 257, 30 * 257, 40 * 257]);
+        let short = pb::Image { data: Some(pb::image::Data::Raw(pb::RawImage { data: vec![1, 2, 3], ..raw.clone() })) };
+        assert!(decode_image(Some(&short), "left").is_err());
+        let bad = pb::Image { data: Some(pb::image::Data::Raw(pb::RawImage { format: 0, ..raw })) };
+        let err = decode_image(Some(&bad), "right").expect_err("format");
+        assert!(err.to_string().contains("format"), "{err}");
+        assert!(matches!(decode_image(None, "left"), Err(ProtoError::Missing("left"))));
+        Ok(())
+    }
+
+    #[test]
+    fn camera_round_trip_and_nan() {
+        let cam = pb::Camera { width: 640, height: 480, fx: 450.0, fy: 450.0, cx: 320.0, cy: 240.0, baseline_m: 0.075, ..Default::default() };
+        let model = CameraModel::try_from(&cam).expect("valid camera");
+        assert_eq!(pb::Camera::from(&model), cam);
+        let nan = pb::Camera { fx: f64::NAN, ..cam };
+        assert!(CameraModel::try_from(&nan).is_err());
+    }
+}
