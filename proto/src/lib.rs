@@ -82,7 +82,9 @@ impl From<&CameraModel> for pb::Camera {
 /// Decodes a wire image (raw mono8/rgb8 with stride, or PNG bytes) to grey; `what` names it
 /// in errors ("left", "right").
 pub fn decode_image(img: Option<&pb::Image>, what: &'static str) -> Result<GrayImage, ProtoError> {
-    let data = img.and_then(|i| i.data.as_ref()).ok_or(ProtoError::Missing(what))?;
+    let data = img
+        .and_then(|i| i.data.as_ref())
+        .ok_or(ProtoError::Missing(what))?;
     match data {
         pb::image::Data::Png(bytes) => Ok(decode_png(bytes, what)?),
         pb::image::Data::Raw(raw) => {
@@ -108,7 +110,11 @@ pub fn decode_image(img: Option<&pb::Image>, what: &'static str) -> Result<GrayI
                 }
             };
             let row = w as usize * bpp;
-            let stride = if raw.stride == 0 { row } else { raw.stride as usize };
+            let stride = if raw.stride == 0 {
+                row
+            } else {
+                raw.stride as usize
+            };
             if stride < row {
                 return Err(ProtoError::OutOfRange {
                     field: "stride",
@@ -131,7 +137,11 @@ pub fn decode_image(img: Option<&pb::Image>, what: &'static str) -> Result<GrayI
                     px.extend(line.iter().map(|&g| u16::from(g) * 257));
                 } else {
                     px.extend(line.chunks_exact(3).map(|p| {
-                        let l = (u32::from(p[0]) * 299 + u32::from(p[1]) * 587 + u32::from(p[2]) * 114 + 500) / 1000;
+                        let l = (u32::from(p[0]) * 299
+                            + u32::from(p[1]) * 587
+                            + u32::from(p[2]) * 114
+                            + 500)
+                            / 1000;
                         l as u16 * 257
                     }));
                 }
@@ -172,7 +182,11 @@ fn point2(p: [f64; 2]) -> pb::Point2 {
 }
 
 fn vec3(p: [f64; 3]) -> pb::Vec3 {
-    pb::Vec3 { x: p[0], y: p[1], z: p[2] }
+    pb::Vec3 {
+        x: p[0],
+        y: p[1],
+        z: p[2],
+    }
 }
 
 fn cluster(k: &ClusterReport) -> pb::Cluster {
@@ -284,24 +298,48 @@ mod tests {
             format: pb::PixelFormat::Mono8 as i32,
             data: vec![10, 20, 0, 0, 30, 40],
         };
-        let img = pb::Image { data: Some(pb::image::Data::Raw(raw.clone())) };
+        let img = pb::Image {
+            data: Some(pb::image::Data::Raw(raw.clone())),
+        };
         let g = decode_image(Some(&img), "left")?;
         assert_eq!(g.pixels(), &[10 * 257, 20 * 257, 30 * 257, 40 * 257]);
-        let short = pb::Image { data: Some(pb::image::Data::Raw(pb::RawImage { data: vec![1, 2, 3], ..raw.clone() })) };
+        let short = pb::Image {
+            data: Some(pb::image::Data::Raw(pb::RawImage {
+                data: vec![1, 2, 3],
+                ..raw.clone()
+            })),
+        };
         assert!(decode_image(Some(&short), "left").is_err());
-        let bad = pb::Image { data: Some(pb::image::Data::Raw(pb::RawImage { format: 0, ..raw })) };
+        let bad = pb::Image {
+            data: Some(pb::image::Data::Raw(pb::RawImage { format: 0, ..raw })),
+        };
         let err = decode_image(Some(&bad), "right").expect_err("format");
         assert!(err.to_string().contains("format"), "{err}");
-        assert!(matches!(decode_image(None, "left"), Err(ProtoError::Missing("left"))));
+        assert!(matches!(
+            decode_image(None, "left"),
+            Err(ProtoError::Missing("left"))
+        ));
         Ok(())
     }
 
     #[test]
     fn camera_round_trip_and_nan() {
-        let cam = pb::Camera { width: 640, height: 480, fx: 450.0, fy: 450.0, cx: 320.0, cy: 240.0, baseline_m: 0.075, ..Default::default() };
+        let cam = pb::Camera {
+            width: 640,
+            height: 480,
+            fx: 450.0,
+            fy: 450.0,
+            cx: 320.0,
+            cy: 240.0,
+            baseline_m: 0.075,
+            ..Default::default()
+        };
         let model = CameraModel::try_from(&cam).expect("valid camera");
         assert_eq!(pb::Camera::from(&model), cam);
-        let nan = pb::Camera { fx: f64::NAN, ..cam };
+        let nan = pb::Camera {
+            fx: f64::NAN,
+            ..cam
+        };
         assert!(CameraModel::try_from(&nan).is_err());
     }
 }

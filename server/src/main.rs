@@ -4,7 +4,11 @@
 //! mismatched files, invalid camera or config).
 
 mod draw;
+mod grpc;
 mod picture;
+mod rest;
+mod serve;
+mod sessions;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -81,6 +85,27 @@ enum Command {
         n: u32,
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Serve the pipeline to robots: gRPC streams and REST health/calibration.
+    Serve {
+        /// Service configuration, TOML.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// gRPC listen address (default 0.0.0.0:50051).
+        #[arg(long)]
+        grpc_addr: Option<std::net::SocketAddr>,
+        /// REST listen address (default 0.0.0.0:8080).
+        #[arg(long)]
+        http_addr: Option<std::net::SocketAddr>,
+        /// Pipeline worker threads (default: one per core).
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Zenoh endpoint (the Zenoh transport is not part of this build yet).
+        #[arg(long)]
+        zenoh_endpoint: Option<String>,
+        /// Run without Zenoh.
+        #[arg(long)]
+        no_zenoh: bool,
     },
     /// Plan a path on an occupancy grid (GRID.json) and print PATH.json.
     Plan {
@@ -176,6 +201,27 @@ fn run(cli: Cli) -> Result<()> {
             config,
         } => disparity(&pair, &out, repeat, config.as_deref()),
         Command::Bench { pair, n, config } => bench(&pair, n, config.as_deref()),
+        Command::Serve {
+            config,
+            grpc_addr,
+            http_addr,
+            workers,
+            zenoh_endpoint,
+            no_zenoh: _,
+        } => {
+            if let Some(e) = zenoh_endpoint {
+                bail!(
+                    "--zenoh-endpoint {e}: the Zenoh transport is not part of this build yet; robots connect over gRPC (run with --no-zenoh)"
+                );
+            }
+            let flags = serve::Overrides {
+                grpc_addr,
+                http_addr,
+                workers,
+            };
+            let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
+            serve_blocking(config)
+        }
         Command::Plan {
             grid,
             start,
@@ -185,6 +231,24 @@ fn run(cli: Cli) -> Result<()> {
         } => plan(&grid, start, goal, robot_radius, out.as_deref()),
         Command::Demo { out_dir, scene } => demo(&out_dir, scene.as_deref()),
     }
+}
+
+fn serve_blocking(config: serve::ServeConfig) -> Result<()> {
+    // The runtime only moves bytes; pipeline work runs on the engine's own threads.
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(async move {
+        let grpc = tokio::net::TcpListener::bind(config.grpc_addr)
+            .await
+            .with_context(|| format!("cannot listen for gRPC on {}", config.grpc_addr))?;
+        let http = tokio::net::TcpListener::bind(config.http_addr)
+            .await
+            .with_context(|| format!("cannot listen for REST on {}", config.http_addr))?;
+        serve::run(grpc, http, config, serve::shutdown_signal()).await
+    })
 }
 
 fn load_config(path: Option<&Path>) -> Result<PipelineConfig> {

@@ -1,0 +1,141 @@
+//! The gRPC adapter: `stereonav.v1.Perception` over the session engine.
+
+use crate::sessions::{Engine, FrameError, SessionInfo};
+use std::pin::Pin;
+use stereonav_proto::pb;
+use stereonav_proto::pb::perception_server::Perception;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+/// Results buffered per stream towards a slow client; beyond it the oldest results wait
+/// (and newer frames replace waiting ones in the engine), so nothing grows without bound.
+const STREAM_RESULT_BUFFER: usize = 4;
+
+#[derive(Debug, Clone)]
+pub struct PerceptionService {
+    engine: Engine,
+}
+
+impl PerceptionService {
+    pub fn new(engine: Engine) -> Self {
+        Self { engine }
+    }
+}
+
+fn status(e: FrameError) -> Status {
+    match e {
+        FrameError::Invalid(m) => Status::invalid_argument(m),
+        FrameError::Dropped { .. } => Status::aborted(e.to_string()),
+        FrameError::TooManySessions(_) => Status::resource_exhausted(e.to_string()),
+        FrameError::ShuttingDown => Status::unavailable(e.to_string()),
+        FrameError::Pipeline(m) => Status::internal(m),
+    }
+}
+
+/// A session's calibration state on the wire.
+pub fn calibration_state(s: &SessionInfo) -> pb::CalibrationState {
+    pb::CalibrationState {
+        robot_id: s.robot_id.clone(),
+        current: s.current.clone(),
+        source: s.source.to_owned(),
+        history: s
+            .history
+            .iter()
+            .map(|e| pb::CalibrationEvent {
+                time_ns: e.time_ns,
+                calibration: Some(e.calibration.clone()),
+            })
+            .collect(),
+    }
+}
+
+type ResultStream = Pin<Box<dyn Stream<Item = Result<pb::FrameResult, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Perception for PerceptionService {
+    type StreamStream = ResultStream;
+
+    async fn stream(
+        &self,
+        request: Request<Streaming<pb::StereoFrame>>,
+    ) -> Result<Response<ResultStream>, Status> {
+        let mut frames = request.into_inner();
+        let (tx, rx) = tokio::sync::mpsc::channel(STREAM_RESULT_BUFFER);
+        let engine = self.engine.clone();
+        tokio::spawn(async move {
+            // Results of one session come back in order: its frames run one after another.
+            // Bounded: a client that sends but never reads is slowed down, not buffered.
+            let (rtx, mut rrx) = tokio::sync::mpsc::channel::<tokio::sync::oneshot::Receiver<_>>(
+                STREAM_RESULT_BUFFER,
+            );
+            let forward = {
+                let tx = tx.clone();
+                tokio::spawn(async move {
+                    while let Some(pending) = rrx.recv().await {
+                        let sent = match pending.await {
+                            Ok(Ok(result)) => tx.send(Ok(result)).await,
+                            // Replaced by a newer frame: counted, not an error for the robot.
+                            Ok(Err(FrameError::Dropped { .. })) => Ok(()),
+                            Ok(Err(e)) => tx.send(Err(status(e))).await,
+                            Err(_) => Ok(()),
+                        };
+                        if sent.is_err() {
+                            break;
+                        }
+                    }
+                })
+            };
+            while let Some(frame) = frames.next().await {
+                match frame {
+                    Ok(frame) => {
+                        if rtx.send(engine.submit(frame)).await.is_err() {
+                            break;
+                        }
+                    }
+                    Err(e) => {
+                        let _ = tx.send(Err(e)).await;
+                        break;
+                    }
+                }
+            }
+            drop(rtx);
+            let _ = forward.await;
+        });
+        let out = tokio_stream::wrappers::ReceiverStream::new(rx);
+        Ok(Response::new(Box::pin(out)))
+    }
+
+    async fn process(
+        &self,
+        request: Request<pb::StereoFrame>,
+    ) -> Result<Response<pb::FrameResult>, Status> {
+        let rx = self.engine.submit(request.into_inner());
+        match rx.await {
+            Ok(Ok(r)) => Ok(Response::new(r)),
+            Ok(Err(e)) => Err(status(e)),
+            Err(_) => Err(Status::unavailable("the service is shutting down")),
+        }
+    }
+
+    async fn get_calibration(
+        &self,
+        request: Request<pb::CalibrationRequest>,
+    ) -> Result<Response<pb::CalibrationState>, Status> {
+        let id = request.into_inner().robot_id;
+        self.engine
+            .session(&id)
+            .map(|s| Response::new(calibration_state(&s)))
+            .ok_or_else(|| Status::not_found(format!("no session for robot {id:?}")))
+    }
+
+    async fn reset_calibration(
+        &self,
+        request: Request<pb::CalibrationRequest>,
+    ) -> Result<Response<pb::CalibrationState>, Status> {
+        let id = request.into_inner().robot_id;
+        self.engine
+            .reset_calibration(&id)
+            .map(|s| Response::new(calibration_state(&s)))
+            .ok_or_else(|| Status::not_found(format!("no session for robot {id:?}")))
+    }
+}

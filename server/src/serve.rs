@@ -1,0 +1,199 @@
+//! `stereonav serve`: the gRPC and REST service over the session engine.
+//!
+//! Configuration: a TOML file, overridden by environment (`STEREONAV_GRPC_ADDR`,
+//! `STEREONAV_HTTP_ADDR`, `STEREONAV_WORKERS`), overridden by flags.
+
+use crate::grpc::PerceptionService;
+use crate::sessions::{Engine, EngineConfig};
+use anyhow::{Context, Result};
+use serde::Deserialize;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::time::Duration;
+use stereonav_pipeline::PipelineConfig;
+use stereonav_proto::pb::perception_server::PerceptionServer;
+
+/// How long in-flight work may take to finish after SIGTERM before the process exits.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
+/// HTTP/2 keepalive towards robots: a vanished robot is noticed within ~2 intervals.
+const KEEPALIVE: Duration = Duration::from_secs(10);
+
+/// The service's configuration (`serve --config FILE`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServeConfig {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    /// Pipeline worker threads; 0 = one per core.
+    pub workers: usize,
+    pub max_sessions: usize,
+    /// Largest gRPC message accepted, bytes.
+    pub max_frame_bytes: usize,
+    /// Largest image accepted, pixels.
+    pub max_image_pixels: u64,
+    pub pipeline: PipelineConfig,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            // A laptop on the robot's network: listen on every interface.
+            grpc_addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
+            http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
+            workers: 0,
+            max_sessions: 32,
+            max_frame_bytes: 16 << 20,
+            max_image_pixels: 2048 * 2048,
+            pipeline: PipelineConfig::default(),
+        }
+    }
+}
+
+/// Flag overrides of `serve`.
+#[derive(Debug, Default, Clone)]
+pub struct Overrides {
+    pub grpc_addr: Option<SocketAddr>,
+    pub http_addr: Option<SocketAddr>,
+    pub workers: Option<usize>,
+}
+
+impl ServeConfig {
+    /// File (optional), then environment, then flags.
+    pub fn load(path: Option<&std::path::Path>, flags: &Overrides) -> Result<Self> {
+        let mut c = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read config {}", p.display()))?;
+                toml::from_str(&text)
+                    .with_context(|| format!("{} is not a valid serve config", p.display()))?
+            }
+            None => ServeConfig::default(),
+        };
+        let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+        if let Some(v) = env("STEREONAV_GRPC_ADDR") {
+            c.grpc_addr = v
+                .parse()
+                .with_context(|| format!("STEREONAV_GRPC_ADDR={v:?} is not an address"))?;
+        }
+        if let Some(v) = env("STEREONAV_HTTP_ADDR") {
+            c.http_addr = v
+                .parse()
+                .with_context(|| format!("STEREONAV_HTTP_ADDR={v:?} is not an address"))?;
+        }
+        if let Some(v) = env("STEREONAV_WORKERS") {
+            c.workers = v
+                .parse()
+                .with_context(|| format!("STEREONAV_WORKERS={v:?} is not a number"))?;
+        }
+        c.grpc_addr = flags.grpc_addr.unwrap_or(c.grpc_addr);
+        c.http_addr = flags.http_addr.unwrap_or(c.http_addr);
+        c.workers = flags.workers.unwrap_or(c.workers);
+        if c.workers == 0 {
+            c.workers = std::thread::available_parallelism().map_or(2, |n| n.get());
+        }
+        anyhow::ensure!(c.max_sessions > 0, "max_sessions must be at least 1");
+        anyhow::ensure!(
+            c.max_frame_bytes >= 1024,
+            "max_frame_bytes must be at least 1024"
+        );
+        Ok(c)
+    }
+}
+
+/// Serves gRPC on `grpc` and REST on `http` until `shutdown` resolves, then finishes the
+/// frames in flight (at most [`SHUTDOWN_GRACE`]).
+pub async fn run(
+    grpc: tokio::net::TcpListener,
+    http: tokio::net::TcpListener,
+    config: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<()> {
+    let (engine, workers) = Engine::start(EngineConfig {
+        workers: config.workers,
+        max_sessions: config.max_sessions,
+        max_image_pixels: config.max_image_pixels,
+        pipeline: config.pipeline.clone(),
+    });
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<PerceptionServer<PerceptionService>>()
+        .await;
+    let perception = PerceptionServer::new(PerceptionService::new(engine.clone()))
+        .max_decoding_message_size(config.max_frame_bytes)
+        .max_encoding_message_size(config.max_frame_bytes);
+    let grpc_addr = grpc.local_addr()?;
+    let http_addr = http.local_addr()?;
+    let mut grpc_stop = stop_rx.clone();
+    let grpc_task = tokio::spawn(
+        tonic::transport::Server::builder()
+            .http2_keepalive_interval(Some(KEEPALIVE))
+            .http2_keepalive_timeout(Some(KEEPALIVE))
+            .add_service(health_service)
+            .add_service(perception)
+            .serve_with_incoming_shutdown(
+                tokio_stream::wrappers::TcpListenerStream::new(grpc),
+                async move {
+                    let _ = grpc_stop.wait_for(|s| *s).await;
+                },
+            ),
+    );
+    let mut http_stop = stop_rx.clone();
+    let http_task = tokio::spawn(
+        axum::serve(http, crate::rest::router(engine.clone()))
+            .with_graceful_shutdown(async move {
+                let _ = http_stop.wait_for(|s| *s).await;
+            })
+            .into_future(),
+    );
+    eprintln!(
+        "stereonav serve: gRPC on {grpc_addr}, REST on http://{http_addr}, {} workers",
+        config.workers
+    );
+    shutdown.await;
+    eprintln!("stereonav serve: shutting down");
+    engine.shutdown();
+    health_reporter
+        .set_not_serving::<PerceptionServer<PerceptionService>>()
+        .await;
+    let _ = stop_tx.send(true);
+    let finish = async {
+        let _ = grpc_task.await;
+        let _ = http_task.await;
+    };
+    if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
+        eprintln!("stereonav serve: streams still open after {SHUTDOWN_GRACE:?}, exiting");
+    }
+    drop(engine);
+    // Workers exit once the engine's queue is closed and their frame is done; wait for
+    // them within what is left of the grace period.
+    let joined = tokio::task::spawn_blocking(move || {
+        for w in workers {
+            let _ = w.join();
+        }
+    });
+    let _ = tokio::time::timeout(SHUTDOWN_GRACE, joined).await;
+    Ok(())
+}
+
+/// SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {},
+        () = term => {},
+    }
+}

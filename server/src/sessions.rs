@@ -1,0 +1,542 @@
+//! Robot sessions and the worker pool that runs the pipeline for them.
+//!
+//! Each robot id is a session with its own camera, pipeline (and so its own re-calibration
+//! state and history), sequence tracking and statistics. Pipeline work runs on a fixed pool
+//! of worker threads, never on the async runtime. Per session at most one frame waits: a
+//! newer frame replaces a waiting one (latest wins, counted as dropped), so latency does not
+//! grow under overload; a session is queued for the workers at most once at a time.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, mpsc};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use stereonav_pipeline::camera::CameraModel;
+use stereonav_pipeline::image::GrayImage;
+use stereonav_pipeline::{Pipeline, PipelineConfig};
+use stereonav_proto::{ProtoError, decode_goal, decode_image, pb};
+use tokio::sync::oneshot;
+
+/// Calibration events kept per session.
+const HISTORY_LEN: usize = 50;
+/// Stages whose latency is kept as a histogram.
+pub const STAGES: [&str; 7] = [
+    "stereo", "ground", "floor", "segment", "map", "plan", "total",
+];
+/// Histogram bucket bounds, milliseconds.
+pub const BUCKETS_MS: [f64; 11] = [
+    1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 5000.0,
+];
+
+/// Why a frame got no result.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    #[error("{0}")]
+    Invalid(String),
+    #[error("frame {sequence} was replaced by a newer frame before it was processed")]
+    Dropped { sequence: u64 },
+    #[error("too many robot sessions ({0}); raise max_sessions")]
+    TooManySessions(usize),
+    #[error("the service is shutting down")]
+    ShuttingDown,
+    #[error("pipeline: {0}")]
+    Pipeline(String),
+}
+
+impl From<ProtoError> for FrameError {
+    fn from(e: ProtoError) -> Self {
+        FrameError::Invalid(e.to_string())
+    }
+}
+
+/// Limits and pipeline configuration of the engine.
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub workers: usize,
+    pub max_sessions: usize,
+    /// Largest image accepted, pixels (width × height).
+    pub max_image_pixels: u64,
+    pub pipeline: PipelineConfig,
+}
+
+/// A calibration event of a session.
+#[derive(Debug, Clone)]
+pub struct CalibrationEvent {
+    pub time_ns: i64,
+    pub calibration: pb::Calibration,
+}
+
+/// What REST and gRPC report about a session.
+#[derive(Debug, Clone)]
+pub struct SessionInfo {
+    pub robot_id: String,
+    pub frames: u64,
+    pub errors: u64,
+    pub dropped: u64,
+    pub last_sequence: Option<u64>,
+    pub last_frame_age_s: Option<f64>,
+    pub rate_hz: f64,
+    pub current: Option<pb::Calibration>,
+    pub source: &'static str,
+    pub history: Vec<CalibrationEvent>,
+}
+
+struct Job {
+    frame: pb::StereoFrame,
+    reply: oneshot::Sender<Result<pb::FrameResult, FrameError>>,
+}
+
+#[derive(Default)]
+struct Waiting {
+    job: Option<Job>,
+    queued: bool,
+}
+
+struct Work {
+    camera: Option<CameraModel>,
+    pipeline: Option<Pipeline>,
+}
+
+#[derive(Default)]
+struct Stats {
+    frames: u64,
+    errors: u64,
+    dropped: u64,
+    last_sequence: Option<u64>,
+    last_frame: Option<Instant>,
+    /// Exponential moving average of the frame rate.
+    rate_hz: f64,
+    current: Option<pb::Calibration>,
+    estimated: bool,
+    nominal: bool,
+    history: VecDeque<CalibrationEvent>,
+}
+
+struct Session {
+    id: String,
+    waiting: Mutex<Waiting>,
+    work: Mutex<Work>,
+    stats: Mutex<Stats>,
+}
+
+/// Cumulative bucket counts, count and sum (ms) of one stage.
+type Histogram = ([u64; BUCKETS_MS.len()], u64, f64);
+
+/// Service-wide counters and latency histograms (Prometheus `/metrics`).
+#[derive(Debug, Default)]
+pub struct Metrics {
+    pub frames: AtomicU64,
+    pub errors: AtomicU64,
+    pub dropped: AtomicU64,
+    histograms: Mutex<HashMap<&'static str, Histogram>>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A poisoned lock means a worker panicked mid-frame; its data is still consistent
+    // enough to report and to carry on with.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Metrics {
+    fn observe(&self, stage: &'static str, ms: f64) {
+        let mut h = lock(&self.histograms);
+        let e = h.entry(stage).or_insert(([0; BUCKETS_MS.len()], 0, 0.0));
+        for (i, b) in BUCKETS_MS.iter().enumerate() {
+            if ms <= *b {
+                e.0[i] += 1;
+            }
+        }
+        e.1 += 1;
+        e.2 += ms;
+    }
+
+    /// Prometheus text exposition.
+    pub fn render(&self, sessions: usize) -> String {
+        use std::fmt::Write as _;
+        let mut s = String::new();
+        let counters = [
+            (
+                "stereonav_frames_total",
+                "Frames processed.",
+                self.frames.load(Ordering::Relaxed),
+            ),
+            (
+                "stereonav_errors_total",
+                "Frames rejected as invalid or failed.",
+                self.errors.load(Ordering::Relaxed),
+            ),
+            (
+                "stereonav_dropped_frames_total",
+                "Frames replaced by newer ones before processing.",
+                self.dropped.load(Ordering::Relaxed),
+            ),
+        ];
+        for (name, help, v) in counters {
+            let _ = writeln!(s, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+        }
+        let _ = writeln!(
+            s,
+            "# HELP stereonav_sessions Robot sessions.\n# TYPE stereonav_sessions gauge\nstereonav_sessions {sessions}"
+        );
+        let _ = writeln!(
+            s,
+            "# HELP stereonav_stage_latency_ms Pipeline stage latency.\n# TYPE stereonav_stage_latency_ms histogram"
+        );
+        let h = lock(&self.histograms);
+        for stage in STAGES {
+            let Some((buckets, count, sum)) = h.get(stage) else {
+                continue;
+            };
+            for (b, c) in BUCKETS_MS.iter().zip(buckets) {
+                let _ = writeln!(
+                    s,
+                    "stereonav_stage_latency_ms_bucket{{stage=\"{stage}\",le=\"{b}\"}} {c}"
+                );
+            }
+            let _ = writeln!(
+                s,
+                "stereonav_stage_latency_ms_bucket{{stage=\"{stage}\",le=\"+Inf\"}} {count}"
+            );
+            let _ = writeln!(
+                s,
+                "stereonav_stage_latency_ms_sum{{stage=\"{stage}\"}} {sum}"
+            );
+            let _ = writeln!(
+                s,
+                "stereonav_stage_latency_ms_count{{stage=\"{stage}\"}} {count}"
+            );
+        }
+        s
+    }
+}
+
+struct Inner {
+    config: EngineConfig,
+    sessions: Mutex<HashMap<String, Arc<Session>>>,
+    ready: Mutex<Option<mpsc::SyncSender<Arc<Session>>>>,
+    metrics: Metrics,
+}
+
+/// The sessions and the worker pool. Cheap to clone.
+#[derive(Clone)]
+pub struct Engine {
+    inner: Arc<Inner>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("sessions", &lock(&self.inner.sessions).len())
+            .finish()
+    }
+}
+
+fn now_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+impl Engine {
+    /// Starts the worker threads.
+    pub fn start(config: EngineConfig) -> (Self, Vec<std::thread::JoinHandle<()>>) {
+        let (tx, rx) = mpsc::sync_channel::<Arc<Session>>(config.max_sessions.max(1));
+        let rx = Arc::new(Mutex::new(rx));
+        let workers = config.workers.max(1);
+        let engine = Engine {
+            inner: Arc::new(Inner {
+                config,
+                sessions: Mutex::new(HashMap::new()),
+                ready: Mutex::new(Some(tx)),
+                metrics: Metrics::default(),
+            }),
+        };
+        let handles = (0..workers)
+            .map(|i| {
+                let (engine, rx) = (engine.clone(), rx.clone());
+                std::thread::Builder::new()
+                    .name(format!("stereonav-worker-{i}"))
+                    .spawn(move || engine.worker(&rx))
+                    .unwrap_or_else(|e| panic!("cannot start a worker thread: {e}"))
+            })
+            .collect();
+        (engine, handles)
+    }
+
+    /// Stops taking frames; workers finish what they have and exit.
+    pub fn shutdown(&self) {
+        lock(&self.inner.ready).take();
+    }
+
+    pub fn metrics(&self) -> &Metrics {
+        &self.inner.metrics
+    }
+
+    pub fn session_count(&self) -> usize {
+        lock(&self.inner.sessions).len()
+    }
+
+    /// Whether frames are being taken.
+    pub fn ready(&self) -> bool {
+        lock(&self.inner.ready).is_some()
+    }
+
+    /// Queues a frame; the result (or why there is none) arrives on the returned channel.
+    pub fn submit(
+        &self,
+        frame: pb::StereoFrame,
+    ) -> oneshot::Receiver<Result<pb::FrameResult, FrameError>> {
+        let (reply, rx) = oneshot::channel();
+        if let Err(e) = self.enqueue(frame, reply) {
+            self.inner.metrics.errors.fetch_add(1, Ordering::Relaxed);
+            let (reply, rx2) = oneshot::channel();
+            let _ = reply.send(Err(e));
+            return rx2;
+        }
+        rx
+    }
+
+    fn enqueue(
+        &self,
+        frame: pb::StereoFrame,
+        reply: oneshot::Sender<Result<pb::FrameResult, FrameError>>,
+    ) -> Result<(), FrameError> {
+        if frame.robot_id.is_empty() || frame.robot_id.len() > 128 {
+            return Err(FrameError::Invalid(
+                "robot_id must be 1 to 128 characters".into(),
+            ));
+        }
+        let session = {
+            let mut sessions = lock(&self.inner.sessions);
+            if let Some(s) = sessions.get(&frame.robot_id) {
+                s.clone()
+            } else {
+                if sessions.len() >= self.inner.config.max_sessions {
+                    return Err(FrameError::TooManySessions(sessions.len()));
+                }
+                let s = Arc::new(Session {
+                    id: frame.robot_id.clone(),
+                    waiting: Mutex::new(Waiting::default()),
+                    work: Mutex::new(Work {
+                        camera: None,
+                        pipeline: None,
+                    }),
+                    stats: Mutex::new(Stats::default()),
+                });
+                sessions.insert(frame.robot_id.clone(), s.clone());
+                s
+            }
+        };
+        let ready = lock(&self.inner.ready)
+            .clone()
+            .ok_or(FrameError::ShuttingDown)?;
+        let mut w = lock(&session.waiting);
+        if let Some(old) = w.job.replace(Job { frame, reply }) {
+            self.inner.metrics.dropped.fetch_add(1, Ordering::Relaxed);
+            lock(&session.stats).dropped += 1;
+            let sequence = old.frame.sequence;
+            let _ = old.reply.send(Err(FrameError::Dropped { sequence }));
+        }
+        if !w.queued {
+            w.queued = true;
+            drop(w);
+            // The queue holds each session at most once: its capacity is max_sessions.
+            ready
+                .try_send(session)
+                .map_err(|_| FrameError::ShuttingDown)?;
+        }
+        Ok(())
+    }
+
+    fn worker(&self, rx: &Mutex<mpsc::Receiver<Arc<Session>>>) {
+        loop {
+            let next = lock(rx).recv();
+            let Ok(session) = next else { return };
+            loop {
+                let job = lock(&session.waiting).job.take();
+                let Some(job) = job else { break };
+                let result = self.run_frame(&session, &job.frame);
+                if result.is_err() {
+                    self.inner.metrics.errors.fetch_add(1, Ordering::Relaxed);
+                    lock(&session.stats).errors += 1;
+                }
+                let _ = job.reply.send(result);
+            }
+            // Unqueue, unless a frame arrived after the last take (then run it too).
+            let mut w = lock(&session.waiting);
+            if w.job.is_some() {
+                drop(w);
+                if let Some(tx) = lock(&self.inner.ready).clone() {
+                    let _ = tx.try_send(session);
+                }
+            } else {
+                w.queued = false;
+            }
+        }
+    }
+
+    fn run_frame(
+        &self,
+        session: &Session,
+        frame: &pb::StereoFrame,
+    ) -> Result<pb::FrameResult, FrameError> {
+        let limit = self.inner.config.max_image_pixels;
+        let left = decode_image(frame.left.as_ref(), "left")?;
+        let right = decode_image(frame.right.as_ref(), "right")?;
+        for (what, img) in [("left", &left), ("right", &right)] {
+            let px = u64::from(img.width()) * u64::from(img.height());
+            if px > limit {
+                return Err(FrameError::Invalid(format!(
+                    "{what} image has {px} pixels, the limit is {limit}"
+                )));
+            }
+        }
+        if (left.width(), left.height()) != (right.width(), right.height()) {
+            return Err(FrameError::Invalid(format!(
+                "left image is {}x{} but right is {}x{}",
+                left.width(),
+                left.height(),
+                right.width(),
+                right.height()
+            )));
+        }
+        let goal = decode_goal(frame.goal.as_ref())?;
+        let mut work = lock(&session.work);
+        if let Some(cam) = frame.camera.as_ref() {
+            let cam = CameraModel::try_from(cam)?;
+            if work.camera.as_ref() != Some(&cam) {
+                let pipeline = Pipeline::new(&cam, &self.inner.config.pipeline)
+                    .map_err(|e| FrameError::Invalid(e.to_string()))?;
+                work.pipeline = Some(pipeline);
+                work.camera = Some(cam);
+            }
+        }
+        let Work { camera, pipeline } = &mut *work;
+        let (Some(camera), Some(pipeline)) = (camera.as_ref(), pipeline.as_mut()) else {
+            return Err(FrameError::Invalid(
+                "the session's first frame must carry the camera".into(),
+            ));
+        };
+        check_size(&left, camera)?;
+        let out = pipeline
+            .process_to(&left, &right, goal)
+            .map_err(|e| FrameError::Pipeline(e.to_string()))?;
+        let report = out.report();
+        let mut result = pb::FrameResult::from(&report);
+        result.robot_id = session.id.clone();
+        result.sequence = frame.sequence;
+        result.capture_time_ns = frame.capture_time_ns;
+        let nominal = camera.mount.is_some();
+        drop(work);
+        let m = &self.inner.metrics;
+        m.frames.fetch_add(1, Ordering::Relaxed);
+        let t = &report.timing_ms;
+        for (stage, ms) in STAGES.iter().zip([
+            t.stereo_ms,
+            t.ground_ms,
+            t.floor_ms,
+            t.segment_ms,
+            t.map_ms,
+            t.plan_ms,
+            t.total_ms,
+        ]) {
+            m.observe(stage, ms);
+        }
+        let mut st = lock(&session.stats);
+        st.frames += 1;
+        let now = Instant::now();
+        if let Some(prev) = st.last_frame {
+            let dt = (now - prev).as_secs_f64().max(1e-6);
+            st.rate_hz = if st.rate_hz == 0.0 {
+                1.0 / dt
+            } else {
+                0.8 * st.rate_hz + 0.2 / dt
+            };
+        }
+        st.last_frame = Some(now);
+        st.last_sequence = Some(frame.sequence);
+        st.nominal = nominal;
+        if let Some(c) = &result.calibration {
+            st.estimated |= c.accepted;
+            st.current = Some(c.clone());
+            st.history.push_back(CalibrationEvent {
+                time_ns: now_ns(),
+                calibration: c.clone(),
+            });
+            while st.history.len() > HISTORY_LEN {
+                st.history.pop_front();
+            }
+        }
+        result.dropped_frames = st.dropped;
+        Ok(result)
+    }
+
+    /// Every session's report.
+    pub fn sessions(&self) -> Vec<SessionInfo> {
+        let list: Vec<Arc<Session>> = lock(&self.inner.sessions).values().cloned().collect();
+        let mut out: Vec<SessionInfo> = list.iter().map(|s| info(s)).collect();
+        out.sort_by(|a, b| a.robot_id.cmp(&b.robot_id));
+        out
+    }
+
+    /// One session's report, `None` for an unknown robot.
+    pub fn session(&self, robot_id: &str) -> Option<SessionInfo> {
+        let s = lock(&self.inner.sessions).get(robot_id).cloned()?;
+        Some(info(&s))
+    }
+
+    /// Forgets a session's calibration estimates; `None` for an unknown robot.
+    pub fn reset_calibration(&self, robot_id: &str) -> Option<SessionInfo> {
+        let s = lock(&self.inner.sessions).get(robot_id).cloned()?;
+        if let Some(p) = lock(&s.work).pipeline.as_mut() {
+            p.calibrator().reset();
+        }
+        {
+            let mut st = lock(&s.stats);
+            st.estimated = false;
+            st.current = None;
+            st.history.push_back(CalibrationEvent {
+                time_ns: now_ns(),
+                calibration: pb::Calibration {
+                    reason: "reset".into(),
+                    ..Default::default()
+                },
+            });
+        }
+        Some(info(&s))
+    }
+}
+
+fn check_size(img: &GrayImage, camera: &CameraModel) -> Result<(), FrameError> {
+    if (img.width(), img.height()) != (camera.width, camera.height) {
+        return Err(FrameError::Invalid(format!(
+            "images are {}x{}, the camera is {}x{}",
+            img.width(),
+            img.height(),
+            camera.width,
+            camera.height
+        )));
+    }
+    Ok(())
+}
+
+fn info(s: &Session) -> SessionInfo {
+    let st = lock(&s.stats);
+    SessionInfo {
+        robot_id: s.id.clone(),
+        frames: st.frames,
+        errors: st.errors,
+        dropped: st.dropped,
+        last_sequence: st.last_sequence,
+        last_frame_age_s: st.last_frame.map(|t| t.elapsed().as_secs_f64()),
+        rate_hz: st.rate_hz,
+        current: st.current.clone(),
+        source: if st.estimated {
+            "estimated"
+        } else if st.nominal {
+            "nominal"
+        } else {
+            "none"
+        },
+        history: st.history.iter().cloned().collect(),
+    }
+}

@@ -1,0 +1,337 @@
+//! `stereonav serve` as a real process on 127.0.0.1: gRPC streams and unary calls, REST,
+//! bad input, graceful shutdown.
+
+use std::io::{Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use stereonav_pipeline::image::{PngPixels, encode_png};
+use stereonav_proto::pb;
+use stereonav_proto::pb::perception_client::PerceptionClient;
+
+type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+fn free_port() -> Result<u16, std::io::Error> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// The service process; killed when dropped.
+struct Service {
+    child: Child,
+    grpc: u16,
+    http: u16,
+}
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start() -> Result<Service, Box<dyn std::error::Error>> {
+    let (grpc, http) = (free_port()?, free_port()?);
+    let child = Command::new(env!("CARGO_BIN_EXE_stereonav"))
+        .args(["serve", "--no-zenoh", "--workers", "2"])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{grpc}"),
+            "--http-addr",
+            &format!("127.0.0.1:{http}"),
+        ])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let svc = Service { child, grpc, http };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while Instant::now() < deadline {
+        if let Ok((200, _)) = http_request(svc.http, "GET", "/readyz") {
+            return Ok(svc);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Err("the service did not become ready in 30 s".into())
+}
+
+/// A minimal HTTP/1.1 request: (status, body).
+fn http_request(
+    port: u16,
+    method: &str,
+    path: &str,
+) -> Result<(u16, String), Box<dyn std::error::Error>> {
+    let mut s = TcpStream::connect(("127.0.0.1", port))?;
+    s.set_read_timeout(Some(Duration::from_secs(10)))?;
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut text = String::new();
+    s.read_to_string(&mut text)?;
+    let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
+    Ok((status, body))
+}
+
+fn room() -> Result<
+    (
+        stereonav_pipeline::camera::CameraModel,
+        stereonav_sim::Rendered,
+    ),
+    Box<dyn std::error::Error>,
+> {
+    let scene = stereonav_sim::scenes::room();
+    Ok((scene.camera_model()?, stereonav_sim::render(&scene)?))
+}
+
+fn frame(
+    robot: &str,
+    seq: u64,
+    cam: &stereonav_pipeline::camera::CameraModel,
+    r: &stereonav_sim::Rendered,
+) -> pb::StereoFrame {
+    pb::StereoFrame {
+        robot_id: robot.into(),
+        sequence: seq,
+        capture_time_ns: 1_000_000 * seq as i64,
+        camera: Some(pb::Camera::from(cam)),
+        left: Some(stereonav_proto::raw_mono8(&r.left)),
+        right: Some(stereonav_proto::raw_mono8(&r.right)),
+        goal: Some(pb::Point2 { x: 3.2, y: -1.0 }),
+    }
+}
+
+async fn client(
+    port: u16,
+) -> Result<PerceptionClient<tonic::transport::Channel>, Box<dyn std::error::Error>> {
+    Ok(
+        PerceptionClient::connect(format!("http://127.0.0.1:{port}"))
+            .await?
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20),
+    )
+}
+
+/// `stereonav process` on the same pair, for comparison.
+fn process_cli(
+    cam: &stereonav_pipeline::camera::CameraModel,
+    r: &stereonav_sim::Rendered,
+) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
+    let dir = std::env::temp_dir().join(format!("stereonav-serve-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let (w, h) = (cam.width, cam.height);
+    std::fs::write(
+        dir.join("left.png"),
+        encode_png(w, h, PngPixels::Gray8(&r.left.to_u8()))?,
+    )?;
+    std::fs::write(
+        dir.join("right.png"),
+        encode_png(w, h, PngPixels::Gray8(&r.right.to_u8()))?,
+    )?;
+    std::fs::write(
+        dir.join("camera.json"),
+        serde_json::to_string(&stereonav_pipeline::camera::CameraJson::from(cam))?,
+    )?;
+    let p = |f: &str| dir.join(f).display().to_string();
+    let out = Command::new(env!("CARGO_BIN_EXE_stereonav"))
+        .args([
+            "process",
+            "--camera",
+            &p("camera.json"),
+            "--left",
+            &p("left.png"),
+            "--right",
+            &p("right.png"),
+            "--goal",
+            "3.2,-1.0",
+        ])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+#[tokio::test]
+async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let expected = process_cli(&cam, &r)?;
+    let mut c = client(svc.grpc).await?;
+    // Three frames on a stream; sent one at a time so that none is replaced.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut results = c
+        .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    let mut got = Vec::new();
+    for seq in 1..=3u64 {
+        tx.send(frame("scout-1", seq, &cam, &r)).await?;
+        got.push(results.message().await?.ok_or("stream ended")?);
+    }
+    drop(tx);
+    assert_eq!(
+        got.iter().map(|g| g.sequence).collect::<Vec<_>>(),
+        vec![1, 2, 3]
+    );
+    let first = &got[0];
+    assert_eq!(first.capture_time_ns, 1_000_000);
+    // Same frame, same pipeline: the same answer as `stereonav process`.
+    let clusters = expected["clusters"].as_array().ok_or("clusters")?;
+    assert_eq!(first.clusters.len(), clusters.len());
+    for (a, b) in first.clusters.iter().zip(clusters) {
+        let centroid = a.centroid_m.as_ref().ok_or("centroid")?;
+        assert!((centroid.x - b["centroid_m"][0].as_f64().unwrap_or(f64::NAN)).abs() < 1e-3);
+        assert_eq!(u64::from(a.pixels), b["pixels"].as_u64().unwrap_or(0));
+    }
+    let cal = first.calibration.as_ref().ok_or("calibration")?;
+    assert!(
+        (cal.pitch_deg
+            - expected["calibration"]["pitch_deg"]
+                .as_f64()
+                .unwrap_or(f64::NAN))
+        .abs()
+            < 1e-3
+    );
+    let path = first.path.as_ref().ok_or("path")?;
+    assert_eq!(path.status, pb::PathStatus::Found as i32);
+    assert!(
+        (path.length_m - expected["path"]["length_m"].as_f64().unwrap_or(f64::NAN)).abs() < 1e-6
+    );
+    let map = first.map.as_ref().ok_or("map")?;
+    assert_eq!(map.data.len(), (map.width * map.height) as usize);
+
+    // REST.
+    let (status, body) = http_request(svc.http, "GET", "/v1/robots")?;
+    assert_eq!(status, 200);
+    let robots: serde_json::Value = serde_json::from_str(&body)?;
+    assert_eq!(robots["robots"][0]["robot_id"], "scout-1");
+    assert_eq!(robots["robots"][0]["frames"], 3);
+    let (status, body) = http_request(svc.http, "GET", "/v1/robots/scout-1/calibration")?;
+    assert_eq!(status, 200);
+    let cal: serde_json::Value = serde_json::from_str(&body)?;
+    assert_eq!(cal["source"], "estimated");
+    assert!((cal["current"]["pitch_deg"].as_f64().unwrap_or(0.0) - 20.0).abs() < 0.5);
+    assert_eq!(cal["history"].as_array().map(Vec::len), Some(3));
+    assert_eq!(
+        http_request(svc.http, "GET", "/v1/robots/nobody/calibration")?.0,
+        404
+    );
+    assert_eq!(
+        http_request(svc.http, "POST", "/v1/robots/nobody/calibration/reset")?.0,
+        404
+    );
+    let (status, body) = http_request(svc.http, "POST", "/v1/robots/scout-1/calibration/reset")?;
+    assert_eq!(status, 200);
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(&body)?["source"],
+        "nominal"
+    );
+    let (status, metrics) = http_request(svc.http, "GET", "/metrics")?;
+    assert_eq!(status, 200);
+    assert!(metrics.contains("stereonav_frames_total 3"), "{metrics}");
+    assert!(metrics.contains("stereonav_stage_latency_ms_bucket{stage=\"stereo\""));
+    assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
+
+    // gRPC calibration calls.
+    let state = c
+        .get_calibration(pb::CalibrationRequest {
+            robot_id: "scout-1".into(),
+        })
+        .await?
+        .into_inner();
+    assert_eq!(state.source, "nominal");
+    let err = c
+        .reset_calibration(pb::CalibrationRequest {
+            robot_id: "ghost".into(),
+        })
+        .await
+        .expect_err("unknown robot");
+    assert_eq!(err.code(), tonic::Code::NotFound);
+    Ok(())
+}
+
+#[tokio::test]
+async fn bad_frames_are_rejected_and_the_service_keeps_serving() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    // No camera on a session's first frame.
+    let mut f = frame("r2", 1, &cam, &r);
+    f.camera = None;
+    let e = c.process(f).await.expect_err("no camera");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("camera"), "{}", e.message());
+    // Left and right of different sizes.
+    let mut f = frame("r2", 2, &cam, &r);
+    f.right = Some(pb::Image {
+        data: Some(pb::image::Data::Raw(pb::RawImage {
+            width: 10,
+            height: 10,
+            stride: 10,
+            format: 1,
+            data: vec![0; 100],
+        })),
+    });
+    assert_eq!(
+        c.process(f).await.expect_err("size").code(),
+        tonic::Code::InvalidArgument
+    );
+    // Garbage PNG, NaN camera, empty robot id.
+    let mut f = frame("r2", 3, &cam, &r);
+    f.left = Some(pb::Image {
+        data: Some(pb::image::Data::Png(b"nope".to_vec())),
+    });
+    assert_eq!(
+        c.process(f).await.expect_err("png").code(),
+        tonic::Code::InvalidArgument
+    );
+    let mut f = frame("r2", 4, &cam, &r);
+    if let Some(cam) = f.camera.as_mut() {
+        cam.fx = f64::NAN;
+    }
+    assert_eq!(
+        c.process(f).await.expect_err("nan").code(),
+        tonic::Code::InvalidArgument
+    );
+    assert_eq!(
+        c.process(frame("", 5, &cam, &r))
+            .await
+            .expect_err("id")
+            .code(),
+        tonic::Code::InvalidArgument
+    );
+    // Still serving, this robot and another.
+    let ok = c.process(frame("r2", 6, &cam, &r)).await?.into_inner();
+    assert_eq!(ok.sequence, 6);
+    let other = c.process(frame("r3", 1, &cam, &r)).await?.into_inner();
+    assert!(!other.clusters.is_empty());
+    let (_, metrics) = http_request(svc.http, "GET", "/metrics")?;
+    assert!(metrics.contains("stereonav_errors_total 5"), "{metrics}");
+    Ok(())
+}
+
+#[test]
+fn sigterm_shuts_down_gracefully() -> TestResult {
+    let mut svc = start()?;
+    let pid = svc.child.id().to_string();
+    let status = Command::new("kill").args(["-TERM", &pid]).status()?;
+    assert!(status.success());
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        if let Some(code) = svc.child.try_wait()? {
+            assert!(code.success(), "{code:?}");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "still running 10 s after SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
+}
