@@ -5,6 +5,7 @@
 
 mod draw;
 mod grpc;
+mod load;
 mod picture;
 mod rest;
 mod serve;
@@ -106,6 +107,20 @@ enum Command {
         /// Run without Zenoh.
         #[arg(long)]
         no_zenoh: bool,
+    },
+    /// Load benchmark: N simulated robots × R Hz for T seconds against one service.
+    Load {
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        #[arg(long, default_value_t = 1)]
+        robots: usize,
+        #[arg(long, default_value_t = 10.0)]
+        rate: f64,
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// The service's process id, to report its CPU use.
+        #[arg(long)]
+        server_pid: Option<u32>,
     },
     /// Plan a path on an occupancy grid (GRID.json) and print PATH.json.
     Plan {
@@ -222,6 +237,19 @@ fn run(cli: Cli) -> Result<()> {
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)
         }
+        Command::Load {
+            server,
+            robots,
+            rate,
+            seconds,
+            server_pid,
+        } => load::run(&load::LoadOptions {
+            server,
+            robots,
+            rate_hz: rate,
+            seconds,
+            server_pid,
+        }),
         Command::Plan {
             grid,
             start,

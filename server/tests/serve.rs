@@ -335,3 +335,42 @@ fn sigterm_shuts_down_gracefully() -> TestResult {
     }
     Ok(())
 }
+
+#[tokio::test]
+async fn a_burst_keeps_only_the_latest_frame_waiting() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(32);
+    let mut results = c
+        .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    // 20 frames at once: far faster than the pipeline runs.
+    for seq in 1..=20u64 {
+        tx.send(frame("burst", seq, &cam, &r)).await?;
+    }
+    drop(tx);
+    let mut seqs = Vec::new();
+    let mut dropped = 0;
+    while let Some(res) = results.message().await? {
+        seqs.push(res.sequence);
+        dropped = res.dropped_frames;
+    }
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "in order: {seqs:?}");
+    assert_eq!(
+        seqs.last(),
+        Some(&20),
+        "the newest frame is always processed: {seqs:?}"
+    );
+    assert!(
+        seqs.len() < 20 && dropped > 0,
+        "stale frames are replaced: {seqs:?}, dropped {dropped}"
+    );
+    assert_eq!(
+        seqs.len() as u64 + dropped,
+        20,
+        "every frame is a result or counted as dropped"
+    );
+    Ok(())
+}
