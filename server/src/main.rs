@@ -10,6 +10,7 @@ mod picture;
 mod rest;
 mod serve;
 mod sessions;
+mod zenoh_transport;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
@@ -101,7 +102,7 @@ enum Command {
         /// Pipeline worker threads (default: one per core).
         #[arg(long)]
         workers: Option<usize>,
-        /// Zenoh endpoint (the Zenoh transport is not part of this build yet).
+        /// Listen for Zenoh peers on this endpoint, e.g. tcp/0.0.0.0:7447.
         #[arg(long)]
         zenoh_endpoint: Option<String>,
         /// Run without Zenoh.
@@ -222,17 +223,14 @@ fn run(cli: Cli) -> Result<()> {
             http_addr,
             workers,
             zenoh_endpoint,
-            no_zenoh: _,
+            no_zenoh,
         } => {
-            if let Some(e) = zenoh_endpoint {
-                bail!(
-                    "--zenoh-endpoint {e}: the Zenoh transport is not part of this build yet; robots connect over gRPC (run with --no-zenoh)"
-                );
-            }
             let flags = serve::Overrides {
                 grpc_addr,
                 http_addr,
                 workers,
+                zenoh_endpoint,
+                no_zenoh,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)

@@ -32,6 +32,7 @@ pub struct ServeConfig {
     /// Largest image accepted, pixels.
     pub max_image_pixels: u64,
     pub pipeline: PipelineConfig,
+    pub zenoh: crate::zenoh_transport::ZenohConfig,
 }
 
 impl Default for ServeConfig {
@@ -45,6 +46,7 @@ impl Default for ServeConfig {
             max_frame_bytes: 16 << 20,
             max_image_pixels: 2048 * 2048,
             pipeline: PipelineConfig::default(),
+            zenoh: crate::zenoh_transport::ZenohConfig::default(),
         }
     }
 }
@@ -55,6 +57,9 @@ pub struct Overrides {
     pub grpc_addr: Option<SocketAddr>,
     pub http_addr: Option<SocketAddr>,
     pub workers: Option<usize>,
+    /// Listen for Zenoh peers on this endpoint (enables Zenoh).
+    pub zenoh_endpoint: Option<String>,
+    pub no_zenoh: bool,
 }
 
 impl ServeConfig {
@@ -88,6 +93,13 @@ impl ServeConfig {
         c.grpc_addr = flags.grpc_addr.unwrap_or(c.grpc_addr);
         c.http_addr = flags.http_addr.unwrap_or(c.http_addr);
         c.workers = flags.workers.unwrap_or(c.workers);
+        if let Some(e) = &flags.zenoh_endpoint {
+            c.zenoh.enabled = true;
+            c.zenoh.listen = vec![e.clone()];
+        }
+        if flags.no_zenoh {
+            c.zenoh.enabled = false;
+        }
         if c.workers == 0 {
             c.workers = std::thread::available_parallelism().map_or(2, |n| n.get());
         }
@@ -146,6 +158,12 @@ pub async fn run(
             })
             .into_future(),
     );
+    let zenoh_task = if config.zenoh.enabled {
+        let (engine, zc, stop) = (engine.clone(), config.zenoh.clone(), stop_rx.clone());
+        Some(tokio::spawn(crate::zenoh_transport::run(engine, zc, stop)))
+    } else {
+        None
+    };
     eprintln!(
         "stereonav serve: gRPC on {grpc_addr}, REST on http://{http_addr}, {} workers",
         config.workers
@@ -160,6 +178,11 @@ pub async fn run(
     let finish = async {
         let _ = grpc_task.await;
         let _ = http_task.await;
+        if let Some(t) = zenoh_task {
+            if let Ok(Err(e)) = t.await {
+                eprintln!("stereonav serve: zenoh: {e:#}");
+            }
+        }
     };
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
         eprintln!("stereonav serve: streams still open after {SHUTDOWN_GRACE:?}, exiting");

@@ -30,9 +30,14 @@ impl Drop for Service {
 }
 
 fn start() -> Result<Service, Box<dyn std::error::Error>> {
+    start_with(&["--no-zenoh"])
+}
+
+fn start_with(extra: &[&str]) -> Result<Service, Box<dyn std::error::Error>> {
     let (grpc, http) = (free_port()?, free_port()?);
     let child = Command::new(env!("CARGO_BIN_EXE_stereonav"))
-        .args(["serve", "--no-zenoh", "--workers", "2"])
+        .args(["serve", "--workers", "2"])
+        .args(extra)
         .args([
             "--grpc-addr",
             &format!("127.0.0.1:{grpc}"),
@@ -373,4 +378,86 @@ async fn a_burst_keeps_only_the_latest_frame_waiting() -> TestResult {
         "every frame is a result or counted as dropped"
     );
     Ok(())
+}
+
+// Zenoh needs the multi-threaded runtime.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn zenoh_frames_results_and_calibration_query() -> TestResult {
+    use prost::Message;
+    let zport = free_port()?;
+    let svc = start_with(&["--zenoh-endpoint", &format!("tcp/127.0.0.1:{zport}")])?;
+    let (cam, r) = room()?;
+    let expected = process_cli(&cam, &r)?;
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("mode", r#""peer""#).map_err(zerr)?;
+    zc.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(zerr)?;
+    zc.insert_json5("listen/endpoints", "[]").map_err(zerr)?;
+    zc.insert_json5(
+        "connect/endpoints",
+        &format!(r#"["tcp/127.0.0.1:{zport}"]"#),
+    )
+    .map_err(zerr)?;
+    let z = zenoh::open(zc).await.map_err(zerr)?;
+    let results = z
+        .declare_subscriber("stereonav/zbot/results")
+        .await
+        .map_err(zerr)?;
+    let errors = z
+        .declare_subscriber("stereonav/zbot/errors")
+        .await
+        .map_err(zerr)?;
+    // Declarations propagate asynchronously: resend until the first result arrives.
+    let mut result = None;
+    for seq in 1..=10u64 {
+        let bytes = frame("zbot", seq, &cam, &r).encode_to_vec();
+        z.put("stereonav/zbot/frames", bytes)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .await
+            .map_err(zerr)?;
+        if let Ok(Ok(sample)) =
+            tokio::time::timeout(Duration::from_secs(3), results.recv_async()).await
+        {
+            result = Some(pb::FrameResult::decode(
+                sample.payload().to_bytes().as_ref(),
+            )?);
+            break;
+        }
+    }
+    let result = result.ok_or("no result over zenoh")?;
+    assert_eq!(result.robot_id, "zbot");
+    let clusters = expected["clusters"].as_array().ok_or("clusters")?;
+    assert_eq!(result.clusters.len(), clusters.len());
+    for (a, b) in result.clusters.iter().zip(clusters) {
+        assert_eq!(u64::from(a.pixels), b["pixels"].as_u64().unwrap_or(0));
+    }
+    let path = result.path.as_ref().ok_or("path")?;
+    assert!(
+        (path.length_m - expected["path"]["length_m"].as_f64().unwrap_or(f64::NAN)).abs() < 1e-6
+    );
+    // The calibration queryable.
+    let replies = z.get("stereonav/zbot/calibration").await.map_err(zerr)?;
+    let reply = tokio::time::timeout(Duration::from_secs(5), replies.recv_async())
+        .await?
+        .map_err(zerr)?;
+    let sample = reply.result().map_err(|e| format!("error reply: {e:?}"))?;
+    let state = pb::CalibrationState::decode(sample.payload().to_bytes().as_ref())?;
+    assert_eq!(state.robot_id, "zbot");
+    assert_eq!(state.source, "estimated");
+    // Malformed bytes: an error message back, and the service still answers.
+    z.put("stereonav/zbot/frames", vec![0xff_u8, 0xff, 0xff])
+        .await
+        .map_err(zerr)?;
+    let err = tokio::time::timeout(Duration::from_secs(5), errors.recv_async())
+        .await?
+        .map_err(zerr)?;
+    let text = String::from_utf8(err.payload().to_bytes().to_vec())?;
+    assert!(text.contains("malformed"), "{text}");
+    assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
+    z.close().await.map_err(zerr)?;
+    Ok(())
+}
+
+fn zerr(e: zenoh::Error) -> Box<dyn std::error::Error> {
+    e.to_string().into()
 }

@@ -1,0 +1,194 @@
+//! The Zenoh transport: the same protobuf bytes as gRPC on key expressions.
+//!
+//! - `<prefix>/<robot>/frames`: `StereoFrame`s from the robot (subscribed);
+//! - `<prefix>/<robot>/results`: `FrameResult`s to the robot (published, congestion
+//!   control `Block` so large results are never silently dropped);
+//! - `<prefix>/<robot>/errors`: why a frame got no result (UTF-8 text);
+//! - `<prefix>/<robot>/calibration`: a queryable answering `CalibrationState`.
+//!
+//! Peer or client mode with explicit endpoints; multicast scouting is off unless configured.
+
+use crate::sessions::{Engine, FrameError};
+use anyhow::{Context, Result, anyhow};
+use prost::Message;
+use serde::Deserialize;
+use stereonav_proto::pb;
+
+/// Frames buffered by the subscriber before the engine takes them; the engine keeps at
+/// most one waiting frame per robot.
+const SUBSCRIBER_BUFFER: usize = 16;
+
+/// `[zenoh]` of the service configuration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohConfig {
+    pub enabled: bool,
+    /// "peer" or "client".
+    pub mode: String,
+    pub listen: Vec<String>,
+    pub connect: Vec<String>,
+    pub multicast_scouting: bool,
+    pub key_prefix: String,
+}
+
+impl Default for ZenohConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            mode: "peer".into(),
+            listen: vec!["tcp/0.0.0.0:7447".into()],
+            connect: Vec::new(),
+            multicast_scouting: false,
+            key_prefix: "stereonav".into(),
+        }
+    }
+}
+
+impl ZenohConfig {
+    /// The zenoh session configuration.
+    pub fn session_config(&self) -> Result<zenoh::Config> {
+        anyhow::ensure!(
+            self.mode == "peer" || self.mode == "client",
+            "zenoh mode must be \"peer\" or \"client\", not {:?}",
+            self.mode
+        );
+        anyhow::ensure!(
+            !self.key_prefix.is_empty() && !self.key_prefix.contains(['*', '$', '?', '#']),
+            "zenoh key_prefix {:?} is not a plain key",
+            self.key_prefix
+        );
+        let mut c = zenoh::Config::default();
+        let json = |v: &Vec<String>| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
+        c.insert_json5("mode", &format!("{:?}", self.mode))
+            .map_err(|e| anyhow!("zenoh mode: {e}"))?;
+        c.insert_json5(
+            "scouting/multicast/enabled",
+            if self.multicast_scouting {
+                "true"
+            } else {
+                "false"
+            },
+        )
+        .map_err(|e| anyhow!("zenoh scouting: {e}"))?;
+        c.insert_json5("listen/endpoints", &json(&self.listen))
+            .map_err(|e| anyhow!("zenoh listen endpoints {:?}: {e}", self.listen))?;
+        c.insert_json5("connect/endpoints", &json(&self.connect))
+            .map_err(|e| anyhow!("zenoh connect endpoints {:?}: {e}", self.connect))?;
+        Ok(c)
+    }
+}
+
+/// The robot id in `<prefix>/<robot>/<leaf>`.
+fn robot_of(key: &str, prefix: &str) -> Option<String> {
+    let rest = key.strip_prefix(prefix)?.strip_prefix('/')?;
+    let (robot, _) = rest.split_once('/')?;
+    (!robot.is_empty()).then(|| robot.to_owned())
+}
+
+/// Serves frames and calibration queries over Zenoh until `stop` turns true.
+pub async fn run(
+    engine: Engine,
+    config: ZenohConfig,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) -> Result<()> {
+    let session = zenoh::open(config.session_config()?)
+        .await
+        .map_err(|e| anyhow!("cannot open the zenoh session: {e}"))?;
+    let prefix = config.key_prefix.clone();
+    let frames = session
+        .declare_subscriber(format!("{prefix}/*/frames"))
+        .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_BUFFER))
+        .await
+        .map_err(|e| anyhow!("zenoh subscriber: {e}"))?;
+    let queries = session
+        .declare_queryable(format!("{prefix}/*/calibration"))
+        .await
+        .map_err(|e| anyhow!("zenoh queryable: {e}"))?;
+    eprintln!(
+        "stereonav serve: zenoh {} on {:?}, keys {prefix}/<robot>/frames|results|calibration",
+        config.mode, config.listen
+    );
+    loop {
+        tokio::select! {
+            sample = frames.recv_async() => {
+                let Ok(sample) = sample else { break };
+                let key = sample.key_expr().as_str().to_owned();
+                let Some(robot) = robot_of(&key, &prefix) else { continue };
+                let bytes = sample.payload().to_bytes();
+                let frame = match pb::StereoFrame::decode(bytes.as_ref()) {
+                    Ok(mut f) => {
+                        if f.robot_id.is_empty() {
+                            f.robot_id = robot.clone();
+                        }
+                        if f.robot_id != robot {
+                            Err(format!("robot_id {:?} does not match key {key}", f.robot_id))
+                        } else {
+                            Ok(f)
+                        }
+                    }
+                    Err(e) => Err(format!("malformed StereoFrame on {key}: {e}")),
+                };
+                let session = session.clone();
+                let prefix = prefix.clone();
+                match frame {
+                    Err(message) => {
+                        engine.metrics().errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let _ = session.put(format!("{prefix}/{robot}/errors"), message).await;
+                    }
+                    Ok(frame) => {
+                        let rx = engine.submit(frame);
+                        tokio::spawn(async move {
+                            match rx.await {
+                                Ok(Ok(result)) => {
+                                    let _ = session
+                                        .put(format!("{prefix}/{robot}/results"), result.encode_to_vec())
+                                        .congestion_control(zenoh::qos::CongestionControl::Block)
+                                        .await;
+                                }
+                                Ok(Err(FrameError::Dropped { .. })) | Err(_) => {}
+                                Ok(Err(e)) => {
+                                    let _ = session.put(format!("{prefix}/{robot}/errors"), e.to_string()).await;
+                                }
+                            }
+                        });
+                    }
+                }
+            }
+            query = queries.recv_async() => {
+                let Ok(query) = query else { break };
+                let key = query.key_expr().as_str().to_owned();
+                let reply = robot_of(&key, &prefix).and_then(|r| engine.session(&r));
+                let _ = match reply {
+                    Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
+                    None => query.reply_err(format!("no session for {key}")).await,
+                };
+            }
+            changed = stop.changed() => {
+                if changed.is_err() || *stop.borrow() {
+                    break;
+                }
+            }
+        }
+    }
+    session
+        .close()
+        .await
+        .map_err(|e| anyhow!("closing the zenoh session: {e}"))
+        .context("zenoh")?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn robot_from_key() {
+        assert_eq!(
+            robot_of("stereonav/scout-1/frames", "stereonav").as_deref(),
+            Some("scout-1")
+        );
+        assert_eq!(robot_of("other/scout-1/frames", "stereonav"), None);
+        assert_eq!(robot_of("stereonav//frames", "stereonav"), None);
+    }
+}
