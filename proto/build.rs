@@ -4,6 +4,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=proto");
     let fds = protox::compile(["proto/stereonav.proto"], ["proto"])?;
     tonic_prost_build::configure()
+        // Malformed protobuf is the client's fault: INVALID_ARGUMENT, not tonic's INTERNAL.
+        .codec_path("crate::codec::StrictCodec")
         .build_server(true)
         .build_client(true)
         .compile_fds(fds)?;

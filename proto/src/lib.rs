@@ -14,6 +14,59 @@ pub mod pb {
     tonic::include_proto!("stereonav.v1");
 }
 
+/// The gRPC codec: prost encoding; decoding errors are `INVALID_ARGUMENT` with the reason
+/// (tonic's own codec reports them as `INTERNAL`).
+pub mod codec {
+    use prost::Message;
+    use std::marker::PhantomData;
+    use tonic::Status;
+    use tonic::codec::{BufferSettings, Codec, DecodeBuf, Decoder};
+
+    /// Prost messages in, prost messages out, with client-blaming decode errors.
+    #[derive(Debug)]
+    pub struct StrictCodec<T, U>(PhantomData<(T, U)>);
+
+    impl<T, U> Default for StrictCodec<T, U> {
+        fn default() -> Self {
+            Self(PhantomData)
+        }
+    }
+
+    impl<T, U> Codec for StrictCodec<T, U>
+    where
+        T: Message + Send + 'static,
+        U: Message + Default + Send + 'static,
+    {
+        type Encode = T;
+        type Decode = U;
+        type Encoder = tonic_prost::ProstEncoder<T>;
+        type Decoder = StrictDecoder<U>;
+
+        fn encoder(&mut self) -> Self::Encoder {
+            tonic_prost::ProstEncoder::new(BufferSettings::default())
+        }
+
+        fn decoder(&mut self) -> Self::Decoder {
+            StrictDecoder(PhantomData)
+        }
+    }
+
+    /// Decodes `U`; a malformed message is `INVALID_ARGUMENT`.
+    #[derive(Debug)]
+    pub struct StrictDecoder<U>(PhantomData<U>);
+
+    impl<U: Message + Default> Decoder for StrictDecoder<U> {
+        type Item = U;
+        type Error = Status;
+
+        fn decode(&mut self, buf: &mut DecodeBuf<'_>) -> Result<Option<U>, Status> {
+            U::decode(buf)
+                .map(Some)
+                .map_err(|e| Status::invalid_argument(format!("malformed protobuf message: {e}")))
+        }
+    }
+}
+
 /// Largest image side accepted, pixels.
 pub const MAX_IMAGE_SIDE: u32 = 8192;
 

@@ -461,3 +461,64 @@ async fn zenoh_frames_results_and_calibration_query() -> TestResult {
 fn zerr(e: zenoh::Error) -> Box<dyn std::error::Error> {
     e.to_string().into()
 }
+
+/// Sends raw bytes as a gRPC message body.
+#[derive(Debug, Default, Clone)]
+struct RawCodec;
+
+#[derive(Debug, Default, Clone)]
+struct RawEncoder;
+
+impl tonic::codec::Encoder for RawEncoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        buf: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        use prost::bytes::BufMut;
+        buf.put_slice(&item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = pb::FrameResult;
+    type Encoder = RawEncoder;
+    type Decoder = stereonav_proto::codec::StrictDecoder<pb::FrameResult>;
+    fn encoder(&mut self) -> RawEncoder {
+        RawEncoder
+    }
+    fn decoder(&mut self) -> Self::Decoder {
+        let mut c =
+            stereonav_proto::codec::StrictCodec::<pb::StereoFrame, pb::FrameResult>::default();
+        tonic::codec::Codec::decoder(&mut c)
+    }
+}
+
+#[tokio::test]
+async fn malformed_protobuf_is_invalid_argument() -> TestResult {
+    let svc = start()?;
+    let channel =
+        tonic::transport::Endpoint::from_shared(format!("http://127.0.0.1:{}", svc.grpc))?
+            .connect()
+            .await?;
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await?;
+    let path =
+        tonic::codegen::http::uri::PathAndQuery::from_static("/stereonav.v1.Perception/Process");
+    let err = grpc
+        .unary(
+            tonic::Request::new(vec![0xff_u8, 0xff, 0xff, 0x01]),
+            path,
+            RawCodec,
+        )
+        .await
+        .expect_err("garbage is rejected");
+    assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("malformed"), "{}", err.message());
+    assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
+    Ok(())
+}
