@@ -320,12 +320,31 @@ async fn bad_frames_are_rejected_and_the_service_keeps_serving() -> TestResult {
     Ok(())
 }
 
-#[test]
-fn sigterm_shuts_down_gracefully() -> TestResult {
+#[tokio::test]
+async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
     let mut svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    let call = tokio::spawn(async move { c.process(frame("late", 1, &cam, &r)).await });
+    // Wait until the service has the frame (its session exists), then SIGTERM.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let (_, body) = http_request(svc.http, "GET", "/v1/robots")?;
+        if body.contains("\"late\"") {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the frame never arrived");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let pid = svc.child.id().to_string();
-    let status = Command::new("kill").args(["-TERM", &pid]).status()?;
-    assert!(status.success());
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()?
+            .success()
+    );
+    let result = call.await??.into_inner();
+    assert_eq!(result.sequence, 1, "the frame in flight is answered");
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
         if let Some(code) = svc.child.try_wait()? {
@@ -336,7 +355,7 @@ fn sigterm_shuts_down_gracefully() -> TestResult {
             Instant::now() < deadline,
             "still running 10 s after SIGTERM"
         );
-        std::thread::sleep(Duration::from_millis(50));
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
     Ok(())
 }
