@@ -1,0 +1,368 @@
+//! The agent's loop: capture frames, stream them, place each planned path with the pose at
+//! its frame's capture time, follow it, and stop whenever safety asks for it.
+//!
+//! Safety first: the base stops when no fresh result arrived within `result_timeout`, when
+//! the connection drops, or when the latest result shows an obstacle inside the stopping
+//! distance ahead. The link reconnects with backoff and the run resumes by itself.
+
+use crate::base::{Base, Pose2, SimScout};
+use crate::follow::PurePursuit;
+use crate::transport::{Link, Transport};
+use serde::Serialize;
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+use stereonav_pipeline::camera::CameraModel;
+use stereonav_proto::pb;
+
+/// Options of one run.
+#[derive(Debug, Clone)]
+pub struct AgentOptions {
+    pub robot_id: String,
+    /// Goal in the world (odometry) frame, metres.
+    pub goal: [f64; 2],
+    pub capture_hz: f64,
+    pub control_hz: f64,
+    pub result_timeout: Duration,
+    pub goal_tolerance_m: f64,
+    /// Give up after this long.
+    pub max_duration: Duration,
+    pub follower: PurePursuit,
+}
+
+impl Default for AgentOptions {
+    fn default() -> Self {
+        Self {
+            robot_id: "scout".into(),
+            goal: [0.0, 0.0],
+            capture_hz: 5.0,
+            control_hz: 20.0,
+            result_timeout: Duration::from_millis(300),
+            goal_tolerance_m: 0.2,
+            max_duration: Duration::from_secs(120),
+            follower: PurePursuit::default(),
+        }
+    }
+}
+
+/// How a run ended (TRAJ.json `outcome`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum Outcome {
+    Reached,
+    Collided { why: String },
+    StoppedSafe { why: String },
+    Timeout,
+}
+
+/// One result's arrival (TRAJ.json `results`).
+#[derive(Debug, Clone, Serialize)]
+pub struct ResultLog {
+    pub t: f64,
+    pub sequence: u64,
+    pub latency_ms: f64,
+    pub path_status: String,
+}
+
+/// The run's record (TRAJ.json).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Trajectory {
+    /// True poses `[t, x, y, theta]` in the scene's world frame.
+    pub poses: Vec<[f64; 4]>,
+    /// Commands sent `[t, linear, angular]`.
+    pub commands: Vec<[f64; 3]>,
+    pub results: Vec<ResultLog>,
+    /// Safety stops `[t, reason]`.
+    pub stops: Vec<(f64, String)>,
+    /// Paths planned, in the world frame, as they arrived.
+    pub paths: Vec<Vec<[f64; 2]>>,
+    pub outcome: Option<Outcome>,
+}
+
+/// Where frames come from: renders or reads a pair for the robot's current pose.
+pub trait FrameSource: Send {
+    fn camera(&self) -> &CameraModel;
+    /// The next pair as wire images.
+    fn capture(&mut self, base: &SimScout) -> anyhow::Result<(pb::Image, pb::Image)>;
+}
+
+/// Renders the `sim` scene from the robot's true pose every frame.
+#[derive(Debug)]
+pub struct SimCamera {
+    camera: CameraModel,
+}
+
+impl SimCamera {
+    pub fn new(scene: &stereonav_sim::Scene) -> anyhow::Result<Self> {
+        Ok(Self {
+            camera: scene.camera_model()?,
+        })
+    }
+}
+
+impl FrameSource for SimCamera {
+    fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    fn capture(&mut self, base: &SimScout) -> anyhow::Result<(pb::Image, pb::Image)> {
+        let r = stereonav_sim::render(&base.scene_at_pose())?;
+        Ok((
+            stereonav_proto::raw_mono8(&r.left),
+            stereonav_proto::raw_mono8(&r.right),
+        ))
+    }
+}
+
+fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// Obstacle footprints of a result (cluster boxes, ground frame of its frame) in the world.
+fn obstacle_boxes(result: &pb::FrameResult, pose: Pose2) -> Vec<[[f64; 2]; 4]> {
+    result
+        .clusters
+        .iter()
+        .filter_map(|c| {
+            let negative = c.kind == pb::ClusterKind::Negative as i32;
+            let (lo, hi) = if negative {
+                (
+                    c.unsafe_min_m.as_ref().map(|p| [p.x, p.y])?,
+                    c.unsafe_max_m.as_ref().map(|p| [p.x, p.y])?,
+                )
+            } else {
+                let (a, b) = (c.min_m.as_ref()?, c.max_m.as_ref()?);
+                ([a.x, a.y], [b.x, b.y])
+            };
+            Some(
+                [
+                    [lo[0], lo[1]],
+                    [hi[0], lo[1]],
+                    [hi[0], hi[1]],
+                    [lo[0], hi[1]],
+                ]
+                .map(|p| pose.apply(p)),
+            )
+        })
+        .collect()
+}
+
+/// Whether any obstacle lies in the corridor the robot sweeps over `distance` ahead.
+fn obstacle_ahead(boxes: &[[[f64; 2]; 4]], pose: Pose2, distance: f64, half_width: f64) -> bool {
+    boxes.iter().any(|corners| {
+        let local: Vec<[f64; 2]> = corners.iter().map(|&p| pose.inverse_apply(p)).collect();
+        let (x0, x1) = local
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p[0]), b.max(p[0]))
+            });
+        let (y0, y1) = local
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p[1]), b.max(p[1]))
+            });
+        x1 > 0.0 && x0 < distance && y1 > -half_width && y0 < half_width
+    })
+}
+
+/// Runs the robot to the goal over `transport`, with frames from `source`.
+pub async fn run(
+    opts: &AgentOptions,
+    base: &mut SimScout,
+    source: &mut dyn FrameSource,
+    transport: &dyn Transport,
+    mut stop_signal: tokio::sync::watch::Receiver<bool>,
+) -> Trajectory {
+    let start = Instant::now();
+    let t = |i: Instant| (i - start).as_secs_f64();
+    let mut traj = Trajectory::default();
+    let mut link: Option<Link> = None;
+    let mut backoff = Duration::from_millis(200);
+    let mut next_connect = Instant::now();
+    let mut captures: VecDeque<(u64, Pose2, Instant)> = VecDeque::new();
+    let mut seq = 0u64;
+    let mut plan: Vec<[f64; 2]> = Vec::new();
+    let mut obstacles: Vec<[[f64; 2]; 4]> = Vec::new();
+    let mut last_result: Option<Instant> = None;
+    let mut last_stop_reason = String::new();
+    let control_dt = 1.0 / opts.control_hz;
+    let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
+    let mut next_capture = Instant::now();
+    let mut control = tokio::time::interval(Duration::from_secs_f64(control_dt));
+    control.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let outcome = loop {
+        tokio::select! {
+            _ = control.tick() => {}
+            _ = stop_signal.changed() => {
+                base.stop();
+                break Outcome::StoppedSafe { why: "interrupted".into() };
+            }
+        }
+        let now = Instant::now();
+        if now - start > opts.max_duration {
+            break Outcome::Timeout;
+        }
+        // The link: connect with backoff, drain results.
+        if link.is_none() && now >= next_connect {
+            match transport.open().await {
+                Ok(l) => {
+                    link = Some(l);
+                    backoff = Duration::from_millis(200);
+                }
+                Err(_) => {
+                    next_connect = now + backoff;
+                    backoff = (backoff * 2).min(Duration::from_secs(3));
+                }
+            }
+        }
+        let mut dropped = false;
+        if let Some(l) = link.as_mut() {
+            loop {
+                match l.results.try_recv() {
+                    Ok(Ok(r)) => {
+                        let arrived = Instant::now();
+                        let Some(&(_, pose, captured)) =
+                            captures.iter().find(|c| c.0 == r.sequence)
+                        else {
+                            continue;
+                        };
+                        traj.results.push(ResultLog {
+                            t: t(arrived),
+                            sequence: r.sequence,
+                            latency_ms: (arrived - captured).as_secs_f64() * 1e3,
+                            path_status: r.path.as_ref().map_or("none".into(), |p| {
+                                format!(
+                                    "{:?}",
+                                    pb::PathStatus::try_from(p.status)
+                                        .unwrap_or(pb::PathStatus::Unspecified)
+                                )
+                            }),
+                        });
+                        last_result = Some(arrived);
+                        obstacles = obstacle_boxes(&r, pose);
+                        if let Some(p) = r
+                            .path
+                            .as_ref()
+                            .filter(|p| p.status == pb::PathStatus::Found as i32)
+                        {
+                            plan = p
+                                .waypoints_m
+                                .iter()
+                                .map(|w| pose.apply([w.x, w.y]))
+                                .collect();
+                            traj.paths.push(plan.clone());
+                        } else {
+                            plan.clear();
+                        }
+                    }
+                    Ok(Err(_)) => {}
+                    Err(tokio::sync::mpsc::error::TryRecvError::Empty) => break,
+                    Err(tokio::sync::mpsc::error::TryRecvError::Disconnected) => {
+                        dropped = true;
+                        break;
+                    }
+                }
+            }
+        }
+        if dropped {
+            link = None;
+            next_connect = now + backoff;
+        }
+        // Capture (rendering blocks this task: the sim runs in lock step with its camera).
+        if let Some(l) = link.as_ref()
+            && now >= next_capture
+        {
+            next_capture = now + capture_every;
+            let odom = base.odometry();
+            let goal_local = odom.inverse_apply(opts.goal);
+            if let Ok((left, right)) = source.capture(base) {
+                seq += 1;
+                let frame = pb::StereoFrame {
+                    robot_id: opts.robot_id.clone(),
+                    sequence: seq,
+                    capture_time_ns: now_ns(),
+                    camera: Some(pb::Camera::from(source.camera())),
+                    left: Some(left),
+                    right: Some(right),
+                    goal: Some(pb::Point2 {
+                        x: goal_local[0],
+                        y: goal_local[1],
+                    }),
+                };
+                captures.push_back((seq, odom, now));
+                while captures.len() > 64 {
+                    captures.pop_front();
+                }
+                // The link holds at most one frame: a newer one is worth more than an old one.
+                let _ = l.frames.try_send(frame);
+            }
+        }
+        // Physics of the simulated base.
+        base.step(control_dt);
+        let truth = base.true_pose();
+        traj.poses
+            .push([t(Instant::now()), truth.x, truth.y, truth.theta]);
+        if let Some(why) = base.collision() {
+            break Outcome::Collided {
+                why: why.to_owned(),
+            };
+        }
+        let odom = base.odometry();
+        if (odom.x - opts.goal[0]).hypot(odom.y - opts.goal[1]) < opts.goal_tolerance_m {
+            base.stop();
+            break Outcome::Reached;
+        }
+        // Safety.
+        let (v, _) = base.speeds();
+        let stopping = v * v / (2.0 * base.limits.max_linear_accel) + 0.15;
+        let stop_reason = if link.is_none() {
+            Some("no connection to the service")
+        } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
+            Some("no fresh result")
+        } else if obstacle_ahead(
+            &obstacles,
+            odom,
+            stopping + base.limits.radius_m,
+            base.limits.radius_m,
+        ) {
+            Some("obstacle inside the stopping distance")
+        } else if plan.is_empty() {
+            Some("no path")
+        } else {
+            None
+        };
+        let now_t = t(Instant::now());
+        match stop_reason {
+            Some(why) => {
+                base.stop();
+                if why != last_stop_reason {
+                    traj.stops.push((now_t, why.to_owned()));
+                    last_stop_reason = why.to_owned();
+                }
+                traj.commands.push([now_t, 0.0, 0.0]);
+            }
+            None => {
+                last_stop_reason.clear();
+                let target = opts.follower.target(odom, &plan).unwrap_or(opts.goal);
+                let to_goal = (odom.x - opts.goal[0]).hypot(odom.y - opts.goal[1]);
+                let (lin, ang) = opts.follower.command(odom, target, to_goal);
+                base.command(lin, ang);
+                traj.commands.push([now_t, lin, ang]);
+            }
+        }
+    };
+    base.stop();
+    // Let the base come to rest in the record.
+    for _ in 0..(opts.control_hz as usize) {
+        base.step(control_dt);
+    }
+    let outcome = match outcome {
+        Outcome::Timeout if !last_stop_reason.is_empty() => Outcome::StoppedSafe {
+            why: format!("timed out while stopped: {last_stop_reason}"),
+        },
+        o => o,
+    };
+    traj.outcome = Some(outcome);
+    traj
+}
