@@ -113,6 +113,9 @@ impl FrameSource for SimCamera {
     }
 }
 
+/// Clearance kept beside the robot's footprint when checking the corridor ahead, metres.
+const SIDE_CLEARANCE_M: f64 = 0.05;
+
 fn now_ns() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -324,7 +327,7 @@ pub async fn run(
             &obstacles,
             odom,
             stopping + base.limits.radius_m,
-            base.limits.radius_m,
+            base.limits.radius_m + SIDE_CLEARANCE_M,
         ) {
             Some("obstacle inside the stopping distance")
         } else if plan.is_empty() {
@@ -333,14 +336,34 @@ pub async fn run(
             None
         };
         let now_t = t(Instant::now());
+        let blocked_ahead = stop_reason == Some("obstacle inside the stopping distance");
         match stop_reason {
             Some(why) => {
-                base.stop();
                 if why != last_stop_reason {
                     traj.stops.push((now_t, why.to_owned()));
                     last_stop_reason = why.to_owned();
                 }
-                traj.commands.push([now_t, 0.0, 0.0]);
+                // An obstacle ahead stops forward motion only: the robot may still turn in
+                // place towards its path (the corridor ahead then clears); any other reason
+                // stops it completely.
+                let target = opts.follower.target(odom, &plan);
+                match (blocked_ahead, target) {
+                    (true, Some(target)) => {
+                        let local = odom.inverse_apply(target);
+                        let heading = local[1].atan2(local[0]);
+                        let ang = if heading.abs() > 0.05 {
+                            heading.signum() * opts.follower.max_angular * 0.5
+                        } else {
+                            0.0
+                        };
+                        base.command(0.0, ang);
+                        traj.commands.push([now_t, 0.0, ang]);
+                    }
+                    _ => {
+                        base.stop();
+                        traj.commands.push([now_t, 0.0, 0.0]);
+                    }
+                }
             }
             None => {
                 last_stop_reason.clear();

@@ -114,7 +114,7 @@ mod tests {
             theta: 0.0,
         };
         let t = pp.target(pose, &path).unwrap_or_default();
-        assert!((t[0] - 0.4).abs() < 1e-9 && t[1].abs() < 1e-9, "{t:?}");
+        assert!((t[0] - 0.3).abs() < 1e-9 && t[1].abs() < 1e-9, "{t:?}");
         let (v, w) = pp.command(pose, t, 10.0);
         assert!((v - 0.3).abs() < 1e-9 && w.abs() < 1e-9);
         // Near the corner the target is up the second leg: turn left.

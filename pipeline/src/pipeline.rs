@@ -47,6 +47,9 @@ pub struct RobotConfig {
     pub diameter_m: f64,
     /// Height, metres: anything higher is ignored.
     pub height_m: f64,
+    /// Extra clearance the planner keeps from obstacles beyond the robot's radius, metres:
+    /// covers the stereo error on obstacle edges and path-following error.
+    pub clearance_m: f64,
 }
 
 impl Default for RobotConfig {
@@ -54,6 +57,7 @@ impl Default for RobotConfig {
         Self {
             diameter_m: 0.41,
             height_m: 0.6,
+            clearance_m: 0.12,
         }
     }
 }
@@ -146,7 +150,7 @@ impl Pipeline {
         let mut seg_cfg = config.segment.clone();
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
         let mut plan_cfg = config.planner.clone();
-        plan_cfg.robot_radius_m = config.robot.diameter_m / 2.0;
+        plan_cfg.robot_radius_m = config.robot.diameter_m / 2.0 + config.robot.clearance_m;
         Ok(Self {
             stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
             ground: GroundCalibrator::new(config.ground.clone(), camera)?,
