@@ -16,7 +16,7 @@ pub struct PurePursuit {
 impl Default for PurePursuit {
     fn default() -> Self {
         Self {
-            lookahead_m: 0.4,
+            lookahead_m: 0.3,
             max_linear: 0.3,
             max_angular: 1.0,
             turn_in_place_rad: 1.0,
