@@ -122,50 +122,41 @@ fn now_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
-/// Obstacle footprints of a result (cluster boxes, ground frame of its frame) in the world.
-fn obstacle_boxes(result: &pb::FrameResult, pose: Pose2) -> Vec<[[f64; 2]; 4]> {
-    result
-        .clusters
-        .iter()
-        .filter_map(|c| {
-            let negative = c.kind == pb::ClusterKind::Negative as i32;
-            let (lo, hi) = if negative {
-                (
-                    c.unsafe_min_m.as_ref().map(|p| [p.x, p.y])?,
-                    c.unsafe_max_m.as_ref().map(|p| [p.x, p.y])?,
-                )
-            } else {
-                let (a, b) = (c.min_m.as_ref()?, c.max_m.as_ref()?);
-                ([a.x, a.y], [b.x, b.y])
-            };
-            Some(
-                [
-                    [lo[0], lo[1]],
-                    [hi[0], lo[1]],
-                    [hi[0], hi[1]],
-                    [lo[0], hi[1]],
-                ]
-                .map(|p| pose.apply(p)),
-            )
-        })
-        .collect()
-}
-
-/// Whether any obstacle lies in the corridor the robot sweeps over `distance` ahead.
-fn obstacle_ahead(boxes: &[[[f64; 2]; 4]], pose: Pose2, distance: f64, half_width: f64) -> bool {
-    boxes.iter().any(|corners| {
-        let local: Vec<[f64; 2]> = corners.iter().map(|&p| pose.inverse_apply(p)).collect();
-        let (x0, x1) = local
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
-                (a.min(p[0]), b.max(p[0]))
-            });
-        let (y0, y1) = local
-            .iter()
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
-                (a.min(p[1]), b.max(p[1]))
-            });
-        x1 > 0.0 && x0 < distance && y1 > -half_width && y0 < half_width
+/// Whether an occupied cell of the latest map lies in the corridor the robot sweeps over
+/// `distance` ahead (the map is in the ground frame of its frame, taken at `map_pose`).
+fn obstacle_ahead(
+    map: &pb::OccupancyGrid,
+    map_pose: Pose2,
+    pose: Pose2,
+    distance: f64,
+    half_width: f64,
+) -> bool {
+    /// Corridor sampling step, metres: finer than the map's cells.
+    const STEP_M: f64 = 0.025;
+    let Some(origin) = map.origin_m.as_ref() else {
+        return false;
+    };
+    let res = map.resolution_m;
+    if res <= 0.0 || map.data.len() != map.width as usize * map.height as usize {
+        return false;
+    }
+    let occupied = |world: [f64; 2]| {
+        let g = map_pose.inverse_apply(world);
+        let (c, r) = (
+            ((g[0] - origin.x) / res).floor(),
+            ((g[1] - origin.y) / res).floor(),
+        );
+        if c < 0.0 || r < 0.0 || c >= f64::from(map.width) || r >= f64::from(map.height) {
+            return false;
+        }
+        (map.data[r as usize * map.width as usize + c as usize] as i8) >= 50
+    };
+    let (nx, ny) = (
+        (distance / STEP_M).ceil() as i32,
+        (half_width / STEP_M).ceil() as i32,
+    );
+    (0..=nx).any(|i| {
+        (-ny..=ny).any(|j| occupied(pose.apply([f64::from(i) * STEP_M, f64::from(j) * STEP_M])))
     })
 }
 
@@ -186,7 +177,7 @@ pub async fn run(
     let mut captures: VecDeque<(u64, Pose2, Instant)> = VecDeque::new();
     let mut seq = 0u64;
     let mut plan: Vec<[f64; 2]> = Vec::new();
-    let mut obstacles: Vec<[[f64; 2]; 4]> = Vec::new();
+    let mut latest_map: Option<(pb::OccupancyGrid, Pose2)> = None;
     let mut last_result: Option<Instant> = None;
     let mut last_stop_reason = String::new();
     let control_dt = 1.0 / opts.control_hz;
@@ -243,7 +234,7 @@ pub async fn run(
                             }),
                         });
                         last_result = Some(arrived);
-                        obstacles = obstacle_boxes(&r, pose);
+                        latest_map = r.map.clone().map(|m| (m, pose));
                         if let Some(p) = r
                             .path
                             .as_ref()
@@ -323,12 +314,15 @@ pub async fn run(
             Some("no connection to the service")
         } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
             Some("no fresh result")
-        } else if obstacle_ahead(
-            &obstacles,
-            odom,
-            stopping + base.limits.radius_m,
-            base.limits.radius_m + SIDE_CLEARANCE_M,
-        ) {
+        } else if latest_map.as_ref().is_some_and(|(m, at)| {
+            obstacle_ahead(
+                m,
+                *at,
+                odom,
+                stopping + base.limits.radius_m,
+                base.limits.radius_m + SIDE_CLEARANCE_M,
+            )
+        }) {
             Some("obstacle inside the stopping distance")
         } else if plan.is_empty() {
             Some("no path")
@@ -351,11 +345,15 @@ pub async fn run(
                     (true, Some(target)) => {
                         let local = odom.inverse_apply(target);
                         let heading = local[1].atan2(local[0]);
-                        let ang = if heading.abs() > 0.05 {
-                            heading.signum() * opts.follower.max_angular * 0.5
+                        // Straight at the obstacle: turn towards where the path goes beyond
+                        // it (the last waypoint), or left, until the corridor clears.
+                        let side = if heading.abs() > 0.05 {
+                            heading.signum()
                         } else {
-                            0.0
+                            let far = plan.last().map_or([0.0, 1.0], |&p| odom.inverse_apply(p));
+                            if far[1] < 0.0 { -1.0 } else { 1.0 }
                         };
+                        let ang = side * opts.follower.max_angular * 0.5;
                         base.command(0.0, ang);
                         traj.commands.push([now_t, 0.0, ang]);
                     }

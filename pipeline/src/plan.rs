@@ -255,10 +255,22 @@ impl Planner {
         let Some((sc, sr)) = grid.cell_of(start[0], start[1]) else {
             return Ok(finish(plan, PlanStatus::StartBlocked));
         };
-        let (si, gi) = (sr as usize * w + sc as usize, gr as usize * w + gc as usize);
-        if self.blocked[si] {
-            return Ok(finish(plan, PlanStatus::StartBlocked));
-        }
+        let (mut si, gi) = (sr as usize * w + sc as usize, gr as usize * w + gc as usize);
+        // A robot that stands inside the inflation (but not in an obstacle) first escapes
+        // to the nearest free cell, straight away from it.
+        let escaped_from = if self.blocked[si] {
+            match self.escape_inflation(grid, si) {
+                Some(free) => {
+                    let from = (sc, sr);
+                    si = free;
+                    Some(from)
+                }
+                None => return Ok(finish(plan, PlanStatus::StartBlocked)),
+            }
+        } else {
+            None
+        };
+        let (sc, sr) = ((si % w) as u32, (si / w) as u32);
         if self.blocked[gi] {
             return Ok(finish(plan, PlanStatus::GoalBlocked));
         }
@@ -296,6 +308,9 @@ impl Planner {
             plan.timing_ms.diffusion_ms = ms(t2, t3);
             cells = self.ascend(window, w, si, gi);
         }
+        if let Some(from) = escaped_from {
+            cells.insert(0, from);
+        }
         let t4 = std::time::Instant::now();
         let waypoints = self.shortcut(&cells, w, h);
         plan.waypoints_m = waypoints
@@ -318,6 +333,49 @@ impl Planner {
             .sum();
         plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
         Ok(finish(plan, PlanStatus::Found))
+    }
+
+    /// The nearest cell outside the inflation reachable from `start` without entering an
+    /// obstacle cell itself, within the robot radius plus two cells; `None` when the start is
+    /// in an obstacle or buried deeper.
+    fn escape_inflation(&mut self, grid: &OccupancyGrid, start: usize) -> Option<usize> {
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        let hard = |i: usize| {
+            let v = grid.data[i];
+            v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !self.config.unknown_is_free)
+        };
+        if hard(start) {
+            return None;
+        }
+        let limit = (self.config.robot_radius_m / grid.resolution_m).ceil() as u32 + 2;
+        self.from_start.clear();
+        self.from_start.resize(w * h, UNREACHED);
+        self.queue.clear();
+        self.from_start[start] = 0;
+        self.queue.push_back(start as u32);
+        while let Some(i) = self.queue.pop_front() {
+            let i = i as usize;
+            if !self.blocked[i] {
+                return Some(i);
+            }
+            let d = self.from_start[i];
+            if d >= limit {
+                continue;
+            }
+            let (c, r) = ((i % w) as i64, (i / w) as i64);
+            for &(dc, dr) in &NEIGHBOURS {
+                let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                    continue;
+                }
+                let j = nr as usize * w + nc as usize;
+                if self.from_start[j] == UNREACHED && !hard(j) {
+                    self.from_start[j] = d + 1;
+                    self.queue.push_back(j as u32);
+                }
+            }
+        }
+        None
     }
 
     /// Marks cells within the robot radius of an obstacle (and unknown cells, if so

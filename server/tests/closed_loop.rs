@@ -11,6 +11,9 @@ use stereonav_agent::transport::GrpcTransport;
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
+/// One closed loop at a time: each runs a service, a renderer and a pipeline on two cores.
+static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 struct Service(Child);
 
 impl Drop for Service {
@@ -84,28 +87,96 @@ async fn drive(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn reaches_the_goal_around_a_box() -> TestResult {
+async fn never_drives_over_the_stair_edge() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
     let (grpc, http) = (free_port()?, free_port()?);
     let _svc = serve(grpc, http)?;
-    let s = scene("corridor-box.toml")?;
-    let traj = drive(&s, &options("loop-1", [3.0, 0.0]), grpc).await?;
+    let s = scene("stair-ahead.toml")?;
+    let mut opts = options("loop-stair", [3.0, 0.0]);
+    opts.max_duration = Duration::from_secs(20);
+    let traj = drive(&s, &opts, grpc).await?;
+    assert!(
+        matches!(
+            traj.outcome,
+            Some(Outcome::StoppedSafe { .. }) | Some(Outcome::Timeout)
+        ),
+        "{:?}",
+        traj.outcome
+    );
+    let furthest = traj
+        .poses
+        .iter()
+        .map(|p| p[1])
+        .fold(f64::NEG_INFINITY, f64::max);
+    // The robot's front (centre + radius) stays on the upper floor.
+    assert!(
+        furthest + 0.205 < 1.8,
+        "the robot reached x = {furthest:.2} m"
+    );
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (grpc, http) = (free_port()?, free_port()?);
+    let svc = serve(grpc, http)?;
+    // Open floor: this test is about the outage, not about avoiding obstacles.
+    let s = scene("open-floor.toml")?;
+    let mut opts = options("loop-kill", [3.0, 0.0]);
+    opts.max_duration = Duration::from_secs(40);
+    let timeout = opts.result_timeout;
+    // Kill the service 3 s in, restart it 3 s later on the same ports.
+    let killer = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        drop(svc);
+        let killed_at = Instant::now();
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let restarted = serve(grpc, http).map_err(|e| e.to_string());
+        (killed_at, restarted)
+    });
+    let started = Instant::now();
+    let traj = drive(&s, &opts, grpc).await?;
+    let (killed_at, restarted) = killer.await?;
+    let _svc2 = restarted?;
     assert_eq!(
         traj.outcome,
         Some(Outcome::Reached),
         "stops: {:?}",
         traj.stops
     );
-    // It went around the box (1.6 m ahead, 0.4 m wide), not through it.
-    let passing: Vec<f64> = traj
-        .poses
-        .iter()
-        .filter(|p| (1.35..1.85).contains(&p[1]))
-        .map(|p| p[2].abs())
-        .collect();
+    let kill_t = (killed_at - started).as_secs_f64();
+    // It resumed by itself: results again after the restart, and it drove on.
+    let restart_t = kill_t + 3.0;
     assert!(
-        !passing.is_empty() && passing.iter().all(|y| *y > 0.35),
-        "{passing:?}"
+        traj.results.iter().any(|r| r.t > restart_t),
+        "no result after the restart"
     );
-    assert!(!traj.results.is_empty() && !traj.paths.is_empty());
+    assert!(
+        traj.commands.iter().any(|c| c[0] > restart_t && c[1] > 0.0),
+        "never moved after the restart"
+    );
+    // From the kill plus the timeout (and one control period) until the restart, every
+    // command is a stop.
+    let quiet = traj
+        .commands
+        .iter()
+        .filter(|c| c[0] > kill_t + timeout.as_secs_f64() + 0.1 && c[0] < kill_t + 2.5)
+        .collect::<Vec<_>>();
+    assert!(
+        !quiet.is_empty(),
+        "commands were recorded while the service was down"
+    );
+    assert!(
+        quiet.iter().all(|c| c[1] == 0.0 && c[2] == 0.0),
+        "moved while the service was down: {quiet:?}"
+    );
+    assert!(
+        traj.stops
+            .iter()
+            .any(|(t, why)| *t > kill_t && (why.contains("connection") || why.contains("fresh"))),
+        "{:?}",
+        traj.stops
+    );
     Ok(())
 }
