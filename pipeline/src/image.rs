@@ -111,7 +111,8 @@ impl GrayImage {
     }
 }
 
-fn luma(r: u32, g: u32, b: u32) -> u16 {
+/// Rec. 601 luma of an RGB pixel (same scale as the inputs).
+pub fn luma(r: u32, g: u32, b: u32) -> u16 {
     // Rec. 601 in fixed point (weights sum to 1000).
     ((r * 299 + g * 587 + b * 114 + 500) / 1000) as u16
 }

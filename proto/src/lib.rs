@@ -190,12 +190,11 @@ pub fn decode_image(img: Option<&pb::Image>, what: &'static str) -> Result<GrayI
                     px.extend(line.iter().map(|&g| u16::from(g) * 257));
                 } else {
                     px.extend(line.chunks_exact(3).map(|p| {
-                        let l = (u32::from(p[0]) * 299
-                            + u32::from(p[1]) * 587
-                            + u32::from(p[2]) * 114
-                            + 500)
-                            / 1000;
-                        l as u16 * 257
+                        stereonav_pipeline::image::luma(
+                            u32::from(p[0]),
+                            u32::from(p[1]),
+                            u32::from(p[2]),
+                        ) * 257
                     }));
                 }
             }
