@@ -34,7 +34,7 @@ const COST_OUT_OF_VIEW: u8 = 64;
 /// and safe to add P1 to.
 const PATH_SENTINEL: i16 = i16::MAX / 4;
 
-/// Bits of a disparity index in packed `cost << DISPARITY_BITS | d` values (range ≤ 512).
+/// Bits of a disparity index in packed `cost << DISPARITY_BITS | d` values (range ≤ 1024).
 const DISPARITY_BITS: u32 = 10;
 const DISPARITY_MASK: i32 = (1 << DISPARITY_BITS) - 1;
 
@@ -51,7 +51,7 @@ pub enum StereoError {
         window: &'static str,
     },
     #[error(
-        "max_disparity {max_disparity} px must be a positive multiple of 16 below the image width {width} px"
+        "max_disparity {max_disparity} px must be a positive multiple of 16, at most 1024 and below the image width {width} px"
     )]
     Range { max_disparity: u32, width: u32 },
     #[error("penalties must satisfy 0 < p1 < p2 <= 255, got p1 = {p1}, p2 = {p2}")]
@@ -220,10 +220,8 @@ struct SweepState {
     right: Vec<i32>,
     /// Left winners of the row, packed.
     winners: Vec<i32>,
-    /// One pixel's costs, for the masked second-best search.
-    scratch: Vec<i16>,
     /// 0, 1, …, D − 1.
-    iota: Vec<i32>,
+    iota: Vec<i16>,
 }
 
 impl SweepState {
@@ -241,8 +239,7 @@ impl SweepState {
             total: vec![0; width * d],
             right: vec![0; width],
             winners: vec![0; width],
-            scratch: vec![0; d],
-            iota: (0..d as i32).collect(),
+            iota: (0..d as i16).collect(),
         }
     }
 }
@@ -299,6 +296,7 @@ impl StereoMatcher {
         if config.max_disparity == 0
             || config.max_disparity % 16 != 0
             || config.max_disparity >= width
+            || config.max_disparity > 1 << DISPARITY_BITS
         {
             return Err(StereoError::Range {
                 max_disparity: config.max_disparity,
@@ -851,15 +849,7 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(
-            p,
-            &st.total,
-            &mut st.right,
-            &mut st.winners,
-            &st.iota,
-            &mut st.scratch,
-            out,
-        );
+        select_row(p, &st.total, &mut st.right, &mut st.winners, &st.iota, out);
     }
 }
 
@@ -869,27 +859,24 @@ fn select_row(
     total: &[i16],
     right: &mut [i32],
     winners: &mut [i32],
-    iota: &[i32],
-    scratch: &mut [i16],
+    iota: &[i16],
     out: &mut [f32],
 ) {
     let d = p.d;
-    // Costs and disparities are packed as `cost << DISPARITY_BITS | d`: one integer minimum
-    // then finds the best cost and, among equal costs, the smallest disparity.
-    // The right image's disparity comes from the left winners (as OpenCV's SGBM does): the
-    // right pixel x − d keeps the cheapest left pixel that chose it. That is O(W) per row
-    // instead of a second O(W·D) search.
+    // Winners are packed as `cost << DISPARITY_BITS | d`: one integer minimum over them
+    // finds the right image's best match. The right image's disparity comes from the left
+    // winners (as OpenCV's SGBM does): the right pixel x − d keeps the cheapest left pixel
+    // that chose it. That is O(W) per row instead of a second O(W·D) search.
     right.fill(i32::MAX);
     for (x, win) in winners.iter_mut().enumerate() {
         let reach = d.min(x + 1);
         let s = &total[x * d..x * d + reach];
-        let packed = s
-            .iter()
-            .zip(iota)
-            .map(|(&v, &k)| (i32::from(v) << DISPARITY_BITS) | k)
-            .fold(i32::MAX, i32::min);
+        // The minimum cost with 16-bit lanes, then the first disparity that has it.
+        let best = min_of(s);
+        let bd = first_index_of(s, best);
+        let packed = (i32::from(best) << DISPARITY_BITS) | bd as i32;
         *win = packed;
-        let xr = x - (packed & DISPARITY_MASK) as usize;
+        let xr = x - bd;
         right[xr] = right[xr].min(packed);
     }
     let u = i32::from(p.uniqueness);
@@ -898,26 +885,8 @@ fn select_row(
         let s = &total[x * d..x * d + reach];
         let best = packed >> DISPARITY_BITS;
         let bd = (packed & DISPARITY_MASK) as usize;
-        // Second best away from the winner's neighbours: the costs with the winner and its
-        // neighbours masked out, one full-length minimum (a fixed trip count vectorises; two
-        // slices of data-dependent length leave scalar remainders).
-        let second = if reach == d {
-            scratch.copy_from_slice(s);
-            scratch[bd.saturating_sub(1)..(bd + 2).min(d)].fill(i16::MAX);
-            i32::from(scratch.iter().copied().fold(i16::MAX, i16::min))
-        } else {
-            let below = s[..bd.saturating_sub(1)]
-                .iter()
-                .copied()
-                .fold(i16::MAX, i16::min);
-            let above = s
-                .get(bd + 2..)
-                .unwrap_or(&[])
-                .iter()
-                .copied()
-                .fold(i16::MAX, i16::min);
-            i32::from(below.min(above))
-        };
+        // Second best away from the winner's neighbours: one masked minimum.
+        let second = i32::from(masked_min(s, &iota[..reach], bd as i16));
         if second * 100 <= best * (100 + u) {
             *o = INVALID_DISPARITY;
             continue;
@@ -937,6 +906,70 @@ fn select_row(
         };
         *o = if consistent { disp } else { INVALID_DISPARITY };
     }
+}
+
+/// Lanes of the per-pixel searches: fixed-size chunks that the compiler keeps in vector
+/// registers (every full disparity range is a multiple of 16).
+const LANES: usize = 16;
+
+/// Minimum of `s`.
+#[inline]
+fn min_of(s: &[i16]) -> i16 {
+    let mut m = [i16::MAX; LANES];
+    let chunks = s.chunks_exact(LANES);
+    let tail = chunks.remainder().iter().copied().fold(i16::MAX, i16::min);
+    for c in chunks {
+        for j in 0..LANES {
+            m[j] = m[j].min(c[j]);
+        }
+    }
+    m.iter().copied().fold(tail, i16::min)
+}
+
+/// Index of the first element equal to `value` (0 when there is none): a branch-free
+/// "contains" test per chunk, then a scalar search in the one chunk that has it.
+#[inline]
+fn first_index_of(s: &[i16], value: i16) -> usize {
+    for (c, chunk) in s.chunks(LANES).enumerate() {
+        let mut hit = 0u16;
+        for &v in chunk {
+            hit |= u16::from(v == value);
+        }
+        if hit != 0 {
+            let within = chunk.iter().position(|&v| v == value).unwrap_or(0);
+            return c * LANES + within;
+        }
+    }
+    0
+}
+
+/// Minimum of `s` without the elements whose index `k` (from `iota`) is within one of
+/// `centre`.
+#[inline]
+fn masked_min(s: &[i16], iota: &[i16], centre: i16) -> i16 {
+    // |k − centre| ≤ 1 as one unsigned compare.
+    let keep = |v: i16, k: i16| {
+        if (k.wrapping_sub(centre).wrapping_add(1) as u16) <= 2 {
+            i16::MAX
+        } else {
+            v
+        }
+    };
+    let mut m = [i16::MAX; LANES];
+    let chunks = s.chunks_exact(LANES);
+    let tail_start = s.len() - chunks.remainder().len();
+    let tail = chunks
+        .remainder()
+        .iter()
+        .zip(&iota[tail_start..])
+        .map(|(&v, &k)| keep(v, k))
+        .fold(i16::MAX, i16::min);
+    for (c, k) in chunks.zip(iota.chunks_exact(LANES)) {
+        for j in 0..LANES {
+            m[j] = m[j].min(keep(c[j], k[j]));
+        }
+    }
+    m.iter().copied().fold(tail, i16::min)
 }
 
 #[cfg(test)]
