@@ -263,10 +263,15 @@ pub struct StereoMatcher {
     forward: SweepState,
     backward: SweepState,
     disparity: DisparityImage,
-    speckle_label: Vec<u32>,
-    speckle_stack: Vec<u32>,
+    /// Speckle filter: run id of each pixel, and per run its union-find parent and pixel
+    /// count (at most one run per pixel).
+    speckle_run: Vec<u32>,
+    speckle_parent: Vec<u32>,
+    speckle_count: Vec<u32>,
     /// Row-wise window sums of the left image's absolute horizontal steps, W × H.
     texture_rows: Vec<u32>,
+    /// Column window sums of `texture_rows`, W × H.
+    texture_window: Vec<u32>,
     timing: StereoTiming,
 }
 
@@ -357,9 +362,11 @@ impl StereoMatcher {
             forward: SweepState::new(w, d),
             backward: SweepState::new(w, d),
             disparity: DisparityImage::new_invalid(width, height),
-            speckle_label: vec![0; w * h],
-            speckle_stack: Vec::with_capacity(w * h),
+            speckle_run: vec![0; w * h],
+            speckle_parent: vec![0; w * h],
+            speckle_count: vec![0; w * h],
             texture_rows: vec![0; w * h],
+            texture_window: vec![0; w * h],
             timing: StereoTiming::default(),
             config,
         })
@@ -450,16 +457,23 @@ impl StereoMatcher {
         }
         let (w, h) = (self.width, self.height);
         // Separable box sum of |I(x+1) − I(x)| over the census window, rows in parallel:
-        // first along each row, then down the columns.
+        // a running sum along each row, then whole-row sums down the columns.
         let hsum = &mut self.texture_rows;
         hsum.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
             let row = &left[y * w..(y + 1) * w];
+            // step(k) = |I(k+1) − I(k)| for k in 0..w−1; the window of x covers the steps
+            // k in x−4 .. min(x+5, w−1).
+            let step = |k: usize| u32::from(row[k + 1].abs_diff(row[k]));
+            let mut sum: u32 = (0..CENSUS_HALF_W.min(w - 1)).map(step).sum();
             for (x, o) in out.iter_mut().enumerate() {
-                let x0 = x.saturating_sub(CENSUS_HALF_W);
-                let x1 = (x + CENSUS_HALF_W + 1).min(w - 1);
-                *o = (x0..x1)
-                    .map(|k| u32::from(row[k + 1].abs_diff(row[k])))
-                    .sum();
+                let enter = x + CENSUS_HALF_W;
+                if enter < w - 1 {
+                    sum += step(enter);
+                }
+                if x > CENSUS_HALF_W {
+                    sum -= step(x - CENSUS_HALF_W - 1);
+                }
+                *o = sum;
             }
         });
         // Threshold in 16-bit units summed over the window.
@@ -469,17 +483,31 @@ impl StereoMatcher {
         self.disparity
             .data
             .par_chunks_mut(w)
+            .zip(self.texture_window.par_chunks_mut(w))
             .enumerate()
-            .for_each(|(y, drow)| {
+            .for_each(|(y, (drow, vsum))| {
                 let y0 = y.saturating_sub(CENSUS_HALF_H);
                 let y1 = (y + CENSUS_HALF_H + 1).min(h);
-                for (x, d) in drow.iter_mut().enumerate() {
-                    let sum: u64 = (y0..y1).map(|yy| u64::from(hsum[yy * w + x])).sum();
-                    // Scale windows clipped at the border to the full window's area.
-                    let x0 = x.saturating_sub(CENSUS_HALF_W);
-                    let x1 = (x + CENSUS_HALF_W + 1).min(w);
-                    let n = ((y1 - y0) * (x1 - x0)) as f64;
-                    if (sum as f64) * area / n < limit {
+                vsum.copy_from_slice(&hsum[y0 * w..(y0 + 1) * w]);
+                for yy in y0 + 1..y1 {
+                    for (s, &r) in vsum.iter_mut().zip(&hsum[yy * w..(yy + 1) * w]) {
+                        *s += r;
+                    }
+                }
+                // Windows clipped at the border are scaled to the full window's area.
+                let rows = (y1 - y0) as f64;
+                // `sum < x` for an integer sum is `sum < ceil(x)`.
+                let interior = (limit * rows * (2 * CENSUS_HALF_W + 1) as f64 / area).ceil() as u64;
+                for (x, (d, &sum)) in drow.iter_mut().zip(vsum.iter()).enumerate() {
+                    let below = if x >= CENSUS_HALF_W && x + CENSUS_HALF_W < w {
+                        u64::from(sum) < interior
+                    } else {
+                        let x0 = x.saturating_sub(CENSUS_HALF_W);
+                        let x1 = (x + CENSUS_HALF_W + 1).min(w);
+                        let n = rows * (x1 - x0) as f64;
+                        f64::from(sum) * area / n < limit
+                    };
+                    if below {
                         *d = INVALID_DISPARITY;
                     }
                 }
@@ -592,48 +620,92 @@ impl StereoMatcher {
     }
 
     /// Invalidates connected regions of similar disparity smaller than the configured size
-    /// (4-connected, neighbours within `speckle_max_step_px`).
+    /// (4-connected, neighbours within `speckle_max_step_px`). Regions are labelled with
+    /// union-find over horizontal runs: each row is split into runs of joined neighbours,
+    /// and vertically joined pixels unite their runs.
     fn remove_speckles(&mut self) {
-        let max_size = self.config.speckle_max_pixels as usize;
+        let max_size = self.config.speckle_max_pixels;
         if max_size == 0 {
             return;
         }
         let step = self.config.speckle_max_step_px;
-        let (w, h) = (self.width, self.height);
+        let w = self.width;
         let data = &mut self.disparity.data;
-        let label = &mut self.speckle_label;
-        label.fill(0);
-        let stack = &mut self.speckle_stack;
-        // Members of the region being filled are pushed on `stack`; `start` marks the region.
-        let mut next_label: u32 = 1;
-        for seed in 0..w * h {
-            if label[seed] != 0 || data[seed] < 0.0 {
-                continue;
-            }
-            stack.clear();
-            stack.push(seed as u32);
-            label[seed] = next_label;
-            let mut i = 0;
-            while i < stack.len() {
-                let p = stack[i] as usize;
-                i += 1;
-                let dp = data[p];
-                let visit = |q: usize| {
-                    if label[q] == 0 && data[q] >= 0.0 && (data[q] - dp).abs() <= step {
-                        label[q] = next_label;
-                        stack.push(q as u32);
-                    }
+        let run = &mut self.speckle_run;
+        let parent = &mut self.speckle_parent;
+        let count = &mut self.speckle_count;
+        let joined = |a: f32, b: f32| a >= 0.0 && b >= 0.0 && (a - b).abs() <= step;
+        let mut runs: usize = 0;
+        for y in 0..data.len() / w {
+            let o = y * w;
+            // The last (run, run above) pair united, to skip repeats along a run.
+            let mut last_union = (NO_RUN, NO_RUN);
+            for x in 0..w {
+                let dv = data[o + x];
+                if dv < 0.0 {
+                    run[o + x] = NO_RUN;
+                    continue;
+                }
+                let r = if x > 0 && joined(dv, data[o + x - 1]) {
+                    run[o + x - 1]
+                } else {
+                    parent[runs] = runs as u32;
+                    count[runs] = 0;
+                    runs += 1;
+                    (runs - 1) as u32
                 };
-                crate::image::for_each_neighbour4(p, w, h, visit);
-            }
-            if stack.len() < max_size {
-                for &p in stack.iter() {
-                    data[p as usize] = INVALID_DISPARITY;
+                run[o + x] = r;
+                // Pixels of the run itself; regions are summed at the end.
+                count[r as usize] += 1;
+                if y > 0 && joined(dv, data[o + x - w]) {
+                    let above = run[o + x - w];
+                    if (r, above) != last_union {
+                        last_union = (r, above);
+                        union_runs(parent, r, above);
+                    }
                 }
             }
-            next_label = next_label.wrapping_add(1).max(1);
+        }
+        // Region sizes: every root has a lower id than its runs, so one ascending pass adds
+        // each run's pixels to its root (the root's own count is final by then), and a
+        // second one flattens the parents.
+        for r in 0..runs {
+            let root = find_run(parent, r as u32) as usize;
+            if root != r {
+                count[root] += count[r];
+            }
+        }
+        for r in 0..runs {
+            parent[r] = find_run(parent, r as u32);
+        }
+        for (d, &r) in data.iter_mut().zip(run.iter()) {
+            if r != NO_RUN && count[parent[r as usize] as usize] < max_size {
+                *d = INVALID_DISPARITY;
+            }
         }
     }
+}
+
+/// Marks a pixel without a speckle run.
+const NO_RUN: u32 = u32::MAX;
+
+/// Root of run `r`, halving the path on the way.
+#[inline]
+fn find_run(parent: &mut [u32], mut r: u32) -> u32 {
+    while parent[r as usize] != r {
+        let grand = parent[parent[r as usize] as usize];
+        parent[r as usize] = grand;
+        r = grand;
+    }
+    r
+}
+
+/// Unites the regions of runs `a` and `b`: the higher root joins the lower one, so a run's
+/// root never has a higher id than the run.
+#[inline]
+fn union_runs(parent: &mut [u32], a: u32, b: u32) {
+    let (ra, rb) = (find_run(parent, a), find_run(parent, b));
+    parent[ra.max(rb) as usize] = ra.min(rb);
 }
 
 #[inline]
@@ -1084,6 +1156,53 @@ mod tests {
         )?;
         let disp = m.disparity_from_stereo(&img, &img)?;
         assert!(disp.valid_fraction() < 0.01, "{}", disp.valid_fraction());
+        Ok(())
+    }
+
+    #[test]
+    fn speckles_are_whole_regions() -> Result<(), StereoError> {
+        let (w, h) = (40usize, 20usize);
+        let mut m = StereoMatcher::new(
+            w as u32,
+            h as u32,
+            StereoConfig {
+                max_disparity: 16,
+                speckle_max_pixels: 20,
+                speckle_max_step_px: 1.0,
+                ..Default::default()
+            },
+        )?;
+        let mut data = vec![INVALID_DISPARITY; w * h];
+        // A U of 10 + 10 + 4 = 24 pixels whose arms (12 and 12 with the bottom's corners)
+        // meet only in the bottom row: one region, kept.
+        for y in 0..10 {
+            data[y * w + 2] = 5.0;
+            data[y * w + 5] = 5.5;
+        }
+        for x in 2..=5 {
+            data[10 * w + x] = 5.0 + 0.1 * x as f32;
+        }
+        // An island of 6 pixels: removed.
+        for x in 20..26 {
+            data[3 * w + x] = 9.0;
+        }
+        // Two touching rows of 15 whose values differ by 3 px: two regions of 15, removed
+        // (as one region of 30 they would stay).
+        for x in 10..25 {
+            data[15 * w + x] = 2.0;
+            data[16 * w + x] = 5.0;
+        }
+        m.disparity.data.copy_from_slice(&data);
+        m.remove_speckles();
+        let out = m.disparity.values();
+        assert_eq!(out[2], 5.0, "U arm kept");
+        assert_eq!(out[9 * w + 5], 5.5, "other U arm kept");
+        assert_eq!(out[10 * w + 3], 5.0 + 0.3, "U bottom kept");
+        assert_eq!(out[3 * w + 22], INVALID_DISPARITY, "island removed");
+        assert_eq!(out[15 * w + 12], INVALID_DISPARITY, "step splits regions");
+        assert_eq!(out[16 * w + 12], INVALID_DISPARITY, "step splits regions");
+        let kept = out.iter().filter(|&&d| d >= 0.0).count();
+        assert_eq!(kept, 24, "exactly the U survives");
         Ok(())
     }
 }
