@@ -17,7 +17,8 @@
 //! threads; each stores the aggregated costs of the half it sweeps first and, in its second
 //! half, adds the other thread's stored sums and runs the winner-take-all at once, so the
 //! aggregated volume is written and read only once. Inner loops run over the disparity axis
-//! on contiguous `i16` slices, which the compiler vectorises.
+//! on contiguous slices, which the compiler vectorises: each path's costs in `u8` lanes
+//! (16 per SSE register; `L_r` never exceeds 64 + P2 ≤ 255), the path sums in `i16`.
 
 use crate::image::GrayImage;
 
@@ -30,9 +31,13 @@ pub const CENSUS_MARGIN_ROWS: u32 = CENSUS_HALF_H as u32;
 /// any Hamming distance of the 62-bit census.
 const COST_OUT_OF_VIEW: u8 = 64;
 
-/// Padding value around path-cost vectors: larger than any path cost (at most 64 + P2 ≤ 319)
-/// and safe to add P1 to.
-const PATH_SENTINEL: i16 = i16::MAX / 4;
+/// Largest P2: one path's cost `L_r` is at most the largest matching cost (64) + P2, which
+/// must fit a `u8` lane.
+pub const MAX_P2: u16 = 255 - COST_OUT_OF_VIEW as u16;
+
+/// Padding value around path-cost vectors: no path cost exceeds it (P1 is added to it
+/// with saturation).
+const PATH_SENTINEL: u8 = u8::MAX;
 
 /// Bits of a disparity index in packed `cost << DISPARITY_BITS | d` values (range ≤ 1024).
 const DISPARITY_BITS: u32 = 10;
@@ -54,7 +59,7 @@ pub enum StereoError {
         "max_disparity {max_disparity} px must be a positive multiple of 16, at most 1024 and below the image width {width} px"
     )]
     Range { max_disparity: u32, width: u32 },
-    #[error("penalties must satisfy 0 < p1 < p2 <= 255, got p1 = {p1}, p2 = {p2}")]
+    #[error("penalties must satisfy 0 < p1 < p2 <= {MAX_P2}, got p1 = {p1}, p2 = {p2}")]
     Penalties { p1: u16, p2: u16 },
     #[error("{field} = {value} is out of range: {expected}")]
     Config {
@@ -206,14 +211,14 @@ impl DisparityImage {
 #[derive(Debug)]
 struct SweepState {
     /// Path costs of the previous row for the vertical path and the two diagonals, W × D each.
-    prev: [Vec<i16>; 3],
-    cur: [Vec<i16>; 3],
+    prev: [Vec<u8>; 3],
+    cur: [Vec<u8>; 3],
     /// Minimum over d of each pixel's path cost, for `prev` and `cur`.
-    prev_min: [Vec<i16>; 3],
-    cur_min: [Vec<i16>; 3],
+    prev_min: [Vec<u8>; 3],
+    cur_min: [Vec<u8>; 3],
     /// Horizontal path cost of the previous pixel in the row.
-    horiz: Vec<i16>,
-    horiz_next: Vec<i16>,
+    horiz: Vec<u8>,
+    horiz_next: Vec<u8>,
     /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
     total: Vec<i16>,
     /// Right-image packed best cost and disparity of the row.
@@ -222,13 +227,15 @@ struct SweepState {
     winners: Vec<i32>,
     /// 0, 1, …, D − 1.
     iota: Vec<i16>,
+    /// The path costs a path starts from: zeros, padded with [`PATH_SENTINEL`].
+    zero: Vec<u8>,
 }
 
 impl SweepState {
     fn new(width: usize, d: usize) -> Self {
         // Path-cost vectors are padded by one sentinel on each side (see `path_step`).
         let padded = || vec![PATH_SENTINEL; width * (d + 2)];
-        let mins = || vec![0i16; width];
+        let mins = || vec![0u8; width];
         Self {
             prev: [padded(), padded(), padded()],
             cur: [padded(), padded(), padded()],
@@ -240,6 +247,12 @@ impl SweepState {
             right: vec![0; width],
             winners: vec![0; width],
             iota: (0..d as i16).collect(),
+            zero: {
+                let mut z = vec![0; d + 2];
+                z[0] = PATH_SENTINEL;
+                z[d + 1] = PATH_SENTINEL;
+                z
+            },
         }
     }
 }
@@ -308,7 +321,7 @@ impl StereoMatcher {
                 width,
             });
         }
-        if config.p1 == 0 || config.p1 >= config.p2 || config.p2 > 255 {
+        if config.p1 == 0 || config.p1 >= config.p2 || config.p2 > MAX_P2 {
             return Err(StereoError::Penalties {
                 p1: config.p1,
                 p2: config.p2,
@@ -544,8 +557,8 @@ impl StereoMatcher {
         let params = SweepParams {
             width: w,
             d,
-            p1: self.config.p1 as i16,
-            p2: self.config.p2 as i16,
+            p1: self.config.p1 as u8,
+            p2: self.config.p2 as u8,
             diagonals: self.config.paths == SgmPaths::Eight,
             uniqueness: self.config.uniqueness_percent,
             lr_max_diff: self.config.lr_max_diff_px,
@@ -796,8 +809,8 @@ fn census_transform(
 struct SweepParams {
     width: usize,
     d: usize,
-    p1: i16,
-    p2: i16,
+    p1: u8,
+    p2: u8,
     diagonals: bool,
     uniqueness: u16,
     lr_max_diff: f32,
@@ -825,42 +838,81 @@ enum RowSink<'a> {
 #[inline(always)]
 fn path_step<const START: bool>(
     cost: &[u8],
-    prev: &[i16],
-    prev_min: i16,
-    p1: i16,
-    p2: i16,
-    out: &mut [i16],
+    prev: &[u8],
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8],
     acc: &mut [i16],
-) -> i16 {
+) -> u8 {
     // Index loops over slices cut to one length: the bounds checks vanish and the loop
     // vectorises (a six-way `zip` chain does not).
     let n = out.len();
     let (cost, acc) = (&cost[..n], &mut acc[..n]);
     let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
+    // No overflow: prev_min ≤ 64 (the cheapest disparity of a path costs at most its
+    // matching cost), so cap ≤ 64 + P2 ≤ 255; every term of the minimum is ≥ prev_min, so
+    // the difference is in 0..=P2 and v ≤ 64 + P2 ≤ 255. Only the padding (255) + P1 can
+    // exceed a lane, hence the saturating add.
     let cap = prev_min + p2;
-    let mut m = i16::MAX;
+    let mut m = u8::MAX;
     for i in 0..n {
-        let v = i16::from(cost[i]) + here[i].min(lo[i].min(hi[i]) + p1).min(cap) - prev_min;
+        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
         out[i] = v;
         m = m.min(v);
-        acc[i] = if START { v } else { acc[i] + v };
+        acc[i] = if START {
+            i16::from(v)
+        } else {
+            acc[i] + i16::from(v)
+        };
     }
     m
 }
 
-/// First pixel of a path: the path cost is the matching cost (folded like [`path_step`]).
+/// The horizontal and the vertical path step of one pixel in one pass (see [`path_step`]):
+/// `acc(d) = Lh(d) + Lv(d)`, plus `other(d)` when `ADD_OTHER`. A path starts with a zero
+/// `prev` and `prev_min = 0`, which makes the step return the matching cost. Returns the
+/// minima of the two new path-cost vectors.
 #[inline(always)]
-fn path_start<const START: bool>(cost: &[u8], out: &mut [i16], acc: &mut [i16]) -> i16 {
-    let n = out.len();
-    let (cost, acc) = (&cost[..n], &mut acc[..n]);
-    let mut m = i16::MAX;
+#[allow(clippy::too_many_arguments)]
+fn path_pair_step<const ADD_OTHER: bool>(
+    cost: &[u8],
+    p1: u8,
+    p2: u8,
+    (h_prev, h_min, h_out): (&[u8], u8, &mut [u8]),
+    (v_prev, v_min, v_out): (&[u8], u8, &mut [u8]),
+    other: &[i16],
+    acc: &mut [i16],
+) -> (u8, u8) {
+    let n = acc.len();
+    let cost = &cost[..n];
+    let (h_out, v_out) = (&mut h_out[..n], &mut v_out[..n]);
+    let (h_lo, h_here, h_hi) = (&h_prev[..n], &h_prev[1..n + 1], &h_prev[2..n + 2]);
+    let (v_lo, v_here, v_hi) = (&v_prev[..n], &v_prev[1..n + 1], &v_prev[2..n + 2]);
+    let other = if ADD_OTHER { &other[..n] } else { &[][..] };
+    // Bounds as in `path_step`: no lane overflows.
+    let (h_cap, v_cap) = (h_min + p2, v_min + p2);
+    let (mut hm, mut vm) = (u8::MAX, u8::MAX);
     for i in 0..n {
-        let v = i16::from(cost[i]);
-        out[i] = v;
-        m = m.min(v);
-        acc[i] = if START { v } else { acc[i] + v };
+        let c = cost[i];
+        let h = c
+            + (h_here[i]
+                .min(h_lo[i].min(h_hi[i]).saturating_add(p1))
+                .min(h_cap)
+                - h_min);
+        let v = c
+            + (v_here[i]
+                .min(v_lo[i].min(v_hi[i]).saturating_add(p1))
+                .min(v_cap)
+                - v_min);
+        h_out[i] = h;
+        v_out[i] = v;
+        hm = hm.min(h);
+        vm = vm.min(v);
+        let sum = i16::from(h) + i16::from(v);
+        acc[i] = if ADD_OTHER { sum + other[i] } else { sum };
     }
-    m
+    (hm, vm)
 }
 
 /// Runs one row of a sweep: the horizontal path along the row (left to right for the
@@ -877,7 +929,7 @@ fn sweep_row(
     let (w, d) = (p.width, p.d);
     let dp = d + 2;
     let n_vertical = if p.diagonals { 3 } else { 1 };
-    let mut horiz_min = 0i16;
+    let mut horiz_min = 0u8;
     let (dest, select): (&mut [i16], SelectTarget<'_>) = match sink {
         RowSink::Store(out) => (out, None),
         RowSink::Select { other, out } => (&mut st.total[..], Some((other, out))),
@@ -886,18 +938,46 @@ fn sweep_row(
         let x = if reverse { w - 1 - i } else { i };
         let c = &cost[x * d..(x + 1) * d];
         let acc = &mut dest[x * d..(x + 1) * d];
-        // Horizontal path.
-        let out = &mut st.horiz_next[1..d + 1];
-        horiz_min = if i == 0 {
-            path_start::<true>(c, out, acc)
+        // Horizontal path from the previous pixel of the row and vertical path from the
+        // row above, in one pass; a path starts from the zero vector.
+        let (h_prev, h_min) = if i == 0 {
+            (&st.zero[..], 0)
         } else {
-            path_step::<true>(c, &st.horiz, horiz_min, p.p1, p.p2, out, acc)
+            (&st.horiz[..], horiz_min)
         };
+        let (v_prev, v_min) = if first_row {
+            (&st.zero[..], 0)
+        } else {
+            (&st.prev[0][x * dp..(x + 1) * dp], st.prev_min[0][x])
+        };
+        let h_out = &mut st.horiz_next[1..d + 1];
+        let v_out = &mut st.cur[0][x * dp + 1..x * dp + 1 + d];
+        let (hm, vm) = match &select {
+            Some((other, _)) => path_pair_step::<true>(
+                c,
+                p.p1,
+                p.p2,
+                (h_prev, h_min, h_out),
+                (v_prev, v_min, v_out),
+                &other[x * d..(x + 1) * d],
+                acc,
+            ),
+            None => path_pair_step::<false>(
+                c,
+                p.p1,
+                p.p2,
+                (h_prev, h_min, h_out),
+                (v_prev, v_min, v_out),
+                &[],
+                acc,
+            ),
+        };
+        horiz_min = hm;
+        st.cur_min[0][x] = vm;
         std::mem::swap(&mut st.horiz, &mut st.horiz_next);
-        // Vertical path (k = 0) and diagonals (k = 1: from x−1, k = 2: from x+1).
-        for k in 0..n_vertical {
+        // Diagonals with 8 paths (k = 1: from x−1, k = 2: from x+1).
+        for k in 1..n_vertical {
             let src = match k {
-                0 => Some(x),
                 1 => x.checked_sub(1),
                 _ => (x + 1 < w).then_some(x + 1),
             };
@@ -907,13 +987,8 @@ fn sweep_row(
                     let prev = &st.prev[k][sx * dp..(sx + 1) * dp];
                     path_step::<false>(c, prev, st.prev_min[k][sx], p.p1, p.p2, out, acc)
                 }
-                _ => path_start::<false>(c, out, acc),
+                _ => path_step::<false>(c, &st.zero, 0, p.p1, p.p2, out, acc),
             };
-        }
-        if let Some((other, _)) = &select {
-            for (s, &o) in acc.iter_mut().zip(&other[x * d..(x + 1) * d]) {
-                *s += o;
-            }
         }
     }
     for k in 0..n_vertical {
@@ -1128,6 +1203,35 @@ mod tests {
             )
             .is_err()
         );
+        // One path's cost must fit a u8 lane: P2 = 192 would overflow it, 191 does not.
+        let with_p2 = |p2| {
+            StereoMatcher::new(
+                100,
+                50,
+                StereoConfig {
+                    max_disparity: 32,
+                    p2,
+                    ..Default::default()
+                },
+            )
+        };
+        assert!(matches!(
+            with_p2(MAX_P2 + 1),
+            Err(StereoError::Penalties { p2: 192, .. })
+        ));
+        assert!(with_p2(MAX_P2).is_ok());
+        // Packed winners hold disparities below 1024.
+        assert!(matches!(
+            StereoMatcher::new(
+                2000,
+                50,
+                StereoConfig {
+                    max_disparity: 1040,
+                    ..Default::default()
+                }
+            ),
+            Err(StereoError::Range { .. })
+        ));
         let mut m = StereoMatcher::new(
             100,
             50,
