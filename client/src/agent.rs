@@ -235,11 +235,10 @@ pub async fn run(
                         });
                         last_result = Some(arrived);
                         latest_map = r.map.clone().map(|m| (m, pose));
-                        if let Some(p) = r
-                            .path
-                            .as_ref()
-                            .filter(|p| p.status == pb::PathStatus::Found as i32)
-                        {
+                        if let Some(p) = r.path.as_ref().filter(|p| {
+                            p.status == pb::PathStatus::Found as i32
+                                || p.status == pb::PathStatus::TowardGoal as i32
+                        }) {
                             plan = p
                                 .waypoints_m
                                 .iter()
@@ -283,6 +282,7 @@ pub async fn run(
                         x: goal_local[0],
                         y: goal_local[1],
                     }),
+                    odom_pose: Some(stereonav_proto::encode_pose(odom)),
                 };
                 captures.push_back((seq, odom, now));
                 while captures.len() > 64 {

@@ -4,27 +4,7 @@
 use stereonav_sim::Scene;
 
 /// A planar pose: x, y (metres), theta (radians), in the base's odometry/world frame.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
-pub struct Pose2 {
-    pub x: f64,
-    pub y: f64,
-    pub theta: f64,
-}
-
-impl Pose2 {
-    /// A point given in this pose's frame, in the parent frame.
-    pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
-        let (s, c) = self.theta.sin_cos();
-        [self.x + c * p[0] - s * p[1], self.y + s * p[0] + c * p[1]]
-    }
-
-    /// A parent-frame point in this pose's frame.
-    pub fn inverse_apply(&self, p: [f64; 2]) -> [f64; 2] {
-        let (s, c) = self.theta.sin_cos();
-        let (dx, dy) = (p[0] - self.x, p[1] - self.y);
-        [c * dx + s * dy, -s * dx + c * dy]
-    }
-}
+pub use stereonav_pipeline::geometry::Pose2;
 
 /// What every base offers the agent.
 pub trait Base: Send {

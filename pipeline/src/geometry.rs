@@ -256,3 +256,33 @@ mod tests {
         assert!(g[0] > 0.0 && g[1].abs() < 1e-12);
     }
 }
+
+/// A planar pose in an odometry frame (REP 105 `odom`): x, y in metres, theta (yaw,
+/// counter-clockwise from x) in radians. A ground-frame point `p` of a frame taken at this
+/// pose lies at `apply(p)` in the odometry frame.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Pose2 {
+    pub x: f64,
+    pub y: f64,
+    pub theta: f64,
+}
+
+impl Pose2 {
+    /// A point given in this pose's frame, in the parent frame.
+    pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.theta.sin_cos();
+        [self.x + c * p[0] - s * p[1], self.y + s * p[0] + c * p[1]]
+    }
+
+    /// A parent-frame point in this pose's frame.
+    pub fn inverse_apply(&self, p: [f64; 2]) -> [f64; 2] {
+        let (s, c) = self.theta.sin_cos();
+        let (dx, dy) = (p[0] - self.x, p[1] - self.y);
+        [c * dx + s * dy, -s * dx + c * dy]
+    }
+
+    /// Whether every field is finite.
+    pub fn is_finite(&self) -> bool {
+        self.x.is_finite() && self.y.is_finite() && self.theta.is_finite()
+    }
+}

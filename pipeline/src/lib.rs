@@ -5,7 +5,9 @@
 //! Stages, each a module with a `Config` and a struct built once with `new`:
 //! [`stereo`] (dense disparity), [`ground`] (on-line re-calibration, paper 2.2–2.3),
 //! [`floor`] (floor suppression and classification, paper 2.3 / Fig. 2), [`segment`]
-//! (clusters in image and disparity space, paper 2.4–2.5). [`pipeline`] runs them in order.
+//! (clusters in image and disparity space, paper 2.4–2.5), [`map`] (the occupancy grid,
+//! paper 2.5.1), [`local_map`] (obstacle memory across frames), [`plan`] (the diffusion
+//! planner, paper 2.5.2). [`pipeline`] runs them in order.
 
 pub mod camera;
 pub mod floor;
@@ -17,5 +19,6 @@ pub mod segment;
 pub mod stereo;
 
 pub use pipeline::{FrameOutput, FrameReport, Pipeline, PipelineConfig, PipelineError};
+pub mod local_map;
 pub mod map;
 pub mod plan;

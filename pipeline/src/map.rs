@@ -219,6 +219,9 @@ pub struct MapConfig {
     pub range_m: f64,
     /// Extent to each side, metres.
     pub half_width_m: f64,
+    /// Extent behind the robot, metres: a single frame never sees there, but the obstacle
+    /// memory ([`crate::local_map`]) remembers what the robot has driven past.
+    pub behind_m: f64,
 }
 
 impl Default for MapConfig {
@@ -227,6 +230,7 @@ impl Default for MapConfig {
             resolution_m: 0.05,
             range_m: 5.0,
             half_width_m: 2.5,
+            behind_m: 1.0,
         }
     }
 }
@@ -255,12 +259,19 @@ impl MapBuilder {
                 });
             }
         }
-        let width = (config.range_m / config.resolution_m).ceil() as u32;
+        if !(config.behind_m.is_finite() && config.behind_m >= 0.0) {
+            return Err(MapError::Invalid {
+                field: "behind_m",
+                value: config.behind_m,
+                expected: "0 or more metres",
+            });
+        }
+        let width = ((config.range_m + config.behind_m) / config.resolution_m).ceil() as u32;
         let height = (2.0 * config.half_width_m / config.resolution_m).ceil() as u32;
         Ok(Self {
             grid: OccupancyGrid::filled(
                 config.resolution_m,
-                [0.0, -config.half_width_m],
+                [-config.behind_m, -config.half_width_m],
                 width,
                 height,
                 UNKNOWN,

@@ -74,6 +74,8 @@ pub struct PipelineConfig {
     pub floor: FloorConfig,
     pub segment: SegmentConfig,
     pub map: crate::map::MapConfig,
+    /// Obstacle memory across frames that come with an odometry pose.
+    pub local_map: crate::local_map::LocalMapConfig,
     pub planner: crate::plan::PlannerConfig,
 }
 
@@ -110,6 +112,7 @@ pub struct Pipeline {
     floor: FloorClassifier,
     segment: Segmenter,
     map: crate::map::MapBuilder,
+    local_map: Option<crate::local_map::LocalMap>,
     planner: crate::plan::Planner,
     negative: Vec<bool>,
     no_mount_labels: Vec<u16>,
@@ -157,6 +160,11 @@ impl Pipeline {
             floor: FloorClassifier::new(floor_cfg, camera)?,
             segment: Segmenter::new(seg_cfg, camera)?,
             map: crate::map::MapBuilder::new(&config.map)?,
+            local_map: config
+                .local_map
+                .enabled
+                .then(|| crate::local_map::LocalMap::new(config.local_map.clone(), &config.map))
+                .transpose()?,
             planner: crate::plan::Planner::new(plan_cfg)?,
             negative: Vec::new(),
             no_mount_labels: vec![0; camera.width as usize * camera.height as usize],
@@ -171,6 +179,13 @@ impl Pipeline {
     /// The re-calibration state.
     pub fn calibrator(&mut self) -> &mut GroundCalibrator {
         &mut self.ground
+    }
+
+    /// Forgets the obstacle memory (e.g. when the robot's odometry was reset).
+    pub fn clear_obstacle_memory(&mut self) {
+        if let Some(m) = self.local_map.as_mut() {
+            m.clear();
+        }
     }
 
     /// The disparity stage alone.
@@ -214,6 +229,20 @@ impl Pipeline {
         left: &GrayImage,
         right: &GrayImage,
         goal: Option<[f64; 2]>,
+    ) -> Result<FrameOutput<'_>, PipelineError> {
+        self.process_at(left, right, goal, None)
+    }
+
+    /// Like [`Self::process_to`], for a frame taken at the odometry pose `odom`: the frame's
+    /// grid is fused into the obstacle memory and the map and the path come from the fused
+    /// grid (in this frame's ground frame). Without a pose (or with the memory disabled),
+    /// the frame is planned alone.
+    pub fn process_at(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        goal: Option<[f64; 2]>,
+        odom: Option<crate::geometry::Pose2>,
     ) -> Result<FrameOutput<'_>, PipelineError> {
         self.check_images(left, right)?;
         let t0 = Instant::now();
@@ -283,6 +312,13 @@ impl Pipeline {
             self.segment.labels(),
             &self.negative,
         );
+        let map = match (self.local_map.as_mut(), odom) {
+            (Some(memory), Some(pose)) if pose.is_finite() => {
+                memory.integrate(pose, map);
+                memory.view(pose)
+            }
+            _ => map,
+        };
         let t5 = Instant::now();
         let path = match goal {
             Some(g) => Some(self.planner.plan(map, [0.0, 0.0], g)?),

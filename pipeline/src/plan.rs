@@ -52,6 +52,9 @@ pub struct PlannerConfig {
     pub unknown_is_free: bool,
     /// The window holds the cells on paths up to this factor × the Lee length.
     pub window_slack: f64,
+    /// A goal outside the map is approached: the plan leads to the reachable cell nearest
+    /// to it (status `toward_goal`) instead of failing with `goal_outside`.
+    pub toward_outside_goal: bool,
 }
 
 impl Default for PlannerConfig {
@@ -62,6 +65,7 @@ impl Default for PlannerConfig {
             decay: 0.0,
             unknown_is_free: true,
             window_slack: 1.3,
+            toward_outside_goal: true,
         }
     }
 }
@@ -76,6 +80,8 @@ pub enum PlanStatus {
     StartBlocked,
     GoalBlocked,
     GoalOutside,
+    /// The goal is outside the map: the path leads to the reachable cell nearest to it.
+    TowardGoal,
 }
 
 /// A planned path (PATH.json).
@@ -249,13 +255,14 @@ impl Planner {
             plan.timing_ms.total_ms = ms(t0, std::time::Instant::now());
             plan
         };
-        let Some((gc, gr)) = grid.cell_of(goal[0], goal[1]) else {
+        let goal_cell = grid.cell_of(goal[0], goal[1]);
+        if goal_cell.is_none() && !self.config.toward_outside_goal {
             return Ok(finish(plan, PlanStatus::GoalOutside));
-        };
+        }
         let Some((sc, sr)) = grid.cell_of(start[0], start[1]) else {
             return Ok(finish(plan, PlanStatus::StartBlocked));
         };
-        let (mut si, gi) = (sr as usize * w + sc as usize, gr as usize * w + gc as usize);
+        let mut si = sr as usize * w + sc as usize;
         // A robot that stands inside the inflation (but not in an obstacle) first escapes
         // to the nearest free cell, straight away from it.
         let escaped_from = if self.blocked[si] {
@@ -271,6 +278,38 @@ impl Planner {
             None
         };
         let (sc, sr) = ((si % w) as u32, (si / w) as u32);
+        // The goal cell, or for a goal outside the map the reachable cell nearest to it.
+        let (gi, goal, status) = match goal_cell {
+            Some((gc, gr)) => (gr as usize * w + gc as usize, goal, PlanStatus::Found),
+            None => {
+                wavefront(
+                    &self.blocked,
+                    w,
+                    h,
+                    si,
+                    &mut self.from_start,
+                    &mut self.queue,
+                );
+                let nearest = self
+                    .from_start
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, d)| **d != UNREACHED)
+                    .map(|(i, &d)| {
+                        let p = grid.centre_of((i % w) as u32, (i / w) as u32);
+                        ((p[0] - goal[0]).hypot(p[1] - goal[1]), d, i)
+                    })
+                    .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                match nearest {
+                    Some((_, _, i)) if i != si => (
+                        i,
+                        grid.centre_of((i % w) as u32, (i / w) as u32),
+                        PlanStatus::TowardGoal,
+                    ),
+                    _ => return Ok(finish(plan, PlanStatus::NoPath)),
+                }
+            }
+        };
         if self.blocked[gi] {
             return Ok(finish(plan, PlanStatus::GoalBlocked));
         }
@@ -332,7 +371,7 @@ impl Planner {
             .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
             .sum();
         plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
-        Ok(finish(plan, PlanStatus::Found))
+        Ok(finish(plan, status))
     }
 
     /// The nearest cell outside the inflation reachable from `start` without entering an

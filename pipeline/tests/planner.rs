@@ -198,7 +198,10 @@ fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> Te
 fn statuses_for_blocked_and_outside_points() -> TestResult {
     let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
     g.set(20, 20, OCCUPIED);
-    let mut p = Planner::new(PlannerConfig::default())?;
+    let mut p = Planner::new(PlannerConfig {
+        toward_outside_goal: false,
+        ..Default::default()
+    })?;
     let centre = g.centre_of(20, 20);
     assert_eq!(
         p.plan(&g, [0.1, -0.9], [5.0, 0.0])?.status,
@@ -222,6 +225,34 @@ fn statuses_for_blocked_and_outside_points() -> TestResult {
     assert_eq!(ok.waypoints_m.last(), Some(&[1.9, 0.9]));
     assert!(ok.iterations >= 3 * ok.lee_length_cells.unwrap_or(0));
     assert!(p.plan(&g, [f64::NAN, 0.0], [1.0, 0.0]).is_err());
+    Ok(())
+}
+
+#[test]
+fn goal_outside_the_map_is_approached() -> TestResult {
+    // 2 m × 2 m of free floor with a wall across the right half at x = 1 m; the goal lies
+    // 3 m beyond the map's far edge on the right.
+    let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
+    for r in 0..20 {
+        g.set(20, r, OCCUPIED);
+    }
+    let mut p = Planner::new(PlannerConfig::default())?;
+    let goal = [5.0, -0.5];
+    let plan = p.plan(&g, [0.2, -0.5], goal)?;
+    assert_eq!(plan.status, PlanStatus::TowardGoal);
+    let end = plan.waypoints_m.last().copied().unwrap_or_default();
+    // The nearest reachable cell to the goal: on the far edge, level with the goal (the
+    // region behind the wall is reachable around its end).
+    assert!((end[0] - 1.975).abs() < 1e-9, "{end:?}");
+    assert!((end[1] + 0.525).abs() < 0.051, "{end:?}");
+    // Never through the wall: the path crosses x = 1 m above its end plus the radius.
+    for pair in plan.waypoints_m.windows(2) {
+        let ([x0, y0], [x1, y1]) = (pair[0], pair[1]);
+        if (x0 - 1.0) * (x1 - 1.0) <= 0.0 && (x1 - x0).abs() > 1e-9 {
+            let y = y0 + (y1 - y0) * (1.0 - x0) / (x1 - x0);
+            assert!(y > 0.0 + 0.2, "crosses the wall line at y = {y}");
+        }
+    }
     Ok(())
 }
 

@@ -229,6 +229,40 @@ pub fn decode_goal(p: Option<&pb::Point2>) -> Result<Option<[f64; 2]>, ProtoErro
     }
 }
 
+/// An odometry pose, checked finite.
+pub fn decode_pose(
+    p: Option<&pb::Pose2D>,
+) -> Result<Option<stereonav_pipeline::geometry::Pose2>, ProtoError> {
+    match p {
+        None => Ok(None),
+        Some(p) => {
+            let pose = stereonav_pipeline::geometry::Pose2 {
+                x: p.x,
+                y: p.y,
+                theta: p.yaw_rad,
+            };
+            if pose.is_finite() {
+                Ok(Some(pose))
+            } else {
+                Err(ProtoError::OutOfRange {
+                    field: "odom_pose",
+                    value: format!("({}, {}, {} rad)", p.x, p.y, p.yaw_rad),
+                    expected: "finite metres and radians",
+                })
+            }
+        }
+    }
+}
+
+/// The wire form of an odometry pose.
+pub fn encode_pose(p: stereonav_pipeline::geometry::Pose2) -> pb::Pose2D {
+    pb::Pose2D {
+        x: p.x,
+        y: p.y,
+        yaw_rad: p.theta,
+    }
+}
+
 fn point2(p: [f64; 2]) -> pb::Point2 {
     pb::Point2 { x: p[0], y: p[1] }
 }
@@ -269,6 +303,7 @@ fn path(p: &Plan) -> pb::Path {
             PlanStatus::StartBlocked => pb::PathStatus::StartBlocked,
             PlanStatus::GoalBlocked => pb::PathStatus::GoalBlocked,
             PlanStatus::GoalOutside => pb::PathStatus::GoalOutside,
+            PlanStatus::TowardGoal => pb::PathStatus::TowardGoal,
         } as i32,
         waypoints_m: p.waypoints_m.iter().copied().map(point2).collect(),
         length_m: p.length_m,

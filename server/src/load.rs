@@ -87,6 +87,7 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
                 left: Some(stereonav_proto::raw_mono8(&rendered.left)),
                 right: Some(stereonav_proto::raw_mono8(&rendered.right)),
                 goal: None,
+                odom_pose: None,
             };
             let (rate, seconds) = (opts.rate_hz, opts.seconds);
             tasks.push(tokio::spawn(async move {

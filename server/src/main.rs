@@ -382,7 +382,11 @@ fn plan(
         .with_context(|| format!("cannot read grid {}", grid_path.display()))?;
     let grid = OccupancyGrid::from_json(&text)
         .with_context(|| format!("{} is not a valid grid", grid_path.display()))?;
-    let mut config = PlannerConfig::default();
+    // The command plans exactly the request: a goal outside the grid is `goal_outside`.
+    let mut config = PlannerConfig {
+        toward_outside_goal: false,
+        ..Default::default()
+    };
     if let Some(r) = robot_radius {
         config.robot_radius_m = r;
     }

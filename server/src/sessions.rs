@@ -13,7 +13,7 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
 use stereonav_pipeline::{Pipeline, PipelineConfig};
-use stereonav_proto::{ProtoError, decode_goal, decode_image, pb};
+use stereonav_proto::{ProtoError, decode_goal, decode_image, decode_pose, pb};
 use tokio::sync::oneshot;
 
 /// Calibration events kept per session.
@@ -400,6 +400,7 @@ impl Engine {
             )));
         }
         let goal = decode_goal(frame.goal.as_ref())?;
+        let odom = decode_pose(frame.odom_pose.as_ref())?;
         let mut work = lock(&session.work);
         if let Some(cam) = frame.camera.as_ref() {
             let cam = CameraModel::try_from(cam)?;
@@ -418,7 +419,7 @@ impl Engine {
         };
         check_size(&left, camera)?;
         let out = pipeline
-            .process_to(&left, &right, goal)
+            .process_at(&left, &right, goal, odom)
             .map_err(|e| FrameError::Pipeline(e.to_string()))?;
         let report = out.report();
         let mut result = pb::FrameResult::from(&report);

@@ -1,0 +1,347 @@
+//! Obstacle memory across frames. The paper builds its map from each frame alone
+//! (section 2.5.1); a robot with a camera tilted at the floor loses sight of an obstacle
+//! when it comes within about half a metre of it, just when it drives past. Each frame's
+//! occupancy grid is therefore fused, with the robot's odometry pose at capture, into a
+//! square grid fixed in the odometry frame around the robot, with bounded evidence per
+//! cell; the planner then gets the fused grid resampled into the frame's ground frame.
+//!
+//! Evidence (integer, per cell): unseen until first observed; an occupied observation adds
+//! `occupied_gain` (up to `max_evidence`), a free one removes `free_gain` (down to 0); a
+//! cell is an obstacle while its evidence is above 0. One sighting is enough to avoid an
+//! obstacle, and a cell seen occupied `n` times needs `n · occupied_gain / free_gain` free
+//! sightings to clear (a false obstacle from stereo noise fades in a few frames, a real one
+//! hidden at the robot's feet is kept). Cells the current frame does not see keep their
+//! evidence.
+
+use crate::geometry::Pose2;
+use crate::map::{FREE, MapConfig, MapError, OCCUPIED, OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
+use serde::{Deserialize, Serialize};
+
+/// Evidence of a cell never observed.
+const UNSEEN: i8 = -1;
+
+/// Configuration of [`LocalMap`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalMapConfig {
+    /// Fuse frames that come with an odometry pose (otherwise each frame is planned alone).
+    pub enabled: bool,
+    /// Side of the square memory around the robot, metres.
+    pub size_m: f64,
+    /// Evidence added by an occupied observation.
+    pub occupied_gain: i8,
+    /// Evidence removed by a free observation.
+    pub free_gain: i8,
+    /// Upper bound of the evidence.
+    pub max_evidence: i8,
+    /// A pose this far (metres) from the previous frame's clears the memory: the odometry
+    /// was reset or the robot was carried.
+    pub max_jump_m: f64,
+}
+
+impl Default for LocalMapConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            size_m: 12.0,
+            occupied_gain: 2,
+            free_gain: 1,
+            max_evidence: 6,
+            max_jump_m: 1.5,
+        }
+    }
+}
+
+/// The fused obstacle memory; buffers are allocated once in [`LocalMap::new`].
+#[derive(Debug)]
+pub struct LocalMap {
+    config: LocalMapConfig,
+    resolution_m: f64,
+    /// Cells per side.
+    side: usize,
+    /// Odometry-frame corner of cell (0, 0).
+    origin: [f64; 2],
+    evidence: Vec<i8>,
+    scratch: Vec<i8>,
+    last_pose: Option<Pose2>,
+    /// The fused grid in the last frame's ground frame.
+    view: OccupancyGrid,
+}
+
+impl LocalMap {
+    /// A memory with the cell size of `frame_map`; [`Self::view`] has its geometry.
+    pub fn new(config: LocalMapConfig, frame_map: &MapConfig) -> Result<Self, MapError> {
+        let builder = crate::map::MapBuilder::new(frame_map)?;
+        let res = frame_map.resolution_m;
+        if !(config.size_m.is_finite() && config.size_m >= 2.0 * res) {
+            return Err(MapError::Invalid {
+                field: "local_map.size_m",
+                value: config.size_m,
+                expected: "at least two cells",
+            });
+        }
+        let side = (config.size_m / res).ceil() as usize;
+        if side > crate::map::MAX_GRID_SIDE as usize {
+            return Err(MapError::Invalid {
+                field: "local_map.size_m",
+                value: config.size_m,
+                expected: "at most 4096 cells per side",
+            });
+        }
+        for (field, v) in [
+            ("local_map.occupied_gain", config.occupied_gain),
+            ("local_map.free_gain", config.free_gain),
+            ("local_map.max_evidence", config.max_evidence),
+        ] {
+            if v <= 0 {
+                return Err(MapError::Invalid {
+                    field,
+                    value: f64::from(v),
+                    expected: "a positive count",
+                });
+            }
+        }
+        if !(config.max_jump_m.is_finite() && config.max_jump_m > 0.0) {
+            return Err(MapError::Invalid {
+                field: "local_map.max_jump_m",
+                value: config.max_jump_m,
+                expected: "a positive number of metres",
+            });
+        }
+        let half = side as f64 * res / 2.0;
+        Ok(Self {
+            resolution_m: res,
+            side,
+            origin: [-half, -half],
+            evidence: vec![UNSEEN; side * side],
+            scratch: vec![UNSEEN; side * side],
+            last_pose: None,
+            view: builder.grid().clone(),
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &LocalMapConfig {
+        &self.config
+    }
+
+    /// Forgets everything.
+    pub fn clear(&mut self) {
+        self.evidence.fill(UNSEEN);
+        self.last_pose = None;
+    }
+
+    /// Odometry-frame cell of a point, `None` outside the memory.
+    fn cell(&self, p: [f64; 2]) -> Option<usize> {
+        let c = ((p[0] - self.origin[0]) / self.resolution_m).floor();
+        let r = ((p[1] - self.origin[1]) / self.resolution_m).floor();
+        let n = self.side as f64;
+        (c >= 0.0 && r >= 0.0 && c < n && r < n).then(|| r as usize * self.side + c as usize)
+    }
+
+    /// Moves the memory so that `p` is near its centre when it has drifted a quarter of the
+    /// side away; cells that leave the memory are forgotten.
+    fn recentre(&mut self, p: [f64; 2]) {
+        let res = self.resolution_m;
+        let half = self.side as f64 * res / 2.0;
+        let centre = [self.origin[0] + half, self.origin[1] + half];
+        if (p[0] - centre[0]).abs() < half / 2.0 && (p[1] - centre[1]).abs() < half / 2.0 {
+            return;
+        }
+        // Whole cells, so that kept cells keep their exact place.
+        let shift = [
+            ((p[0] - centre[0]) / res).round() as i64,
+            ((p[1] - centre[1]) / res).round() as i64,
+        ];
+        let n = self.side as i64;
+        self.scratch.fill(UNSEEN);
+        for r in 0..n {
+            let src_r = r + shift[1];
+            if !(0..n).contains(&src_r) {
+                continue;
+            }
+            for c in 0..n {
+                let src_c = c + shift[0];
+                if (0..n).contains(&src_c) {
+                    self.scratch[(r * n + c) as usize] =
+                        self.evidence[(src_r * n + src_c) as usize];
+                }
+            }
+        }
+        std::mem::swap(&mut self.evidence, &mut self.scratch);
+        self.origin[0] += shift[0] as f64 * res;
+        self.origin[1] += shift[1] as f64 * res;
+    }
+
+    /// Fuses one frame's grid (in the ground frame of a frame taken at `pose`).
+    pub fn integrate(&mut self, pose: Pose2, frame: &OccupancyGrid) {
+        if !pose.is_finite() {
+            return;
+        }
+        if let Some(last) = self.last_pose
+            && (pose.x - last.x).hypot(pose.y - last.y) > self.config.max_jump_m
+        {
+            self.clear();
+        }
+        self.last_pose = Some(pose);
+        self.recentre([pose.x, pose.y]);
+        // The frame grid's footprint in the odometry frame, as a box of memory cells.
+        let (w, h) = (
+            f64::from(frame.width) * frame.resolution_m,
+            f64::from(frame.height) * frame.resolution_m,
+        );
+        let o = frame.origin_m;
+        let corners = [
+            [o[0], o[1]],
+            [o[0] + w, o[1]],
+            [o[0], o[1] + h],
+            [o[0] + w, o[1] + h],
+        ]
+        .map(|p| pose.apply(p));
+        let res = self.resolution_m;
+        let n = self.side as f64;
+        let span = |k: usize| {
+            let lo = corners.iter().map(|p| p[k]).fold(f64::INFINITY, f64::min);
+            let hi = corners
+                .iter()
+                .map(|p| p[k])
+                .fold(f64::NEG_INFINITY, f64::max);
+            let a = ((lo - self.origin[k]) / res).floor().clamp(0.0, n) as usize;
+            let b = ((hi - self.origin[k]) / res).ceil().clamp(0.0, n) as usize;
+            (a, b)
+        };
+        let ((c0, c1), (r0, r1)) = (span(0), span(1));
+        let cfg = &self.config;
+        for r in r0..r1 {
+            for c in c0..c1 {
+                let centre = [
+                    self.origin[0] + (c as f64 + 0.5) * res,
+                    self.origin[1] + (r as f64 + 0.5) * res,
+                ];
+                let g = pose.inverse_apply(centre);
+                let Some((fc, fr)) = frame.cell_of(g[0], g[1]) else {
+                    continue;
+                };
+                let v = frame.get(fc, fr);
+                if v == UNKNOWN {
+                    continue;
+                }
+                let e = &mut self.evidence[r * self.side + c];
+                let prior = (*e).max(0);
+                *e = if v >= OCCUPIED_THRESHOLD {
+                    prior
+                        .saturating_add(cfg.occupied_gain)
+                        .min(cfg.max_evidence)
+                } else {
+                    prior.saturating_sub(cfg.free_gain).max(0)
+                };
+            }
+        }
+    }
+
+    /// The memory resampled into the ground frame of a frame taken at `pose`, on the frame
+    /// grid's geometry: obstacles occupied, seen cells free, the rest unknown.
+    pub fn view(&mut self, pose: Pose2) -> &OccupancyGrid {
+        for r in 0..self.view.height {
+            for c in 0..self.view.width {
+                let p = pose.apply(self.view.centre_of(c, r));
+                let v = match self.cell(p).map(|i| self.evidence[i]) {
+                    None | Some(UNSEEN) => UNKNOWN,
+                    Some(e) if e > 0 => OCCUPIED,
+                    Some(_) => FREE,
+                };
+                self.view.set(c, r, v);
+            }
+        }
+        &self.view
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame_with(cells: &[([f64; 2], i8)]) -> Result<OccupancyGrid, MapError> {
+        let cfg = MapConfig::default();
+        let mut g = crate::map::MapBuilder::new(&cfg)?.grid().clone();
+        for &(p, v) in cells {
+            if let Some((c, r)) = g.cell_of(p[0], p[1]) {
+                g.set(c, r, v);
+            }
+        }
+        Ok(g)
+    }
+
+    fn at(g: &OccupancyGrid, p: [f64; 2]) -> Option<i8> {
+        g.cell_of(p[0], p[1]).map(|(c, r)| g.get(c, r))
+    }
+
+    #[test]
+    fn remembers_an_obstacle_out_of_view_and_clears_a_false_one() -> Result<(), MapError> {
+        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default())?;
+        // Frame 1 at the origin: an obstacle 1 m ahead, free floor 2 m ahead (points at
+        // cell centres).
+        let start = Pose2::default();
+        let (obstacle, floor) = ([1.025, 0.025], [2.025, 0.325]);
+        m.integrate(start, &frame_with(&[(obstacle, OCCUPIED), (floor, FREE)])?);
+        // Frame 2, 0.8 m further and turned 90° left: sees nothing (all unknown).
+        let moved = Pose2 {
+            x: 0.8,
+            y: 0.0,
+            theta: std::f64::consts::FRAC_PI_2,
+        };
+        m.integrate(moved, &frame_with(&[])?);
+        let v = m.view(moved);
+        // The obstacle is 0.225 m to the robot's right now.
+        assert_eq!(at(v, [0.025, -0.225]), Some(OCCUPIED));
+        assert_eq!(at(v, [0.325, -1.225]), Some(FREE));
+        // Never seen: unknown.
+        assert_eq!(at(v, [2.0, 2.0]), Some(UNKNOWN));
+        // Seen free twice from the origin, the one-time obstacle clears.
+        for _ in 0..2 {
+            m.integrate(start, &frame_with(&[(obstacle, FREE)])?);
+        }
+        assert_eq!(at(m.view(start), obstacle), Some(FREE));
+        Ok(())
+    }
+
+    #[test]
+    fn recentres_keeping_cells_and_clears_on_a_jump() -> Result<(), MapError> {
+        let cfg = LocalMapConfig {
+            size_m: 4.0,
+            ..Default::default()
+        };
+        let mut m = LocalMap::new(cfg, &MapConfig::default())?;
+        let mut pose = Pose2::default();
+        let obstacle = [1.025, 0.525];
+        m.integrate(pose, &frame_with(&[(obstacle, OCCUPIED)])?);
+        // Walk 1.4 m in small steps (a recentre after 1 m), seeing nothing.
+        for _ in 0..14 {
+            pose.x += 0.1;
+            m.integrate(pose, &frame_with(&[])?);
+        }
+        assert!(m.origin[0] > -2.0, "recentred: {:?}", m.origin);
+        // The obstacle is 0.4 m behind and 0.5 m left: the view covers x from 0 only, so
+        // look from a pose 1 m back.
+        let back = Pose2 { x: 0.0, ..pose };
+        assert_eq!(at(m.view(back), obstacle), Some(OCCUPIED));
+        // A 2 m jump forgets it.
+        let far = Pose2 {
+            x: pose.x + 2.0,
+            ..pose
+        };
+        m.integrate(far, &frame_with(&[])?);
+        assert_eq!(at(m.view(back), obstacle), Some(UNKNOWN));
+        Ok(())
+    }
+
+    #[test]
+    fn rejects_bad_config() {
+        let bad = LocalMapConfig {
+            free_gain: 0,
+            ..Default::default()
+        };
+        let err = LocalMap::new(bad, &MapConfig::default()).expect_err("free_gain 0");
+        assert!(err.to_string().contains("free_gain"), "{err}");
+    }
+}
