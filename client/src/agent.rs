@@ -5,21 +5,22 @@
 //! the connection drops, or when the latest result shows an obstacle inside the stopping
 //! distance ahead. The link reconnects with backoff and the run resumes by itself.
 
-use crate::base::{Base, Pose2, SimScout};
+use crate::base::{Base, Pose2};
 use crate::follow::PurePursuit;
+pub use crate::frames::{FrameSource, SimCamera};
 use crate::transport::{Link, Transport};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
-use stereonav_pipeline::camera::CameraModel;
 use stereonav_proto::pb;
 
 /// Options of one run.
 #[derive(Debug, Clone)]
 pub struct AgentOptions {
     pub robot_id: String,
-    /// Goal in the world (odometry) frame, metres.
-    pub goal: [f64; 2],
+    /// Goal in the world (odometry) frame, metres; without one the agent streams frames
+    /// and keeps the base stopped.
+    pub goal: Option<[f64; 2]>,
     pub capture_hz: f64,
     pub control_hz: f64,
     pub result_timeout: Duration,
@@ -33,7 +34,7 @@ impl Default for AgentOptions {
     fn default() -> Self {
         Self {
             robot_id: "scout".into(),
-            goal: [0.0, 0.0],
+            goal: None,
             capture_hz: 5.0,
             control_hz: 20.0,
             result_timeout: Duration::from_millis(300),
@@ -66,7 +67,8 @@ pub struct ResultLog {
 /// The run's record (TRAJ.json).
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Trajectory {
-    /// True poses `[t, x, y, theta]` in the scene's world frame.
+    /// True poses `[t, x, y, theta]` in the scene's world frame (a real base, which knows
+    /// no truth, records its odometry).
     pub poses: Vec<[f64; 4]>,
     /// Commands sent `[t, linear, angular]`.
     pub commands: Vec<[f64; 3]>,
@@ -78,40 +80,10 @@ pub struct Trajectory {
     pub outcome: Option<Outcome>,
 }
 
-/// Where frames come from: renders or reads a pair for the robot's current pose.
-pub trait FrameSource: Send {
-    fn camera(&self) -> &CameraModel;
-    /// The next pair as wire images.
-    fn capture(&mut self, base: &SimScout) -> anyhow::Result<(pb::Image, pb::Image)>;
-}
-
-/// Renders the `sim` scene from the robot's true pose every frame.
-#[derive(Debug)]
-pub struct SimCamera {
-    camera: CameraModel,
-}
-
-impl SimCamera {
-    pub fn new(scene: &stereonav_sim::Scene) -> anyhow::Result<Self> {
-        Ok(Self {
-            camera: scene.camera_model()?,
-        })
-    }
-}
-
-impl FrameSource for SimCamera {
-    fn camera(&self) -> &CameraModel {
-        &self.camera
-    }
-
-    fn capture(&mut self, base: &SimScout) -> anyhow::Result<(pb::Image, pb::Image)> {
-        let r = stereonav_sim::render(&base.scene_at_pose())?;
-        Ok((
-            stereonav_proto::raw_mono8(&r.left),
-            stereonav_proto::raw_mono8(&r.right),
-        ))
-    }
-}
+/// Without a path for this long, the robot turns in place to look around.
+const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
+/// Turn rate of that recovery, rad/s: slow enough for sharp frames.
+const RECOVERY_TURN_RAD_S: f64 = 0.3;
 
 /// Clearance kept beside the robot's footprint when checking the corridor ahead, metres.
 const SIDE_CLEARANCE_M: f64 = 0.05;
@@ -163,7 +135,7 @@ fn obstacle_ahead(
 /// Runs the robot to the goal over `transport`, with frames from `source`.
 pub async fn run(
     opts: &AgentOptions,
-    base: &mut SimScout,
+    base: &mut dyn Base,
     source: &mut dyn FrameSource,
     transport: &dyn Transport,
     mut stop_signal: tokio::sync::watch::Receiver<bool>,
@@ -180,6 +152,7 @@ pub async fn run(
     let mut latest_map: Option<(pb::OccupancyGrid, Pose2)> = None;
     let mut last_result: Option<Instant> = None;
     let mut last_stop_reason = String::new();
+    let mut no_path_since: Option<Instant> = None;
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
@@ -268,8 +241,20 @@ pub async fn run(
         {
             next_capture = now + capture_every;
             let odom = base.odometry();
-            let goal_local = odom.inverse_apply(opts.goal);
-            if let Ok((left, right)) = source.capture(base) {
+            let goal_local = opts.goal.map(|g| odom.inverse_apply(g));
+            let captured = match source.capture(base.ground_truth().map(|g| g.pose)) {
+                Ok(Some(pair)) => Some(pair),
+                Ok(None) => {
+                    base.stop();
+                    break Outcome::StoppedSafe {
+                        why: "the frame source has no more frames".into(),
+                    };
+                }
+                // A frame that could not be taken is skipped; the stale-result stop
+                // covers a source that keeps failing.
+                Err(_) => None,
+            };
+            if let Some((left, right)) = captured {
                 seq += 1;
                 let frame = pb::StereoFrame {
                     robot_id: opts.robot_id.clone(),
@@ -278,10 +263,7 @@ pub async fn run(
                     camera: Some(pb::Camera::from(source.camera())),
                     left: Some(left),
                     right: Some(right),
-                    goal: Some(pb::Point2 {
-                        x: goal_local[0],
-                        y: goal_local[1],
-                    }),
+                    goal: goal_local.map(|g| pb::Point2 { x: g[0], y: g[1] }),
                     odom_pose: Some(stereonav_proto::encode_pose(odom)),
                 };
                 captures.push_back((seq, odom, now));
@@ -292,38 +274,38 @@ pub async fn run(
                 let _ = l.frames.try_send(frame);
             }
         }
-        // Physics of the simulated base.
-        base.step(control_dt);
-        let truth = base.true_pose();
+        // A simulated base advances its physics.
+        base.tick(control_dt);
+        let truth = base.ground_truth();
+        let recorded = truth.as_ref().map_or_else(|| base.odometry(), |g| g.pose);
         traj.poses
-            .push([t(Instant::now()), truth.x, truth.y, truth.theta]);
-        if let Some(why) = base.collision() {
-            break Outcome::Collided {
-                why: why.to_owned(),
-            };
+            .push([t(Instant::now()), recorded.x, recorded.y, recorded.theta]);
+        if let Some(why) = truth.and_then(|g| g.collision) {
+            break Outcome::Collided { why };
         }
         let odom = base.odometry();
-        if (odom.x - opts.goal[0]).hypot(odom.y - opts.goal[1]) < opts.goal_tolerance_m {
+        if let Some(goal) = opts.goal
+            && (odom.x - goal[0]).hypot(odom.y - goal[1]) < opts.goal_tolerance_m
+        {
             base.stop();
             break Outcome::Reached;
         }
         // Safety.
         let (v, _) = base.speeds();
-        let stopping = v * v / (2.0 * base.limits.max_linear_accel) + 0.15;
-        let stop_reason = if link.is_none() {
+        let stopping = v * v / (2.0 * base.max_linear_accel()) + 0.15;
+        let radius = base.radius_m();
+        let stop_reason = if !base.odometry_fresh() {
+            Some("no odometry from the base")
+        } else if link.is_none() {
             Some("no connection to the service")
         } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
             Some("no fresh result")
         } else if latest_map.as_ref().is_some_and(|(m, at)| {
-            obstacle_ahead(
-                m,
-                *at,
-                odom,
-                stopping + base.limits.radius_m,
-                base.limits.radius_m + SIDE_CLEARANCE_M,
-            )
+            obstacle_ahead(m, *at, odom, stopping + radius, radius + SIDE_CLEARANCE_M)
         }) {
             Some("obstacle inside the stopping distance")
+        } else if opts.goal.is_none() {
+            Some("no goal")
         } else if plan.is_empty() {
             Some("no path")
         } else {
@@ -341,7 +323,26 @@ pub async fn run(
                 // place towards its path (the corridor ahead then clears); any other reason
                 // stops it completely.
                 let target = opts.follower.target(odom, &plan);
+                if why != "no path" {
+                    no_path_since = None;
+                }
+                let no_path_for = no_path_since.get_or_insert_with(Instant::now).elapsed();
                 match (blocked_ahead, target) {
+                    // Recovery: a robot without a path for a while turns in place (a round
+                    // base sweeps nothing) to see its surroundings anew; fresh sightings
+                    // clear remembered obstacles that were not there and show the way.
+                    (false, _) if why == "no path" && no_path_for > NO_PATH_RECOVERY => {
+                        let side = opts.goal.map_or(1.0, |g| {
+                            if odom.inverse_apply(g)[1] < 0.0 {
+                                -1.0
+                            } else {
+                                1.0
+                            }
+                        });
+                        let ang = side * RECOVERY_TURN_RAD_S;
+                        base.command(0.0, ang);
+                        traj.commands.push([now_t, 0.0, ang]);
+                    }
                     (true, Some(target)) => {
                         let local = odom.inverse_apply(target);
                         let heading = local[1].atan2(local[0]);
@@ -365,8 +366,11 @@ pub async fn run(
             }
             None => {
                 last_stop_reason.clear();
-                let target = opts.follower.target(odom, &plan).unwrap_or(opts.goal);
-                let to_goal = (odom.x - opts.goal[0]).hypot(odom.y - opts.goal[1]);
+                no_path_since = None;
+                // A path exists only with a goal.
+                let goal = opts.goal.unwrap_or([odom.x, odom.y]);
+                let target = opts.follower.target(odom, &plan).unwrap_or(goal);
+                let to_goal = (odom.x - goal[0]).hypot(odom.y - goal[1]);
                 let (lin, ang) = opts.follower.command(odom, target, to_goal);
                 base.command(lin, ang);
                 traj.commands.push([now_t, lin, ang]);
@@ -374,9 +378,9 @@ pub async fn run(
         }
     };
     base.stop();
-    // Let the base come to rest in the record.
+    // Let a simulated base come to rest in the record.
     for _ in 0..(opts.control_hz as usize) {
-        base.step(control_dt);
+        base.tick(control_dt);
     }
     let outcome = match outcome {
         Outcome::Timeout if !last_stop_reason.is_empty() => Outcome::StoppedSafe {

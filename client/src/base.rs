@@ -12,8 +12,33 @@ pub trait Base: Send {
     fn command(&mut self, linear: f64, angular: f64);
     /// The base's odometry pose.
     fn odometry(&self) -> Pose2;
+    /// Forward speed (m/s) and turn rate (rad/s) the base reports now.
+    fn speeds(&self) -> (f64, f64);
     /// Stops at once (within the base's deceleration).
     fn stop(&mut self);
+    /// Called once per control period of `dt` seconds: a simulated base advances its
+    /// physics; a real one has nothing to do.
+    fn tick(&mut self, _dt: f64) {}
+    /// Largest forward deceleration, m/s² (for the stopping distance).
+    fn max_linear_accel(&self) -> f64;
+    /// Radius of the footprint, metres.
+    fn radius_m(&self) -> f64;
+    /// Whether the odometry is current (a real base's `odom` topic can go silent).
+    fn odometry_fresh(&self) -> bool {
+        true
+    }
+    /// A simulated base's true pose in the scene's world frame and its collision, if any;
+    /// `None` for a real base.
+    fn ground_truth(&self) -> Option<GroundTruth> {
+        None
+    }
+}
+
+/// The truth a simulated base knows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundTruth {
+    pub pose: Pose2,
+    pub collision: Option<String>,
 }
 
 /// Limits of the simulated Scout.
@@ -80,23 +105,9 @@ impl SimScout {
         self.truth
     }
 
-    /// Current speeds (m/s, rad/s).
-    pub fn speeds(&self) -> (f64, f64) {
-        (self.v, self.w)
-    }
-
     /// Why the robot is in collision, if it is.
     pub fn collision(&self) -> Option<&str> {
         self.collision.as_deref()
-    }
-
-    /// The scene seen from the robot's true pose (for the simulated camera).
-    pub fn scene_at_pose(&self) -> Scene {
-        let mut s = self.scene.clone();
-        s.robot.x = self.truth.x;
-        s.robot.y = self.truth.y;
-        s.robot.yaw_deg = self.truth.theta.to_degrees();
-        s
     }
 
     /// Advances the simulation by `dt` seconds.
@@ -164,6 +175,29 @@ impl SimScout {
 }
 
 impl Base for SimScout {
+    fn speeds(&self) -> (f64, f64) {
+        (self.v, self.w)
+    }
+
+    fn tick(&mut self, dt: f64) {
+        self.step(dt);
+    }
+
+    fn max_linear_accel(&self) -> f64 {
+        self.limits.max_linear_accel
+    }
+
+    fn radius_m(&self) -> f64 {
+        self.limits.radius_m
+    }
+
+    fn ground_truth(&self) -> Option<GroundTruth> {
+        Some(GroundTruth {
+            pose: self.truth,
+            collision: self.collision.clone(),
+        })
+    }
+
     fn command(&mut self, linear: f64, angular: f64) {
         let l = self.limits;
         let clean = |v: f64| if v.is_finite() { v } else { 0.0 };

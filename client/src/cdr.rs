@@ -131,6 +131,38 @@ pub fn decode_odometry(buf: &[u8]) -> Result<Odometry2, CdrError> {
     })
 }
 
+/// `nav_msgs/Odometry` as a ROS 2 publisher writes it: stamp (seconds), frame "odom", child
+/// "base_link", planar pose (yaw as a quaternion about z), forward and turn speeds, zero
+/// covariances. For simulated bases and tests that stand in for a ROS 2 base.
+pub fn encode_odometry(stamp_s: f64, x: f64, y: f64, yaw: f64, v: f64, w: f64) -> Vec<u8> {
+    let mut b = CDR_LE.to_vec();
+    // Alignment counts from the end of the encapsulation header.
+    let pad = |b: &mut Vec<u8>, n: usize| {
+        while (b.len() - CDR_LE.len()) % n != 0 {
+            b.push(0);
+        }
+    };
+    let sec = stamp_s.floor();
+    b.extend_from_slice(&(sec as i32).to_le_bytes());
+    b.extend_from_slice(&(((stamp_s - sec) * 1e9).round() as u32).to_le_bytes());
+    for s in ["odom", "base_link"] {
+        pad(&mut b, 4);
+        b.extend_from_slice(&(s.len() as u32 + 1).to_le_bytes());
+        b.extend_from_slice(s.as_bytes());
+        b.push(0);
+    }
+    let (qz, qw) = ((yaw / 2.0).sin(), (yaw / 2.0).cos());
+    let mut doubles = vec![x, y, 0.0, 0.0, 0.0, qz, qw];
+    doubles.extend(std::iter::repeat_n(0.0, 36));
+    doubles.extend([v, 0.0, 0.0, 0.0, 0.0, w]);
+    doubles.extend(std::iter::repeat_n(0.0, 36));
+    for d in doubles {
+        pad(&mut b, 8);
+        b.extend_from_slice(&d.to_le_bytes());
+    }
+    b
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -147,42 +179,14 @@ mod tests {
         assert_eq!(b.len(), 52);
     }
 
-    /// Odometry as a ROS 2 publisher writes it: stamp, "odom", "base_link", pose, twist.
-    fn odometry_bytes(x: f64, y: f64, yaw: f64, v: f64, w: f64) -> Vec<u8> {
-        let mut b = vec![0x00, 0x01, 0x00, 0x00];
-        let pad = |b: &mut Vec<u8>, n: usize| {
-            while (b.len() - 4) % n != 0 {
-                b.push(0);
-            }
-        };
-        b.extend_from_slice(&12u32.to_le_bytes());
-        b.extend_from_slice(&500_000_000u32.to_le_bytes());
-        for s in ["odom", "base_link"] {
-            pad(&mut b, 4);
-            b.extend_from_slice(&(s.len() as u32 + 1).to_le_bytes());
-            b.extend_from_slice(s.as_bytes());
-            b.push(0);
-        }
-        let (qz, qw) = ((yaw / 2.0).sin(), (yaw / 2.0).cos());
-        let mut doubles = vec![x, y, 0.0, 0.0, 0.0, qz, qw];
-        doubles.extend(std::iter::repeat_n(0.0, 36));
-        doubles.extend([v, 0.0, 0.0, 0.0, 0.0, w]);
-        doubles.extend(std::iter::repeat_n(0.0, 36));
-        for d in doubles {
-            pad(&mut b, 8);
-            b.extend_from_slice(&d.to_le_bytes());
-        }
-        b
-    }
-
     #[test]
     fn odometry_round_trip_and_errors() -> Result<(), CdrError> {
-        let o = decode_odometry(&odometry_bytes(1.5, -0.25, 0.7, 0.3, -0.1))?;
+        let o = decode_odometry(&encode_odometry(12.5, 1.5, -0.25, 0.7, 0.3, -0.1))?;
         assert!((o.x - 1.5).abs() < 1e-12 && (o.y + 0.25).abs() < 1e-12);
         assert!((o.theta - 0.7).abs() < 1e-12);
         assert!((o.linear_x - 0.3).abs() < 1e-12 && (o.angular_z + 0.1).abs() < 1e-12);
         assert!((o.stamp_s - 12.5).abs() < 1e-9);
-        let b = odometry_bytes(0.0, 0.0, 0.0, 0.0, 0.0);
+        let b = encode_odometry(0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         assert!(matches!(
             decode_odometry(&b[..100]),
             Err(CdrError::Short { .. })

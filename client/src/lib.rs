@@ -5,4 +5,7 @@ pub mod agent;
 pub mod base;
 pub mod cdr;
 pub mod follow;
+pub mod frames;
+pub mod ros2;
 pub mod transport;
+pub mod zenoh_session;

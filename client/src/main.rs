@@ -1,37 +1,60 @@
-//! `stereonav-agent --server URL --robot-id ID --sim-scene SCENE --goal X,Y [--trajectory-out TRAJ.json]`
+//! `stereonav-agent --server URL|--zenoh ENDPOINT --robot-id ID (--frames DIR | --sim-scene SCENE)
+//! [--goal X,Y] [--trajectory-out TRAJ.json]`
 
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
-use stereonav_agent::agent::{AgentOptions, SimCamera, run};
-use stereonav_agent::base::{ScoutLimits, SimScout};
-use stereonav_agent::transport::GrpcTransport;
+use stereonav_agent::agent::{AgentOptions, run};
+use stereonav_agent::base::{Base, ScoutLimits, SimScout};
+use stereonav_agent::frames::{DirFrames, FrameSource, SimCamera};
+use stereonav_agent::ros2::{Ros2Base, Ros2BaseConfig};
+use stereonav_agent::transport::{GrpcTransport, Transport, ZenohTransport};
+use stereonav_agent::zenoh_session::ZenohEndpoints;
 
 #[derive(Debug, Parser)]
 #[command(
     name = "stereonav-agent",
     version,
-    about = "The robot-side agent of stereonav"
+    about = "The robot-side agent of stereonav: streams stereo pairs to the service and drives the base along the planned path"
 )]
 struct Cli {
     /// The service's gRPC address, e.g. http://127.0.0.1:50051.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "zenoh", required_unless_present = "zenoh")]
     server: Option<String>,
-    /// Zenoh endpoint of the service (not in this build yet).
+    /// Reach the service over Zenoh through this endpoint, e.g. tcp/127.0.0.1:7447.
     #[arg(long)]
     zenoh: Option<String>,
+    /// Key prefix of the service's Zenoh keys.
+    #[arg(long, default_value = "stereonav")]
+    zenoh_prefix: String,
     #[arg(long, default_value = "scout")]
     robot_id: String,
-    /// A directory of numbered pairs (not in this build yet).
-    #[arg(long)]
+    /// A directory of numbered pairs left_NNNNNN.png / right_NNNNNN.png with camera.json.
+    #[arg(
+        long,
+        conflicts_with = "sim_scene",
+        required_unless_present = "sim_scene"
+    )]
     frames: Option<PathBuf>,
+    /// camera.json of the --frames pairs (default: DIR/camera.json).
+    #[arg(long, requires = "frames")]
+    camera: Option<PathBuf>,
     /// Simulate the robot and its camera in this scene (TOML, see the README).
     #[arg(long)]
     sim_scene: Option<PathBuf>,
-    /// Goal X,Y in the scene's world frame, metres.
+    /// Drive a ROS 2 base through zenoh-bridge-ros2dds at this endpoint (Twist on
+    /// cmd_vel, Odometry from odom). Needed with --frames; --sim-scene simulates the base.
+    #[arg(long, conflicts_with = "sim_scene")]
+    ros2_base: Option<String>,
+    #[arg(long, default_value = "cmd_vel")]
+    cmd_vel_key: String,
+    #[arg(long, default_value = "odom")]
+    odom_key: String,
+    /// Goal X,Y in the odometry (simulation: the scene's world) frame, metres. Without one
+    /// the agent streams frames and keeps the base stopped.
     #[arg(long, value_parser = parse_xy)]
-    goal: [f64; 2],
+    goal: Option<[f64; 2]>,
     #[arg(long)]
     trajectory_out: Option<PathBuf>,
     /// Camera frames per second.
@@ -72,45 +95,89 @@ fn main() {
 
 fn real_main() -> Result<()> {
     let cli = Cli::parse();
-    if cli.zenoh.is_some() {
-        bail!("--zenoh: the agent's Zenoh transport is not in this build yet; use --server");
-    }
-    if cli.frames.is_some() {
-        bail!("--frames: the directory frame source is not in this build yet; use --sim-scene");
-    }
-    let server = cli.server.clone().context("--server URL is required")?;
-    let scene_path = cli
-        .sim_scene
-        .clone()
-        .context("--sim-scene SCENE is required")?;
-    let text = std::fs::read_to_string(&scene_path)
-        .with_context(|| format!("cannot read scene {}", scene_path.display()))?;
-    let scene = stereonav_sim::Scene::from_toml(&text, &scene_path.display().to_string())?;
     anyhow::ensure!(
         cli.capture_hz > 0.0 && cli.capture_hz <= 60.0,
-        "--capture-hz must be in (0, 60]"
+        "--capture-hz {} must be in (0, 60]",
+        cli.capture_hz
     );
+    anyhow::ensure!(
+        cli.max_seconds.is_finite() && cli.max_seconds > 0.0,
+        "--max-seconds {} must be positive",
+        cli.max_seconds
+    );
+    // The frame source and, for a simulation, the simulated base.
+    let (mut source, sim): (Box<dyn FrameSource>, Option<SimScout>) =
+        match (&cli.sim_scene, &cli.frames) {
+            (Some(path), _) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("cannot read scene {}", path.display()))?;
+                let scene = stereonav_sim::Scene::from_toml(&text, &path.display().to_string())?;
+                (
+                    Box::new(SimCamera::new(&scene)?),
+                    Some(SimScout::new(&scene, ScoutLimits::default())),
+                )
+            }
+            (None, Some(dir)) => {
+                let frames = DirFrames::open(dir, cli.camera.as_deref())?;
+                eprintln!("{} pairs in {}", frames.len(), dir.display());
+                (Box::new(frames), None)
+            }
+            (None, None) => bail!("give --frames DIR or --sim-scene SCENE"),
+        };
     let opts = AgentOptions {
         robot_id: cli.robot_id.clone(),
         goal: cli.goal,
         capture_hz: cli.capture_hz,
         result_timeout: Duration::from_millis(cli.result_timeout_ms),
-        max_duration: Duration::from_secs_f64(cli.max_seconds.max(1.0)),
+        max_duration: Duration::from_secs_f64(cli.max_seconds),
         ..Default::default()
     };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     let traj = runtime.block_on(async {
+        let mut base: Box<dyn Base> = match (sim, &cli.ros2_base) {
+            (Some(scout), _) => Box::new(scout),
+            (None, Some(endpoint)) => {
+                let session = ZenohEndpoints::client_of(endpoint).open().await?;
+                let config = Ros2BaseConfig {
+                    cmd_vel_key: cli.cmd_vel_key.clone(),
+                    odom_key: cli.odom_key.clone(),
+                    ..Default::default()
+                };
+                Box::new(Ros2Base::connect(session, config).await?)
+            }
+            (None, None) => {
+                bail!(
+                    "--frames drives a real base: give --ros2-base ENDPOINT (zenoh-bridge-ros2dds)"
+                )
+            }
+        };
+        let transport: Box<dyn Transport> = match (&cli.server, &cli.zenoh) {
+            (Some(url), _) => Box::new(GrpcTransport { url: url.clone() }),
+            (None, Some(endpoint)) => Box::new(ZenohTransport {
+                endpoints: ZenohEndpoints::client_of(endpoint),
+                key_prefix: cli.zenoh_prefix.clone(),
+                robot_id: cli.robot_id.clone(),
+            }),
+            (None, None) => bail!("give --server URL or --zenoh ENDPOINT"),
+        };
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             let _ = tokio::signal::ctrl_c().await;
             let _ = stop_tx.send(true);
         });
-        let mut base = SimScout::new(&scene, ScoutLimits::default());
-        let mut camera = SimCamera::new(&scene)?;
-        let transport = GrpcTransport { url: server };
-        anyhow::Ok(run(&opts, &mut base, &mut camera, &transport, stop_rx).await)
+        let traj = run(
+            &opts,
+            base.as_mut(),
+            source.as_mut(),
+            transport.as_ref(),
+            stop_rx,
+        )
+        .await;
+        // The base is stopped before the program exits, whatever ended the run.
+        base.stop();
+        anyhow::Ok(traj)
     })?;
     if let Some(p) = &cli.trajectory_out {
         std::fs::write(p, serde_json::to_string_pretty(&traj)?)

@@ -66,3 +66,75 @@ impl Transport for GrpcTransport {
         })
     }
 }
+
+/// Zenoh: frames published on `<prefix>/<robot>/frames`, results read from
+/// `<prefix>/<robot>/results` and rejections from `<prefix>/<robot>/errors` (the service's
+/// key expressions, the same protobuf bytes as gRPC). Zenoh reconnects by itself, so a
+/// lost router shows as results that stop coming (the agent's stale-result stop), and
+/// `open` fails while a client cannot reach any endpoint.
+#[derive(Debug, Clone)]
+pub struct ZenohTransport {
+    pub endpoints: crate::zenoh_session::ZenohEndpoints,
+    pub key_prefix: String,
+    pub robot_id: String,
+}
+
+impl Transport for ZenohTransport {
+    fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
+        Box::pin(async move {
+            use prost::Message;
+            let session = self.endpoints.open().await?;
+            let base = format!("{}/{}", self.key_prefix, self.robot_id);
+            let publisher = session
+                .declare_publisher(format!("{base}/frames"))
+                // A frame that cannot go out now is stale by the next one: drop it.
+                .congestion_control(zenoh::qos::CongestionControl::Drop)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh publisher {base}/frames: {e}"))?;
+            let results = session
+                .declare_subscriber(format!("{base}/results"))
+                .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh subscriber {base}/results: {e}"))?;
+            let errors = session
+                .declare_subscriber(format!("{base}/errors"))
+                .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh subscriber {base}/errors: {e}"))?;
+            let (ftx, mut frx) = mpsc::channel::<pb::StereoFrame>(1);
+            let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
+            tokio::spawn(async move {
+                loop {
+                    tokio::select! {
+                        frame = frx.recv() => {
+                            // The agent dropped the link: close the session.
+                            let Some(frame) = frame else { break };
+                            let _ = publisher.put(frame.encode_to_vec()).await;
+                        }
+                        sample = results.recv_async() => {
+                            let Ok(sample) = sample else { break };
+                            let bytes = sample.payload().to_bytes();
+                            let r = pb::FrameResult::decode(bytes.as_ref())
+                                .map_err(|e| format!("malformed FrameResult: {e}"));
+                            if rtx.send(r).await.is_err() {
+                                break;
+                            }
+                        }
+                        sample = errors.recv_async() => {
+                            let Ok(sample) = sample else { break };
+                            let text = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
+                            if rtx.send(Err(text)).await.is_err() {
+                                break;
+                            }
+                        }
+                    }
+                }
+                let _ = session.close().await;
+            });
+            Ok(Link {
+                frames: ftx,
+                results: rrx,
+            })
+        })
+    }
+}

@@ -37,6 +37,24 @@ pub struct LocalMapConfig {
     /// A pose this far (metres) from the previous frame's clears the memory: the odometry
     /// was reset or the robot was carried.
     pub max_jump_m: f64,
+    /// Obstacles further than this from the robot are not remembered, metres (ROS
+    /// costmap's `obstacle_range`); `None`: the range at which the stereo depth error
+    /// reaches `depth_tolerance_m` (see [`obstacle_range_m`]).
+    pub obstacle_range_m: Option<f64>,
+    /// Depth error accepted for a remembered obstacle, metres.
+    pub depth_tolerance_m: f64,
+}
+
+/// Disparity error assumed for the depth error of an obstacle, pixels: about the
+/// matcher's sub-pixel error on real texture.
+pub const DISPARITY_ERROR_PX: f64 = 0.5;
+
+/// The range (metres) at which a disparity error of [`DISPARITY_ERROR_PX`] moves a point
+/// by `tolerance_m` in depth: δZ = Z²·δd / (f·B), so Z = √(tolerance · f·B / δd). Beyond
+/// it a far wall measured half a metre short would stay in the memory and close passages
+/// that are open.
+pub fn obstacle_range_m(camera: &crate::camera::CameraModel, tolerance_m: f64) -> f64 {
+    (tolerance_m * camera.fx * camera.baseline_m / DISPARITY_ERROR_PX).sqrt()
 }
 
 impl Default for LocalMapConfig {
@@ -48,6 +66,8 @@ impl Default for LocalMapConfig {
             free_gain: 1,
             max_evidence: 6,
             max_jump_m: 1.5,
+            obstacle_range_m: None,
+            depth_tolerance_m: 0.25,
         }
     }
 }
@@ -64,13 +84,20 @@ pub struct LocalMap {
     evidence: Vec<i8>,
     scratch: Vec<i8>,
     last_pose: Option<Pose2>,
+    /// Obstacles further than this from the robot are not remembered, metres.
+    obstacle_range_m: f64,
     /// The fused grid in the last frame's ground frame.
     view: OccupancyGrid,
 }
 
 impl LocalMap {
-    /// A memory with the cell size of `frame_map`; [`Self::view`] has its geometry.
-    pub fn new(config: LocalMapConfig, frame_map: &MapConfig) -> Result<Self, MapError> {
+    /// A memory with the cell size of `frame_map` for frames of `camera`; [`Self::view`] has
+    /// the frame map's geometry.
+    pub fn new(
+        config: LocalMapConfig,
+        frame_map: &MapConfig,
+        camera: &crate::camera::CameraModel,
+    ) -> Result<Self, MapError> {
         let builder = crate::map::MapBuilder::new(frame_map)?;
         let res = frame_map.resolution_m;
         if !(config.size_m.is_finite() && config.size_m >= 2.0 * res) {
@@ -108,8 +135,26 @@ impl LocalMap {
                 expected: "a positive number of metres",
             });
         }
+        if !(config.depth_tolerance_m.is_finite() && config.depth_tolerance_m > 0.0) {
+            return Err(MapError::Invalid {
+                field: "local_map.depth_tolerance_m",
+                value: config.depth_tolerance_m,
+                expected: "a positive number of metres",
+            });
+        }
+        let obstacle_range = config
+            .obstacle_range_m
+            .unwrap_or_else(|| obstacle_range_m(camera, config.depth_tolerance_m));
+        if !(obstacle_range.is_finite() && obstacle_range > 0.0) {
+            return Err(MapError::Invalid {
+                field: "local_map.obstacle_range_m",
+                value: obstacle_range,
+                expected: "a positive number of metres",
+            });
+        }
         let half = side as f64 * res / 2.0;
         Ok(Self {
+            obstacle_range_m: obstacle_range,
             resolution_m: res,
             side,
             origin: [-half, -half],
@@ -123,6 +168,11 @@ impl LocalMap {
 
     pub fn config(&self) -> &LocalMapConfig {
         &self.config
+    }
+
+    /// Obstacles further than this from the robot are not remembered, metres.
+    pub fn obstacle_range(&self) -> f64 {
+        self.obstacle_range_m
     }
 
     /// Forgets everything.
@@ -223,7 +273,9 @@ impl LocalMap {
                     continue;
                 };
                 let v = frame.get(fc, fr);
-                if v == UNKNOWN {
+                if v == UNKNOWN
+                    || (v >= OCCUPIED_THRESHOLD && g[0].hypot(g[1]) > self.obstacle_range_m)
+                {
                     continue;
                 }
                 let e = &mut self.evidence[r * self.side + c];
@@ -261,6 +313,38 @@ impl LocalMap {
 mod tests {
     use super::*;
 
+    /// The test scenes' camera: f·B = 225 px × 0.075 m.
+    fn camera() -> crate::camera::CameraModel {
+        crate::camera::CameraModel {
+            width: 320,
+            height: 240,
+            fx: 225.0,
+            fy: 225.0,
+            cx: 159.5,
+            cy: 119.5,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: None,
+            mount: None,
+        }
+    }
+
+    #[test]
+    fn far_obstacles_are_not_remembered() -> Result<(), MapError> {
+        let cam = camera();
+        // √(0.25 · 225 · 0.075 / 0.5) = 2.9 m.
+        let range = obstacle_range_m(&cam, 0.25);
+        assert!((range - 2.905).abs() < 0.01, "{range}");
+        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default(), &cam)?;
+        let (near, far) = ([2.525, 0.025], [3.525, 0.025]);
+        let pose = Pose2::default();
+        m.integrate(pose, &frame_with(&[(near, OCCUPIED), (far, OCCUPIED)])?);
+        let v = m.view(pose);
+        assert_eq!(at(v, near), Some(OCCUPIED));
+        assert_eq!(at(v, far), Some(UNKNOWN));
+        Ok(())
+    }
+
     fn frame_with(cells: &[([f64; 2], i8)]) -> Result<OccupancyGrid, MapError> {
         let cfg = MapConfig::default();
         let mut g = crate::map::MapBuilder::new(&cfg)?.grid().clone();
@@ -278,7 +362,7 @@ mod tests {
 
     #[test]
     fn remembers_an_obstacle_out_of_view_and_clears_a_false_one() -> Result<(), MapError> {
-        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default())?;
+        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default(), &camera())?;
         // Frame 1 at the origin: an obstacle 1 m ahead, free floor 2 m ahead (points at
         // cell centres).
         let start = Pose2::default();
@@ -311,7 +395,7 @@ mod tests {
             size_m: 4.0,
             ..Default::default()
         };
-        let mut m = LocalMap::new(cfg, &MapConfig::default())?;
+        let mut m = LocalMap::new(cfg, &MapConfig::default(), &camera())?;
         let mut pose = Pose2::default();
         let obstacle = [1.025, 0.525];
         m.integrate(pose, &frame_with(&[(obstacle, OCCUPIED)])?);
@@ -341,7 +425,7 @@ mod tests {
             free_gain: 0,
             ..Default::default()
         };
-        let err = LocalMap::new(bad, &MapConfig::default()).expect_err("free_gain 0");
+        let err = LocalMap::new(bad, &MapConfig::default(), &camera()).expect_err("free_gain 0");
         assert!(err.to_string().contains("free_gain"), "{err}");
     }
 }

@@ -163,7 +163,9 @@ impl Pipeline {
             local_map: config
                 .local_map
                 .enabled
-                .then(|| crate::local_map::LocalMap::new(config.local_map.clone(), &config.map))
+                .then(|| {
+                    crate::local_map::LocalMap::new(config.local_map.clone(), &config.map, camera)
+                })
                 .transpose()?,
             planner: crate::plan::Planner::new(plan_cfg)?,
             negative: Vec::new(),

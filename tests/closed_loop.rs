@@ -1,96 +1,99 @@
 //! The closed loop on loopback: `stereonav serve` as a real process, the agent (library)
 //! with a simulated Scout and camera streaming over real gRPC.
 
-use std::net::TcpListener;
-use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-use stereonav_agent::agent::{AgentOptions, Outcome, SimCamera, Trajectory, run};
-use stereonav_agent::base::{ScoutLimits, SimScout};
-use stereonav_agent::transport::GrpcTransport;
+use stereonav_agent::agent::Outcome;
+use stereonav_e2e::{
+    ONE_AT_A_TIME, TestResult, drive, free_port, min_clearance, min_drop_margin, options, scene,
+    serve,
+};
 
-type TestResult = Result<(), Box<dyn std::error::Error>>;
+/// The Scout's radius, metres.
+const RADIUS_M: f64 = 0.205;
 
-/// One closed loop at a time: each runs a service, a renderer and a pipeline on two cores.
-static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
-
-struct Service(Child);
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reaches_the_goal_without_collision_in_several_scenes() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (grpc, http) = (free_port()?, free_port()?);
+    let _svc = serve(grpc, http, &[])?;
+    for (name, goal) in [
+        ("corridor-box.toml", [3.0, 0.0]),
+        ("slalom.toml", [4.0, 0.0]),
+        ("stair-side.toml", [3.5, -0.3]),
+    ] {
+        let s = scene(name)?;
+        let traj = drive(&s, &options(name, goal), grpc).await?;
+        assert_eq!(
+            traj.outcome,
+            Some(Outcome::Reached),
+            "{name}: stops {:?}",
+            traj.stops
+        );
+        let clearance = min_clearance(&traj, &s, RADIUS_M);
+        assert!(
+            clearance > 0.0,
+            "{name}: touched an obstacle ({clearance:.3} m)"
+        );
+        // The whole footprint stays on the upper floor.
+        let margin = min_drop_margin(&traj, &s);
+        assert!(
+            margin > RADIUS_M,
+            "{name}: {margin:.3} m from a drop's edge"
+        );
+        let end = traj.poses.last().copied().unwrap_or_default();
+        assert!(
+            (end[1] - goal[0]).hypot(end[2] - goal[1]) < 0.3,
+            "{name}: ended at {end:?}"
+        );
+        // It replanned along the way.
+        assert!(traj.paths.len() > 5, "{name}: {} paths", traj.paths.len());
     }
+    Ok(())
 }
 
-fn free_port() -> Result<u16, std::io::Error> {
-    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
-fn serve(grpc: u16, http: u16) -> Result<Service, Box<dyn std::error::Error>> {
-    let child = Command::new(env!("CARGO_BIN_EXE_stereonav"))
-        .args(["serve", "--no-zenoh", "--workers", "2"])
-        .args([
-            "--grpc-addr",
-            &format!("127.0.0.1:{grpc}"),
-            "--http-addr",
-            &format!("127.0.0.1:{http}"),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()?;
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", grpc)).is_err() {
-        if Instant::now() > deadline {
-            return Err("service did not start".into());
-        }
-        std::thread::sleep(Duration::from_millis(50));
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_robots_share_one_service_and_both_arrive() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (grpc, http) = (free_port()?, free_port()?);
+    let _svc = serve(grpc, http, &[])?;
+    let (a, b) = (scene("corridor-box.toml")?, scene("slalom.toml")?);
+    let (oa, ob) = (
+        options("scout-a", [3.0, 0.0]),
+        options("scout-b", [4.0, 0.0]),
+    );
+    let (ta, tb) = tokio::join!(drive(&a, &oa, grpc), drive(&b, &ob, grpc));
+    let (ta, tb) = (ta?, tb?);
+    for (name, traj, s) in [("scout-a", &ta, &a), ("scout-b", &tb, &b)] {
+        assert_eq!(
+            traj.outcome,
+            Some(Outcome::Reached),
+            "{name}: stops {:?}",
+            traj.stops
+        );
+        assert!(
+            min_clearance(traj, s, RADIUS_M) > 0.0,
+            "{name} touched a box"
+        );
     }
-    Ok(Service(child))
-}
-
-fn scene(name: &str) -> Result<stereonav_sim::Scene, Box<dyn std::error::Error>> {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../scenes")
-        .join(name);
-    Ok(stereonav_sim::Scene::from_toml(
-        &std::fs::read_to_string(&path)?,
-        name,
-    )?)
-}
-
-/// Debug builds run the pipeline several times slower than release: a longer result
-/// timeout keeps the robot from stopping for stale results between frames.
-fn options(robot: &str, goal: [f64; 2]) -> AgentOptions {
-    AgentOptions {
-        robot_id: robot.into(),
-        goal,
-        capture_hz: 4.0,
-        result_timeout: Duration::from_millis(if cfg!(debug_assertions) { 1500 } else { 300 }),
-        max_duration: Duration::from_secs(90),
-        ..Default::default()
-    }
-}
-
-async fn drive(
-    scene: &stereonav_sim::Scene,
-    opts: &AgentOptions,
-    grpc: u16,
-) -> Result<Trajectory, Box<dyn std::error::Error>> {
-    let mut base = SimScout::new(scene, ScoutLimits::default());
-    let mut camera = SimCamera::new(scene)?;
-    let transport = GrpcTransport {
-        url: format!("http://127.0.0.1:{grpc}"),
+    // They ran at the same time: their runs overlap by most of the shorter one.
+    let span = |t: &stereonav_agent::agent::Trajectory| {
+        t.results.first().map(|r| r.t).unwrap_or(0.0)..t.results.last().map(|r| r.t).unwrap_or(0.0)
     };
-    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    Ok(run(opts, &mut base, &mut camera, &transport, stop_rx).await)
+    let (sa, sb) = (span(&ta), span(&tb));
+    let overlap = sa.end.min(sb.end) - sa.start.max(sb.start);
+    let shorter = (sa.end - sa.start).min(sb.end - sb.start);
+    assert!(
+        overlap > 0.5 * shorter,
+        "runs did not overlap: {sa:?} {sb:?}"
+    );
+    Ok(())
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn never_drives_over_the_stair_edge() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http)?;
+    let _svc = serve(grpc, http, &[])?;
     let s = scene("stair-ahead.toml")?;
     let mut opts = options("loop-stair", [3.0, 0.0]);
     opts.max_duration = Duration::from_secs(20);
@@ -110,7 +113,7 @@ async fn never_drives_over_the_stair_edge() -> TestResult {
         .fold(f64::NEG_INFINITY, f64::max);
     // The robot's front (centre + radius) stays on the upper floor.
     assert!(
-        furthest + 0.205 < 1.8,
+        furthest + RADIUS_M < 1.8,
         "the robot reached x = {furthest:.2} m"
     );
     Ok(())
@@ -120,7 +123,7 @@ async fn never_drives_over_the_stair_edge() -> TestResult {
 async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let (grpc, http) = (free_port()?, free_port()?);
-    let svc = serve(grpc, http)?;
+    let svc = serve(grpc, http, &[])?;
     // Open floor: this test is about the outage, not about avoiding obstacles.
     let s = scene("open-floor.toml")?;
     let mut opts = options("loop-kill", [3.0, 0.0]);
@@ -132,7 +135,7 @@ async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult
         drop(svc);
         let killed_at = Instant::now();
         tokio::time::sleep(Duration::from_secs(3)).await;
-        let restarted = serve(grpc, http).map_err(|e| e.to_string());
+        let restarted = serve(grpc, http, &[]).map_err(|e| e.to_string());
         (killed_at, restarted)
     });
     let started = Instant::now();

@@ -1,0 +1,187 @@
+//! What the end-to-end tests share: the workspace's binaries, free loopback ports, a
+//! `stereonav serve` process that is killed when dropped, the repository's scenes and a
+//! closed loop of the agent library over real gRPC.
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use stereonav_agent::agent::{AgentOptions, SimCamera, Trajectory, run};
+use stereonav_agent::base::{ScoutLimits, SimScout};
+use stereonav_agent::transport::Transport;
+
+pub type TestError = Box<dyn std::error::Error + Send + Sync>;
+pub type TestResult = Result<(), TestError>;
+
+/// One closed loop at a time per test binary: each runs a service, a renderer and a
+/// pipeline on a two-core machine.
+pub static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// A workspace binary next to this test's build (`target/<profile>/NAME`). `cargo test
+/// --workspace` builds them (the server and agent crates have integration tests).
+pub fn binary(name: &str) -> Result<PathBuf, TestError> {
+    let exe = std::env::current_exe()?;
+    // target/<profile>/deps/<test> → target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .ok_or("test executable has no target directory")?;
+    let path = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    if !path.is_file() {
+        return Err(format!(
+            "{} is not built: run `cargo test --workspace` (or `cargo build --workspace`) first",
+            path.display()
+        )
+        .into());
+    }
+    Ok(path)
+}
+
+pub fn free_port() -> Result<u16, TestError> {
+    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// A running `stereonav serve`, killed on drop.
+#[derive(Debug)]
+pub struct Service(Child);
+
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `stereonav serve` on loopback with gRPC on `grpc`, REST on `http` and `extra`
+/// arguments (default `--no-zenoh`), and waits until gRPC accepts connections.
+pub fn serve(grpc: u16, http: u16, extra: &[&str]) -> Result<Service, TestError> {
+    let extra: Vec<&str> = if extra.is_empty() {
+        vec!["--no-zenoh"]
+    } else {
+        extra.to_vec()
+    };
+    let child = Command::new(binary("stereonav")?)
+        .args(["serve", "--workers", "2"])
+        .args([
+            "--grpc-addr",
+            &format!("127.0.0.1:{grpc}"),
+            "--http-addr",
+            &format!("127.0.0.1:{http}"),
+        ])
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()?;
+    let svc = Service(child);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while std::net::TcpStream::connect(("127.0.0.1", grpc)).is_err() {
+        if Instant::now() > deadline {
+            return Err("service did not start".into());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(svc)
+}
+
+/// A scene of the repository's `scenes/`.
+pub fn scene(name: &str) -> Result<stereonav_sim::Scene, TestError> {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenes")
+        .join(name);
+    Ok(stereonav_sim::Scene::from_toml(
+        &std::fs::read_to_string(&path)?,
+        name,
+    )?)
+}
+
+/// Agent options for the tests. Debug builds run the pipeline slower than release: a
+/// longer result timeout keeps the robot from stopping for stale results between frames.
+pub fn options(robot: &str, goal: [f64; 2]) -> AgentOptions {
+    AgentOptions {
+        robot_id: robot.into(),
+        goal: Some(goal),
+        capture_hz: 4.0,
+        result_timeout: Duration::from_millis(if cfg!(debug_assertions) { 1500 } else { 300 }),
+        max_duration: Duration::from_secs(90),
+        ..Default::default()
+    }
+}
+
+/// Runs the simulated Scout in `scene` to the goal over `transport`.
+pub async fn drive_with(
+    scene: &stereonav_sim::Scene,
+    opts: &AgentOptions,
+    transport: &dyn Transport,
+) -> Result<Trajectory, TestError> {
+    let mut base = SimScout::new(scene, ScoutLimits::default());
+    let mut camera = SimCamera::new(scene)?;
+    let (_stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    Ok(run(opts, &mut base, &mut camera, transport, stop_rx).await)
+}
+
+/// Runs the simulated Scout in `scene` to the goal over gRPC on `grpc`.
+pub async fn drive(
+    scene: &stereonav_sim::Scene,
+    opts: &AgentOptions,
+    grpc: u16,
+) -> Result<Trajectory, TestError> {
+    let transport = stereonav_agent::transport::GrpcTransport {
+        url: format!("http://127.0.0.1:{grpc}"),
+    };
+    drive_with(scene, opts, &transport).await
+}
+
+/// Smallest distance (metres) between the robot's footprint (radius `radius`) along the
+/// true trajectory and any box or wall of the scene; negative means overlap.
+pub fn min_clearance(traj: &Trajectory, scene: &stereonav_sim::Scene, radius: f64) -> f64 {
+    let rects = scene
+        .boxes
+        .iter()
+        .map(|b| (b.center, [b.size[0], b.size[1]], b.yaw_deg))
+        .chain(scene.walls.iter().map(|w| {
+            let (dx, dy) = (w.to[0] - w.from[0], w.to[1] - w.from[1]);
+            (
+                [(w.from[0] + w.to[0]) / 2.0, (w.from[1] + w.to[1]) / 2.0],
+                [dx.hypot(dy), w.thickness],
+                dy.atan2(dx).to_degrees(),
+            )
+        }))
+        .collect::<Vec<_>>();
+    let mut best = f64::INFINITY;
+    for p in &traj.poses {
+        for (c, size, yaw) in &rects {
+            let (s, co) = yaw.to_radians().sin_cos();
+            let (dx, dy) = (p[1] - c[0], p[2] - c[1]);
+            let (lx, ly) = (co * dx + s * dy, -s * dx + co * dy);
+            let q = (
+                (lx.abs() - size[0] / 2.0).max(0.0),
+                (ly.abs() - size[1] / 2.0).max(0.0),
+            );
+            best = best.min(q.0.hypot(q.1) - radius);
+        }
+    }
+    best
+}
+
+/// Smallest distance (metres) of the robot's centre from the edge of any drop it stayed
+/// out of; negative when the centre entered one.
+pub fn min_drop_margin(traj: &Trajectory, scene: &stereonav_sim::Scene) -> f64 {
+    let mut best = f64::INFINITY;
+    for p in &traj.poses {
+        for d in &scene.drops {
+            let (x, y) = (p[1], p[2]);
+            let inside = x >= d.min[0] && x <= d.max[0] && y >= d.min[1] && y <= d.max[1];
+            let margin = if inside {
+                -[x - d.min[0], d.max[0] - x, y - d.min[1], d.max[1] - y]
+                    .into_iter()
+                    .fold(f64::INFINITY, f64::min)
+            } else {
+                let qx = (d.min[0] - x).max(0.0).max(x - d.max[0]);
+                let qy = (d.min[1] - y).max(0.0).max(y - d.max[1]);
+                qx.hypot(qy)
+            };
+            best = best.min(margin);
+        }
+    }
+    best
+}
