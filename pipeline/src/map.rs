@@ -236,9 +236,10 @@ impl Default for MapConfig {
 }
 
 /// Projects one frame's classified pixels onto an occupancy grid: floor pixels make their
-/// cell free, obstacle-cluster pixels make it occupied (negative obstacles where their rays
-/// meet the floor: the unsafe area), every other cell stays unknown (outside the view,
-/// behind obstacles, the blind zone at the robot's feet).
+/// cell free, obstacle-cluster pixels make it occupied (negative obstacles both where their
+/// rays meet the floor, the unsafe edge, and where they lie, the drop's inside), every other
+/// cell stays unknown (outside the view, behind obstacles, the blind zone at the robot's
+/// feet).
 #[derive(Debug)]
 pub struct MapBuilder {
     grid: OccupancyGrid,
@@ -302,15 +303,22 @@ impl MapBuilder {
                 continue;
             };
             let (uf, vf) = (f64::from(u), f64::from(v));
-            let point = if l >= label::CLUSTER_BASE
+            let seen = frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d)));
+            let is_negative = l >= label::CLUSTER_BASE
                 && negative
                     .get(usize::from(l - label::CLUSTER_BASE))
                     .copied()
-                    .unwrap_or(false)
-            {
+                    .unwrap_or(false);
+            let point = if is_negative {
+                // Below the floor: unsafe where the ray leaves the floor (the edge) and
+                // where the point itself lies (the drop's inside), so that the whole drop
+                // is an obstacle and no path is planned across it.
+                if let Some((c, r)) = self.grid.cell_of(seen[0], seen[1]) {
+                    self.grid.set(c, r, OCCUPIED);
+                }
                 frame.floor_point_of_ray(uf, vf)
             } else {
-                Some(frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d))))
+                Some(seen)
             };
             let Some(g) = point else { continue };
             let Some((c, r)) = self.grid.cell_of(g[0], g[1]) else {

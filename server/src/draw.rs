@@ -58,6 +58,63 @@ impl Canvas {
         }
     }
 
+    /// A filled disc of radius `r` pixels.
+    pub fn disc(&mut self, cx: f64, cy: f64, r: f64, c: Rgb) {
+        let (x0, x1) = ((cx - r).floor() as i64, (cx + r).ceil() as i64);
+        let (y0, y1) = ((cy - r).floor() as i64, (cy + r).ceil() as i64);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                if (x as f64 - cx).hypot(y as f64 - cy) <= r {
+                    self.set(x, y, c);
+                }
+            }
+        }
+    }
+
+    /// A circle outline of radius `r` pixels.
+    pub fn circle(&mut self, cx: f64, cy: f64, r: f64, c: Rgb) {
+        let n = (r * 8.0).ceil().max(16.0) as usize;
+        for k in 0..n {
+            let a = k as f64 / n as f64 * std::f64::consts::TAU;
+            self.set(
+                (cx + r * a.cos()).round() as i64,
+                (cy + r * a.sin()).round() as i64,
+                c,
+            );
+        }
+    }
+
+    /// A line `width` pixels wide.
+    pub fn line(&mut self, a: [f64; 2], b: [f64; 2], width: f64, c: Rgb) {
+        let len = (b[0] - a[0]).hypot(b[1] - a[1]);
+        let steps = (len * 2.0).ceil().max(1.0) as usize;
+        for k in 0..=steps {
+            let t = k as f64 / steps as f64;
+            let (x, y) = (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]));
+            if width <= 1.0 {
+                self.set(x.round() as i64, y.round() as i64, c);
+            } else {
+                self.disc(x, y, width / 2.0, c);
+            }
+        }
+    }
+
+    /// Fills the pixels whose centres `inside` accepts, within a bounding box.
+    pub fn fill_where(
+        &mut self,
+        (x0, y0, x1, y1): (i64, i64, i64, i64),
+        c: Rgb,
+        inside: impl Fn(f64, f64) -> bool,
+    ) {
+        for y in y0.max(0)..=y1.min(i64::from(self.height) - 1) {
+            for x in x0.max(0)..=x1.min(i64::from(self.width) - 1) {
+                if inside(x as f64 + 0.5, y as f64 + 0.5) {
+                    self.set(x, y, c);
+                }
+            }
+        }
+    }
+
     /// Text in the 5×7 font at `scale`, with a dark backdrop for legibility.
     pub fn text(&mut self, x0: i64, y0: i64, s: &str, c: Rgb, scale: i64) {
         let n = s.chars().count() as i64;
@@ -133,12 +190,14 @@ fn glyph(c: char) -> [u8; 7] {
         'G' => [0x0E, 0x11, 0x10, 0x17, 0x11, 0x11, 0x0F],
         'H' => [0x11, 0x11, 0x11, 0x1F, 0x11, 0x11, 0x11],
         'I' => [0x0E, 0x04, 0x04, 0x04, 0x04, 0x04, 0x0E],
+        'J' => [0x07, 0x02, 0x02, 0x02, 0x02, 0x12, 0x0C],
         'K' => [0x11, 0x12, 0x14, 0x18, 0x14, 0x12, 0x11],
         'L' => [0x10, 0x10, 0x10, 0x10, 0x10, 0x10, 0x1F],
         'M' => [0x11, 0x1B, 0x15, 0x15, 0x11, 0x11, 0x11],
         'N' => [0x11, 0x11, 0x19, 0x15, 0x13, 0x11, 0x11],
         'O' => [0x0E, 0x11, 0x11, 0x11, 0x11, 0x11, 0x0E],
         'P' => [0x1E, 0x11, 0x11, 0x1E, 0x10, 0x10, 0x10],
+        'Q' => [0x0E, 0x11, 0x11, 0x11, 0x15, 0x12, 0x0D],
         'R' => [0x1E, 0x11, 0x11, 0x1E, 0x14, 0x12, 0x11],
         'S' => [0x0F, 0x10, 0x10, 0x0E, 0x01, 0x01, 0x1E],
         'T' => [0x1F, 0x04, 0x04, 0x04, 0x04, 0x04, 0x04],
@@ -153,6 +212,9 @@ fn glyph(c: char) -> [u8; 7] {
         ':' => [0x00, 0x0C, 0x0C, 0x00, 0x0C, 0x0C, 0x00],
         '/' => [0x01, 0x01, 0x02, 0x04, 0x08, 0x10, 0x10],
         '%' => [0x18, 0x19, 0x02, 0x04, 0x08, 0x13, 0x03],
+        ',' => [0x00, 0x00, 0x00, 0x00, 0x0C, 0x04, 0x08],
+        '(' => [0x02, 0x04, 0x08, 0x08, 0x08, 0x04, 0x02],
+        ')' => [0x08, 0x04, 0x02, 0x02, 0x02, 0x04, 0x08],
         ' ' => [0; 7],
         _ => [0x1F, 0x11, 0x11, 0x11, 0x11, 0x11, 0x1F],
     }

@@ -8,6 +8,7 @@ mod grpc;
 mod load;
 mod picture;
 mod rest;
+mod run_picture;
 mod serve;
 mod sessions;
 mod zenoh_transport;
@@ -139,14 +140,23 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Render the built-in room, run the pipeline and write a picture.
+    /// The built-in demo: the pipeline on one frame of a room (demo.png), then the closed
+    /// loop: the service and a simulated robot on loopback gRPC, driving to a goal past
+    /// boxes and a stair going down (run.png, traj.json).
     Demo {
-        /// Folder for demo.png, the rendered pair and camera.json.
+        /// Folder for demo.png, run.png, traj.json, the rendered pair and camera.json.
         #[arg(long, default_value = "out/demo")]
         out_dir: PathBuf,
-        /// A scene file instead of the built-in room.
+        /// A scene file instead of the built-in ones (used for both parts).
         #[arg(long)]
         scene: Option<PathBuf>,
+        /// Goal X,Y of the closed loop in the scene's world frame, metres (needed with
+        /// --scene for the closed loop; without it only the frame is processed).
+        #[arg(long, value_parser = parse_xy)]
+        goal: Option<[f64; 2]>,
+        /// Skip the closed loop.
+        #[arg(long)]
+        no_loop: bool,
     },
 }
 
@@ -255,7 +265,12 @@ fn run(cli: Cli) -> Result<()> {
             robot_radius,
             out,
         } => plan(&grid, start, goal, robot_radius, out.as_deref()),
-        Command::Demo { out_dir, scene } => demo(&out_dir, scene.as_deref()),
+        Command::Demo {
+            out_dir,
+            scene,
+            goal,
+            no_loop,
+        } => demo(&out_dir, scene.as_deref(), goal, no_loop),
     }
 }
 
@@ -483,7 +498,16 @@ fn rayon_threads() -> usize {
 /// The demo's goal in the robot's ground frame: behind the right-hand box.
 const DEMO_GOAL_M: [f64; 2] = [3.2, -1.0];
 
-fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
+/// The closed-loop demo's scene (a room with two boxes and a stair going down) and goal.
+const DEMO_RUN_SCENE: &str = include_str!("../../scenes/demo-run.toml");
+const DEMO_RUN_GOAL_M: [f64; 2] = [4.2, 0.3];
+
+fn demo(
+    out_dir: &Path,
+    scene_path: Option<&Path>,
+    goal: Option<[f64; 2]>,
+    no_loop: bool,
+) -> Result<()> {
     let scene = match scene_path {
         Some(p) => {
             let text = std::fs::read_to_string(p)
@@ -529,6 +553,101 @@ fn demo(out_dir: &Path, scene_path: Option<&Path>) -> Result<()> {
     )?;
     print_summary(&report, &scene)?;
     outln!("picture: {}", picture_path.display());
+    if no_loop {
+        return Ok(());
+    }
+    let (run_scene, run_goal) = match (scene_path, goal) {
+        (None, g) => (
+            stereonav_sim::Scene::from_toml(DEMO_RUN_SCENE, "scenes/demo-run.toml")?,
+            g.unwrap_or(DEMO_RUN_GOAL_M),
+        ),
+        (Some(_), Some(g)) => (scene, g),
+        (Some(_), None) => {
+            outln!("closed loop: skipped (give --goal X,Y with --scene)");
+            return Ok(());
+        }
+    };
+    closed_loop_demo(&run_scene, run_goal, out_dir)
+}
+
+/// Starts the service on loopback, drives a simulated Scout to `goal` over real gRPC and
+/// writes run.png and traj.json.
+fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path) -> Result<()> {
+    use stereonav_agent::agent::{AgentOptions, SimCamera, run};
+    use stereonav_agent::base::{ScoutLimits, SimScout};
+    outln!(
+        "closed loop: service and simulated Scout on loopback gRPC, goal ({:.2}, {:.2}) m",
+        goal[0],
+        goal[1]
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let traj = runtime.block_on(async {
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .context("cannot listen on loopback")?;
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .context("cannot listen on loopback")?;
+        let port = grpc.local_addr()?.port();
+        let mut config = serve::ServeConfig::default();
+        config.zenoh.enabled = false;
+        let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
+        let service = tokio::spawn(serve::run(grpc, http, config, async {
+            let _ = done_rx.await;
+        }));
+        let opts = AgentOptions {
+            robot_id: "demo-scout".into(),
+            goal: Some(goal),
+            max_duration: std::time::Duration::from_secs(90),
+            ..Default::default()
+        };
+        let mut base = SimScout::new(scene, ScoutLimits::default());
+        let mut camera = SimCamera::new(scene)?;
+        let transport = stereonav_agent::transport::GrpcTransport {
+            url: format!("http://127.0.0.1:{port}"),
+        };
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            let _ = stop_tx.send(true);
+        });
+        let traj = run(&opts, &mut base, &mut camera, &transport, stop_rx).await;
+        let _ = done_tx.send(());
+        service.await.context("the demo service task failed")??;
+        anyhow::Ok(traj)
+    })?;
+    let traj_path = out_dir.join("traj.json");
+    std::fs::write(&traj_path, serde_json::to_string_pretty(&traj)? + "\n")
+        .with_context(|| format!("cannot write {}", traj_path.display()))?;
+    let picture = run_picture::trajectory_picture(scene, &traj, goal);
+    let picture_path = out_dir.join("run.png");
+    write_png(
+        &picture_path,
+        picture.width,
+        picture.height,
+        PngPixels::Rgb8(&picture.pixels),
+    )?;
+    let mut latencies: Vec<f64> = traj.results.iter().map(|r| r.latency_ms).collect();
+    latencies.sort_by(f64::total_cmp);
+    let p50 = latencies.get(latencies.len() / 2).copied().unwrap_or(0.0);
+    let end = traj.poses.last().copied().unwrap_or_default();
+    outln!(
+        "outcome: {} after {:.1} s at ({:.2}, {:.2}) m; {} results (latency p50 {:.0} ms), {} paths, {} safety stops",
+        serde_json::to_string(&traj.outcome)?,
+        end[0],
+        end[1],
+        end[2],
+        traj.results.len(),
+        p50,
+        traj.paths.len(),
+        traj.stops.len()
+    );
+    outln!("top-down picture: {}", picture_path.display());
+    outln!("trajectory log: {}", traj_path.display());
     Ok(())
 }
 

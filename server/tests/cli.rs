@@ -43,6 +43,22 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
     );
     let text = String::from_utf8(out.stdout)?;
     assert!(text.contains("calibration: pitch 20.0"), "{text}");
+    // The closed loop reached its goal in the room, and left its picture and log.
+    assert!(text.contains("outcome: {\"status\":\"reached\"}"), "{text}");
+    let traj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("traj.json"))?)?;
+    assert_eq!(traj["outcome"]["status"], "reached");
+    let poses = traj["poses"].as_array().ok_or("poses")?;
+    let last = poses.last().ok_or("no poses")?;
+    let (x, y) = (
+        last[1].as_f64().unwrap_or(0.0),
+        last[2].as_f64().unwrap_or(0.0),
+    );
+    assert!((x - 4.2).hypot(y - 0.3) < 0.3, "ended at ({x}, {y})");
+    assert!(traj["paths"].as_array().is_some_and(|p| p.len() > 5));
+    let run = std::fs::read(dir.join("run.png"))?;
+    let run = stereonav_pipeline::image::decode_png(&run, "run.png")?;
+    assert!(run.width() > 400 && run.height() > 300);
     let png = std::fs::read(dir.join("demo.png"))?;
     let img = stereonav_pipeline::image::decode_png(&png, "demo.png")?;
     // Three columns: camera panels and the map with the diffusion field and path.
