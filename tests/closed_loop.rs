@@ -183,3 +183,60 @@ async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult
     );
     Ok(())
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (grpc, http) = (free_port()?, free_port()?);
+    let _svc = serve(grpc, http, &[])?;
+    let dir = std::env::temp_dir().join(format!("stereonav-e2e-ctrlc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let traj_path = dir.join("traj.json");
+    let scene_path =
+        std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../scenes/open-floor.toml");
+    let agent = tokio::process::Command::new(stereonav_e2e::binary("stereonav-agent")?)
+        .args(["--server", &format!("http://127.0.0.1:{grpc}")])
+        .args(["--robot-id", "ctrl-c", "--sim-scene"])
+        .arg(&scene_path)
+        .args([
+            "--goal",
+            "6.0,0",
+            "--result-timeout-ms",
+            "1500",
+            "--trajectory-out",
+        ])
+        .arg(&traj_path)
+        .stdout(std::process::Stdio::piped())
+        .spawn()?;
+    let pid = agent.id().ok_or("agent has no pid")?;
+    // Interrupt once it is driving.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let status = std::process::Command::new("kill")
+        .args(["-INT", &pid.to_string()])
+        .status()?;
+    assert!(status.success(), "kill -INT failed");
+    let out = tokio::time::timeout(Duration::from_secs(10), agent.wait_with_output()).await??;
+    assert!(out.status.success(), "agent exit {:?}", out.status);
+    let traj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&traj_path)?)?;
+    assert_eq!(traj["outcome"]["status"], "stopped_safe");
+    assert_eq!(traj["outcome"]["why"], "interrupted");
+    let commands = traj["commands"].as_array().ok_or("commands")?;
+    assert!(
+        commands.iter().any(|c| c[1].as_f64().unwrap_or(0.0) > 0.1),
+        "it never drove"
+    );
+    // It came to rest: the last recorded poses do not move.
+    let poses = traj["poses"].as_array().ok_or("poses")?;
+    let xs: Vec<f64> = poses
+        .iter()
+        .rev()
+        .take(3)
+        .filter_map(|p| p[1].as_f64())
+        .collect();
+    assert!(
+        xs.windows(2).all(|w| (w[0] - w[1]).abs() < 1e-3),
+        "still moving at the end: {xs:?}"
+    );
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}

@@ -378,9 +378,14 @@ pub async fn run(
         }
     };
     base.stop();
-    // Let a simulated base come to rest in the record.
-    for _ in 0..(opts.control_hz as usize) {
+    // Let a simulated base come to rest in the record (its deceleration is limited).
+    let t_end = t(Instant::now());
+    for k in 0..(opts.control_hz as usize) {
         base.tick(control_dt);
+        if let Some(g) = base.ground_truth() {
+            let at = t_end + (k + 1) as f64 * control_dt;
+            traj.poses.push([at, g.pose.x, g.pose.y, g.pose.theta]);
+        }
     }
     let outcome = match outcome {
         Outcome::Timeout if !last_stop_reason.is_empty() => Outcome::StoppedSafe {
