@@ -45,36 +45,20 @@ impl Default for ZenohConfig {
 }
 
 impl ZenohConfig {
-    /// The zenoh session configuration.
+    /// The zenoh session configuration (the same settings as the agent's).
     pub fn session_config(&self) -> Result<zenoh::Config> {
-        anyhow::ensure!(
-            self.mode == "peer" || self.mode == "client",
-            "zenoh mode must be \"peer\" or \"client\", not {:?}",
-            self.mode
-        );
         anyhow::ensure!(
             !self.key_prefix.is_empty() && !self.key_prefix.contains(['*', '$', '?', '#']),
             "zenoh key_prefix {:?} is not a plain key",
             self.key_prefix
         );
-        let mut c = zenoh::Config::default();
-        let json = |v: &Vec<String>| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
-        c.insert_json5("mode", &format!("{:?}", self.mode))
-            .map_err(|e| anyhow!("zenoh mode: {e}"))?;
-        c.insert_json5(
-            "scouting/multicast/enabled",
-            if self.multicast_scouting {
-                "true"
-            } else {
-                "false"
-            },
-        )
-        .map_err(|e| anyhow!("zenoh scouting: {e}"))?;
-        c.insert_json5("listen/endpoints", &json(&self.listen))
-            .map_err(|e| anyhow!("zenoh listen endpoints {:?}: {e}", self.listen))?;
-        c.insert_json5("connect/endpoints", &json(&self.connect))
-            .map_err(|e| anyhow!("zenoh connect endpoints {:?}: {e}", self.connect))?;
-        Ok(c)
+        stereonav_agent::zenoh_session::ZenohEndpoints {
+            mode: self.mode.clone(),
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            multicast_scouting: self.multicast_scouting,
+        }
+        .session_config()
     }
 }
 
