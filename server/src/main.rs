@@ -358,6 +358,15 @@ fn write_png(path: &Path, width: u32, height: u32, pixels: PngPixels<'_>) -> Res
     std::fs::write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
 }
 
+fn write_canvas(path: &Path, canvas: &draw::Canvas) -> Result<()> {
+    write_png(
+        path,
+        canvas.width,
+        canvas.height,
+        PngPixels::Rgb8(&canvas.pixels),
+    )
+}
+
 fn process(
     pair: &PairArgs,
     goal: Option<[f64; 2]>,
@@ -541,12 +550,7 @@ fn demo(
     let report: FrameReport = frame.report();
     let picture = picture::demo_picture(&rendered.left, &frame, camera.disparity_range());
     let picture_path = out_dir.join("demo.png");
-    write_png(
-        &picture_path,
-        picture.width,
-        picture.height,
-        PngPixels::Rgb8(&picture.pixels),
-    )?;
+    write_canvas(&picture_path, &picture)?;
     write_json(
         &serde_json::to_value(&report)?,
         Some(&out_dir.join("result.json")),
@@ -625,12 +629,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
         .with_context(|| format!("cannot write {}", traj_path.display()))?;
     let picture = run_picture::trajectory_picture(scene, &traj, goal);
     let picture_path = out_dir.join("run.png");
-    write_png(
-        &picture_path,
-        picture.width,
-        picture.height,
-        PngPixels::Rgb8(&picture.pixels),
-    )?;
+    write_canvas(&picture_path, &picture)?;
     let mut latencies: Vec<f64> = traj.results.iter().map(|r| r.latency_ms).collect();
     latencies.sort_by(f64::total_cmp);
     let p50 = latencies.get(latencies.len() / 2).copied().unwrap_or(0.0);
