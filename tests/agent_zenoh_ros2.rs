@@ -59,11 +59,11 @@ fn decode_twist(b: &[u8]) -> Option<(f64, f64)> {
     Some((f(4)?, f(44)?))
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn recorded_frames_drive_a_ros2_base_over_zenoh() -> TestResult {
-    let _turn = ONE_AT_A_TIME.lock().await;
-    // 40 pairs of the open floor seen from the start, as a camera would have saved them.
-    let dir = std::env::temp_dir().join(format!("stereonav-e2e-frames-{}", std::process::id()));
+/// `n` copies of the open floor seen from the start as numbered pairs with camera.json, in
+/// a fresh temporary directory.
+fn write_frames(tag: &str, n: usize) -> Result<std::path::PathBuf, TestError> {
+    let dir =
+        std::env::temp_dir().join(format!("stereonav-e2e-frames-{tag}-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let s = scene("open-floor.toml")?;
     let r = stereonav_sim::render(&s)?;
@@ -80,10 +80,50 @@ async fn recorded_frames_drive_a_ros2_base_over_zenoh() -> TestResult {
         )
     };
     let (left, right) = (png(&r.left)?, png(&r.right)?);
-    for n in 0..40 {
-        std::fs::write(dir.join(format!("left_{n:06}.png")), &left)?;
-        std::fs::write(dir.join(format!("right_{n:06}.png")), &right)?;
+    for k in 0..n {
+        std::fs::write(dir.join(format!("left_{k:06}.png")), &left)?;
+        std::fs::write(dir.join(format!("right_{k:06}.png")), &right)?;
     }
+    Ok(dir)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recorded_frames_stream_without_a_base() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let dir = write_frames("stream", 6)?;
+    let (grpc, http) = (free_port()?, free_port()?);
+    let _svc = serve(grpc, http, &[])?;
+    let traj_path = dir.join("traj.json");
+    let out = tokio::process::Command::new(binary("stereonav-agent")?)
+        .args(["--server", &format!("http://127.0.0.1:{grpc}")])
+        .args(["--robot-id", "replay", "--frames"])
+        .arg(&dir)
+        .args(["--capture-hz", "4", "--trajectory-out"])
+        .arg(&traj_path)
+        .output()
+        .await?;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}");
+    assert!(stdout.contains("no more frames"), "{stdout}");
+    let traj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&traj_path)?)?;
+    let results = traj["results"].as_array().ok_or("results")?;
+    // Every frame but perhaps the last (the source ends before its result) is answered,
+    // in order.
+    assert!(results.len() >= 5, "{} results", results.len());
+    let seqs: Vec<u64> = results
+        .iter()
+        .filter_map(|r| r["sequence"].as_u64())
+        .collect();
+    assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recorded_frames_drive_a_ros2_base_over_zenoh() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    // 40 pairs of the open floor seen from the start, as a camera would have saved them.
+    let dir = write_frames("ros2", 40)?;
     // The robot side of the bridge: a zenoh peer listening on loopback.
     let bport = free_port()?;
     let base_endpoint = format!("tcp/127.0.0.1:{bport}");

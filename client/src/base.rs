@@ -41,6 +41,33 @@ pub struct GroundTruth {
     pub collision: Option<String>,
 }
 
+/// No base at all: streaming recorded frames to the service without driving anything.
+/// Odometry stays at the origin; commands are ignored.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct NoBase;
+
+impl Base for NoBase {
+    fn command(&mut self, _linear: f64, _angular: f64) {}
+
+    fn odometry(&self) -> Pose2 {
+        Pose2::default()
+    }
+
+    fn speeds(&self) -> (f64, f64) {
+        (0.0, 0.0)
+    }
+
+    fn stop(&mut self) {}
+
+    fn max_linear_accel(&self) -> f64 {
+        ScoutLimits::default().max_linear_accel
+    }
+
+    fn radius_m(&self) -> f64 {
+        ScoutLimits::default().radius_m
+    }
+}
+
 /// Limits of the simulated Scout.
 #[derive(Debug, Clone, Copy)]
 pub struct ScoutLimits {

@@ -6,7 +6,7 @@ use clap::Parser;
 use std::path::PathBuf;
 use std::time::Duration;
 use stereonav_agent::agent::{AgentOptions, run};
-use stereonav_agent::base::{Base, ScoutLimits, SimScout};
+use stereonav_agent::base::{Base, NoBase, ScoutLimits, SimScout};
 use stereonav_agent::frames::{DirFrames, FrameSource, SimCamera};
 use stereonav_agent::ros2::{Ros2Base, Ros2BaseConfig};
 use stereonav_agent::transport::{GrpcTransport, Transport, ZenohTransport};
@@ -44,7 +44,8 @@ struct Cli {
     #[arg(long)]
     sim_scene: Option<PathBuf>,
     /// Drive a ROS 2 base through zenoh-bridge-ros2dds at this endpoint (Twist on
-    /// cmd_vel, Odometry from odom). Needed with --frames; --sim-scene simulates the base.
+    /// cmd_vel, Odometry from odom). Needed with --frames and --goal (--frames alone only
+    /// streams); --sim-scene simulates the base.
     #[arg(long, conflicts_with = "sim_scene")]
     ros2_base: Option<String>,
     #[arg(long, default_value = "cmd_vel")]
@@ -147,9 +148,11 @@ fn real_main() -> Result<()> {
                 };
                 Box::new(Ros2Base::connect(session, config).await?)
             }
+            // Recorded frames with nothing to drive: stream them and record the results.
+            (None, None) if cli.goal.is_none() => Box::new(NoBase),
             (None, None) => {
                 bail!(
-                    "--frames drives a real base: give --ros2-base ENDPOINT (zenoh-bridge-ros2dds)"
+                    "--goal with --frames drives a real base: give --ros2-base ENDPOINT (zenoh-bridge-ros2dds)"
                 )
             }
         };
