@@ -211,8 +211,9 @@ async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
     let pid = agent.id().ok_or("agent has no pid")?;
     // Interrupt once it is driving.
     tokio::time::sleep(Duration::from_secs(4)).await;
-    let status = std::process::Command::new("kill")
-        .args(["-INT", &pid.to_string()])
+    // The shell's own `kill` (no procps needed).
+    let status = std::process::Command::new("sh")
+        .args(["-c", &format!("kill -INT {pid}")])
         .status()?;
     assert!(status.success(), "kill -INT failed");
     let out = tokio::time::timeout(Duration::from_secs(10), agent.wait_with_output()).await??;
