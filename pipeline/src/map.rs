@@ -229,11 +229,8 @@ impl Default for MapConfig {
         Self {
             resolution_m: 0.05,
             range_m: 5.0,
-            // Wide and deep enough that a goal a few metres away stays on the map while the
-            // robot turns: the obstacle memory fills what one frame does not see, and a
-            // goal that leaves the map as the robot turns moves the plan's end with it.
-            half_width_m: 4.0,
-            behind_m: 3.0,
+            half_width_m: 2.5,
+            behind_m: 1.0,
         }
     }
 }
