@@ -4,6 +4,7 @@
 pub mod agent;
 pub mod base;
 pub mod cdr;
+pub mod cli;
 pub mod follow;
 pub mod frames;
 pub mod ros2;

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 use stereonav_agent::agent::{AgentOptions, run};
 use stereonav_agent::base::{Base, NoBase, ScoutLimits, SimScout};
+use stereonav_agent::cli::parse_xy;
 use stereonav_agent::frames::{DirFrames, FrameSource, SimCamera};
 use stereonav_agent::ros2::{Ros2Base, Ros2BaseConfig};
 use stereonav_agent::transport::{GrpcTransport, Transport, ZenohTransport};
@@ -67,24 +68,6 @@ struct Cli {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 120.0)]
     max_seconds: f64,
-}
-
-fn parse_xy(s: &str) -> Result<[f64; 2], String> {
-    let (x, y) = s
-        .split_once(',')
-        .ok_or_else(|| format!("expected X,Y, got {s:?}"))?;
-    let x: f64 = x
-        .trim()
-        .parse()
-        .map_err(|_| format!("X {x:?} is not a number"))?;
-    let y: f64 = y
-        .trim()
-        .parse()
-        .map_err(|_| format!("Y {y:?} is not a number"))?;
-    if !(x.is_finite() && y.is_finite()) {
-        return Err(format!("{s:?} is not finite"));
-    }
-    Ok([x, y])
 }
 
 fn main() {

@@ -16,6 +16,7 @@ mod zenoh_transport;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use std::path::{Path, PathBuf};
+use stereonav_agent::cli::parse_xy;
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::{GrayImage, PngPixels, decode_png, encode_png};
 use stereonav_pipeline::map::OccupancyGrid;
@@ -158,25 +159,6 @@ enum Command {
         #[arg(long)]
         no_loop: bool,
     },
-}
-
-fn parse_xy(s: &str) -> std::result::Result<[f64; 2], String> {
-    let parts: Vec<&str> = s.split(',').collect();
-    let [x, y] = parts.as_slice() else {
-        return Err(format!("expected X,Y in metres, got {s:?}"));
-    };
-    let x: f64 = x
-        .trim()
-        .parse()
-        .map_err(|_| format!("X {x:?} is not a number"))?;
-    let y: f64 = y
-        .trim()
-        .parse()
-        .map_err(|_| format!("Y {y:?} is not a number"))?;
-    if !(x.is_finite() && y.is_finite()) {
-        return Err(format!("goal {s:?} must be finite"));
-    }
-    Ok([x, y])
 }
 
 /// `println!` that returns an error instead of panicking when stdout is closed (`| head`).
