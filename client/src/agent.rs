@@ -187,7 +187,7 @@ pub async fn run(
         if let Some(l) = link.as_mut() {
             loop {
                 match l.results.try_recv() {
-                    Ok(Ok(r)) => {
+                    Ok(Ok(mut r)) => {
                         let arrived = Instant::now();
                         let Some(&(_, pose, captured)) =
                             captures.iter().find(|c| c.0 == r.sequence)
@@ -207,7 +207,7 @@ pub async fn run(
                             }),
                         });
                         last_result = Some(arrived);
-                        latest_map = r.map.clone().map(|m| (m, pose));
+                        latest_map = r.map.take().map(|m| (m, pose));
                         if let Some(p) = r.path.as_ref().filter(|p| {
                             p.status == pb::PathStatus::Found as i32
                                 || p.status == pb::PathStatus::TowardGoal as i32
