@@ -86,6 +86,8 @@ pub struct LocalMap {
     last_pose: Option<Pose2>,
     /// Obstacles further than this from the robot are not remembered, metres.
     obstacle_range_m: f64,
+    /// The frame grid's geometry (the smallest view).
+    base: OccupancyGrid,
     /// The fused grid in the last frame's ground frame.
     view: OccupancyGrid,
 }
@@ -161,7 +163,13 @@ impl LocalMap {
             evidence: vec![UNSEEN; side * side],
             scratch: vec![UNSEEN; side * side],
             last_pose: None,
-            view: builder.grid().clone(),
+            view: {
+                // Room for the largest view (the whole memory) up front.
+                let mut v = builder.grid().clone();
+                v.data.reserve((2 * side + 2) * (2 * side + 2));
+                v
+            },
+            base: builder.grid().clone(),
             config,
         })
     }
@@ -294,6 +302,48 @@ impl LocalMap {
     /// The memory resampled into the ground frame of a frame taken at `pose`, on the frame
     /// grid's geometry: obstacles occupied, seen cells free, the rest unknown.
     pub fn view(&mut self, pose: Pose2) -> &OccupancyGrid {
+        self.view_around(pose, None)
+    }
+
+    /// Half the memory's side, metres: how far it reaches from the robot when centred on it
+    /// (at least half as far between recentrings).
+    pub fn reach_m(&self) -> f64 {
+        self.side as f64 * self.resolution_m / 2.0
+    }
+
+    /// Like [`Self::view`], grown (in whole cells) to cover the square of half-side
+    /// `radius_m` around the robot as well, as far as the memory reaches (half its side):
+    /// room for a plan within that radius ([`crate::plan::Planner::plan_within`]) whichever
+    /// way the robot faces.
+    pub fn view_around(&mut self, pose: Pose2, radius_m: Option<f64>) -> &OccupancyGrid {
+        let res = self.resolution_m;
+        let base = &self.base;
+        let (mut lo, mut hi) = (
+            base.origin_m,
+            [
+                base.origin_m[0] + f64::from(base.width) * res,
+                base.origin_m[1] + f64::from(base.height) * res,
+            ],
+        );
+        if let Some(r) = radius_m.filter(|r| r.is_finite() && *r > 0.0) {
+            let r = r.min(self.reach_m());
+            for k in 0..2 {
+                lo[k] = lo[k].min(-r);
+                hi[k] = hi[k].max(r);
+            }
+        }
+        // Whole cells from the frame grid's origin, so that the frame grid's cells keep
+        // their places.
+        let grow_lo = [0, 1].map(|k| ((base.origin_m[k] - lo[k]) / res).ceil().max(0.0));
+        let cells = [0, 1].map(|k| ((hi[k] - base.origin_m[k]) / res).ceil() + grow_lo[k]);
+        self.view.resolution_m = res;
+        self.view.origin_m = [0, 1].map(|k| base.origin_m[k] - grow_lo[k] * res);
+        self.view.width = cells[0] as u32;
+        self.view.height = cells[1] as u32;
+        self.view.data.resize(
+            self.view.width as usize * self.view.height as usize,
+            UNKNOWN,
+        );
         for r in 0..self.view.height {
             for c in 0..self.view.width {
                 let p = pose.apply(self.view.centre_of(c, r));
@@ -416,6 +466,50 @@ mod tests {
         };
         m.integrate(far, &frame_with(&[])?);
         assert_eq!(at(m.view(back), obstacle), Some(UNKNOWN));
+        Ok(())
+    }
+
+    #[test]
+    fn view_grows_to_cover_the_radius() -> Result<(), MapError> {
+        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default(), &camera())?;
+        let pose = Pose2::default();
+        let obstacle = [1.025, 0.525];
+        m.integrate(pose, &frame_with(&[(obstacle, OCCUPIED)])?);
+        let base = m.view(pose).clone();
+        // 4 m around the robot: past the frame grid (1 m behind, ±2.5 m) on three sides.
+        let behind_left = [-3.9, 3.9];
+        assert_eq!(at(&base, behind_left), None);
+        let v = m.view_around(pose, Some(4.0)).clone();
+        assert!(
+            at(&v, behind_left).is_some(),
+            "{:?} {}x{}",
+            v.origin_m,
+            v.width,
+            v.height
+        );
+        assert_eq!(at(&v, [-4.1, 0.0]), None);
+        // The frame grid's cells keep their places and values; it still reaches 5 m ahead.
+        assert_eq!(at(&v, obstacle), Some(OCCUPIED));
+        let grown = [
+            (base.origin_m[0] - v.origin_m[0]) / 0.05,
+            (base.origin_m[1] - v.origin_m[1]) / 0.05,
+        ];
+        assert!(
+            grown.iter().all(|g| (g - g.round()).abs() < 1e-6),
+            "{grown:?}"
+        );
+        assert!(at(&v, [4.9, 0.0]).is_some());
+        assert_eq!(v.data.len(), v.width as usize * v.height as usize);
+        // Never beyond the memory: 20 m grows the grid to 6 m only.
+        let v = m.view_around(pose, Some(20.0));
+        let far_edge = v.origin_m[1] + f64::from(v.height) * v.resolution_m;
+        assert!((far_edge - 6.0).abs() < 0.051, "{far_edge}");
+        // Without a radius, back to the frame grid.
+        let v = m.view_around(pose, None);
+        assert_eq!(
+            (v.width, v.height, v.origin_m),
+            (base.width, base.height, base.origin_m)
+        );
         Ok(())
     }
 

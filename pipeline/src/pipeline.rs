@@ -314,16 +314,21 @@ impl Pipeline {
             self.segment.labels(),
             &self.negative,
         );
-        let map = match (self.local_map.as_mut(), odom) {
+        // With the memory, the plan is kept within a disc around the robot that reaches
+        // past the goal: the same region whichever way the robot faces, so the plan does not
+        // change when it only turns.
+        let (map, horizon) = match (self.local_map.as_mut(), odom) {
             (Some(memory), Some(pose)) if pose.is_finite() => {
                 memory.integrate(pose, map);
-                memory.view(pose)
+                let horizon =
+                    goal.map(|g| (g[0].hypot(g[1]) + HORIZON_BEYOND_GOAL_M).min(memory.reach_m()));
+                (memory.view_around(pose, horizon), horizon)
             }
-            _ => map,
+            _ => (map, None),
         };
         let t5 = Instant::now();
         let path = match goal {
-            Some(g) => Some(self.planner.plan(map, [0.0, 0.0], g)?),
+            Some(g) => Some(self.planner.plan_within(map, [0.0, 0.0], g, horizon)?),
             None => None,
         };
         let t6 = Instant::now();
@@ -411,6 +416,10 @@ pub struct FrameReport {
     pub floor_residual_fraction: f64,
     pub timing_ms: StageTiming,
 }
+
+/// How far the planning horizon reaches past the goal, metres: room for a path round an
+/// obstacle at the goal's distance.
+const HORIZON_BEYOND_GOAL_M: f64 = 1.5;
 
 fn round_to(x: f64, digits: i32) -> f64 {
     let k = 10f64.powi(digits);

@@ -34,6 +34,8 @@ pub enum PlanError {
     },
     #[error("{what} ({x}, {y}) m is not a finite point")]
     Point { what: &'static str, x: f64, y: f64 },
+    #[error("planning horizon {metres} m must be a positive number of metres")]
+    Horizon { metres: f64 },
     #[error("grid: {0}")]
     Grid(#[from] crate::map::MapError),
 }
@@ -55,6 +57,10 @@ pub struct PlannerConfig {
     /// A goal outside the map is approached: the plan leads to the reachable cell nearest
     /// to it (status `toward_goal`) instead of failing with `goal_outside`.
     pub toward_outside_goal: bool,
+    /// A goal in the map that is blocked or cannot be reached is approached the same way
+    /// (status `toward_goal`) instead of failing with `goal_blocked` / `no_path`: a robot
+    /// drives up to where it can look again, and a false obstacle seen from afar clears.
+    pub toward_unreachable_goal: bool,
 }
 
 impl Default for PlannerConfig {
@@ -66,6 +72,7 @@ impl Default for PlannerConfig {
             unknown_is_free: true,
             window_slack: 1.3,
             toward_outside_goal: true,
+            toward_unreachable_goal: true,
         }
     }
 }
@@ -80,7 +87,8 @@ pub enum PlanStatus {
     StartBlocked,
     GoalBlocked,
     GoalOutside,
-    /// The goal is outside the map: the path leads to the reachable cell nearest to it.
+    /// The goal is outside the map (or blocked, or unreachable, with
+    /// `toward_unreachable_goal`): the path leads to the reachable cell nearest to it.
     TowardGoal,
 }
 
@@ -224,7 +232,26 @@ impl Planner {
         start: [f64; 2],
         goal: [f64; 2],
     ) -> Result<Plan, PlanError> {
+        self.plan_within(grid, start, goal, None)
+    }
+
+    /// Like [`Self::plan`], with the path kept within `horizon_m` metres of the start: cells
+    /// further away are not driven through, and a goal beyond is treated as outside the
+    /// map. A disc around the robot is the same region whichever way the robot faces,
+    /// where the grid (a rectangle in the robot's frame) turns with it.
+    pub fn plan_within(
+        &mut self,
+        grid: &OccupancyGrid,
+        start: [f64; 2],
+        goal: [f64; 2],
+        horizon_m: Option<f64>,
+    ) -> Result<Plan, PlanError> {
         grid.validate()?;
+        if let Some(r) = horizon_m
+            && !(r.is_finite() && r > 0.0)
+        {
+            return Err(PlanError::Horizon { metres: r });
+        }
         for (what, p) in [("start", start), ("goal", goal)] {
             if !(p[0].is_finite() && p[1].is_finite()) {
                 return Err(PlanError::Point {
@@ -238,6 +265,9 @@ impl Planner {
         self.last_window = None;
         let (w, h) = (grid.width as usize, grid.height as usize);
         self.inflate(grid);
+        if let Some(r) = horizon_m {
+            self.block_beyond(grid, start, r);
+        }
         let t1 = std::time::Instant::now();
         let mut plan = Plan {
             status: PlanStatus::Found,
@@ -255,7 +285,9 @@ impl Planner {
             plan.timing_ms.total_ms = ms(t0, std::time::Instant::now());
             plan
         };
-        let goal_cell = grid.cell_of(goal[0], goal[1]);
+        let beyond_horizon =
+            horizon_m.is_some_and(|r| (goal[0] - start[0]).hypot(goal[1] - start[1]) > r);
+        let goal_cell = grid.cell_of(goal[0], goal[1]).filter(|_| !beyond_horizon);
         if goal_cell.is_none() && !self.config.toward_outside_goal {
             return Ok(finish(plan, PlanStatus::GoalOutside));
         }
@@ -278,41 +310,38 @@ impl Planner {
             None
         };
         let (sc, sr) = ((si % w) as u32, (si / w) as u32);
-        // The goal cell, or for a goal outside the map the reachable cell nearest to it.
-        let (gi, goal, status) = match goal_cell {
-            Some((gc, gr)) => (gr as usize * w + gc as usize, goal, PlanStatus::Found),
-            None => {
-                wavefront(
-                    &self.blocked,
-                    w,
-                    h,
-                    si,
-                    &mut self.from_start,
-                    &mut self.queue,
-                );
-                let nearest = self
-                    .from_start
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, d)| **d != UNREACHED)
-                    .map(|(i, &d)| {
-                        let p = grid.centre_of((i % w) as u32, (i / w) as u32);
-                        ((p[0] - goal[0]).hypot(p[1] - goal[1]), d, i)
-                    })
-                    .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-                match nearest {
-                    Some((_, _, i)) if i != si => (
-                        i,
-                        grid.centre_of((i % w) as u32, (i / w) as u32),
-                        PlanStatus::TowardGoal,
-                    ),
-                    _ => return Ok(finish(plan, PlanStatus::NoPath)),
-                }
+        wavefront(
+            &self.blocked,
+            w,
+            h,
+            si,
+            &mut self.from_start,
+            &mut self.queue,
+        );
+        // The goal cell; for a goal outside the map (or, if so configured, one that cannot be
+        // reached) the reachable cell nearest to it.
+        let inside = goal_cell.map(|(gc, gr)| gr as usize * w + gc as usize);
+        let (gi, goal, status) = match inside {
+            Some(gi) if !self.blocked[gi] && self.from_start[gi] != UNREACHED => {
+                (gi, goal, PlanStatus::Found)
             }
+            Some(gi) if !self.config.toward_unreachable_goal => {
+                let status = if self.blocked[gi] {
+                    PlanStatus::GoalBlocked
+                } else {
+                    PlanStatus::NoPath
+                };
+                return Ok(finish(plan, status));
+            }
+            _ => match self.nearest_reachable(grid, goal) {
+                Some(i) if i != si => (
+                    i,
+                    grid.centre_of((i % w) as u32, (i / w) as u32),
+                    PlanStatus::TowardGoal,
+                ),
+                _ => return Ok(finish(plan, PlanStatus::NoPath)),
+            },
         };
-        if self.blocked[gi] {
-            return Ok(finish(plan, PlanStatus::GoalBlocked));
-        }
         // Lee wavefronts.
         wavefront(
             &self.blocked,
@@ -331,14 +360,6 @@ impl Planner {
         plan.lee_length_cells = Some(lee);
         let mut cells: Vec<(u32, u32)> = vec![(sc, sr)];
         if si != gi {
-            wavefront(
-                &self.blocked,
-                w,
-                h,
-                si,
-                &mut self.from_start,
-                &mut self.queue,
-            );
             let window = self.window(w, h, lee);
             let iterations = (self.config.iteration_factor * f64::from(lee)).ceil() as u32;
             self.diffuse(window, w, gi, iterations);
@@ -372,6 +393,22 @@ impl Planner {
             .sum();
         plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
         Ok(finish(plan, status))
+    }
+
+    /// The cell reachable from the start (by the last start wavefront) nearest to `goal`,
+    /// the one nearer the start among equals.
+    fn nearest_reachable(&self, grid: &OccupancyGrid, goal: [f64; 2]) -> Option<usize> {
+        let w = grid.width as usize;
+        self.from_start
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| **d != UNREACHED)
+            .map(|(i, &d)| {
+                let p = grid.centre_of((i % w) as u32, (i / w) as u32);
+                ((p[0] - goal[0]).hypot(p[1] - goal[1]), d, i)
+            })
+            .min_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)))
+            .map(|(_, _, i)| i)
     }
 
     /// The nearest cell outside the inflation reachable from `start` without entering an
@@ -449,6 +486,19 @@ impl Planner {
                         self.blocked[(rr * w + cc) as usize] = true;
                     }
                 }
+            }
+        }
+    }
+
+    /// Blocks the cells whose centres lie more than `radius_m` from `start`.
+    fn block_beyond(&mut self, grid: &OccupancyGrid, start: [f64; 2], radius_m: f64) {
+        let w = grid.width as usize;
+        let r2 = radius_m * radius_m;
+        for (i, b) in self.blocked.iter_mut().enumerate() {
+            let p = grid.centre_of((i % w) as u32, (i / w) as u32);
+            let (dx, dy) = (p[0] - start[0], p[1] - start[1]);
+            if dx * dx + dy * dy > r2 {
+                *b = true;
             }
         }
     }

@@ -138,7 +138,10 @@ fn collision_free(blocked: &[bool], w: usize, pts: &[[f64; 2]]) -> bool {
 #[test]
 fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> TestResult {
     let mut rng = Rng(0x1234_5678_9abc_def1);
-    let config = PlannerConfig::default();
+    let config = PlannerConfig {
+        toward_unreachable_goal: false,
+        ..Default::default()
+    };
     let mut planner = Planner::new(config.clone())?;
     let (mut found, mut none, mut worst) = (0, 0, 0.0f64);
     for _ in 0..60 {
@@ -200,6 +203,7 @@ fn statuses_for_blocked_and_outside_points() -> TestResult {
     g.set(20, 20, OCCUPIED);
     let mut p = Planner::new(PlannerConfig {
         toward_outside_goal: false,
+        toward_unreachable_goal: false,
         ..Default::default()
     })?;
     let centre = g.centre_of(20, 20);
@@ -253,6 +257,72 @@ fn goal_outside_the_map_is_approached() -> TestResult {
             assert!(y > 0.0 + 0.2, "crosses the wall line at y = {y}");
         }
     }
+    Ok(())
+}
+
+#[test]
+fn unreachable_and_blocked_goals_are_approached() -> TestResult {
+    // 2 m × 2 m of free floor, a wall right across it at x = 1 m: the goal behind it cannot
+    // be reached, and a goal on the wall is blocked.
+    let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
+    for r in 0..40 {
+        g.set(20, r, OCCUPIED);
+    }
+    let mut p = Planner::new(PlannerConfig::default())?;
+    let start = [0.2, -0.5];
+    for goal in [[1.6, 0.3], [1.025, 0.3]] {
+        let plan = p.plan(&g, start, goal)?;
+        assert_eq!(plan.status, PlanStatus::TowardGoal, "goal {goal:?}");
+        let end = plan.waypoints_m.last().copied().unwrap_or_default();
+        // The reachable cell nearest to the goal: against the wall's inflation (radius
+        // 0.205 m from the wall cell's face at x = 1.0 m), level with the goal.
+        assert!(
+            end[0] < 1.0 - 0.205 && end[0] > 1.0 - 0.205 - 0.06,
+            "{end:?}"
+        );
+        assert!((end[1] - 0.3).abs() < 0.051, "{end:?}");
+    }
+    // Standing at that end, there is nowhere nearer: no path.
+    let end = p
+        .plan(&g, start, [1.6, 0.3])?
+        .waypoints_m
+        .last()
+        .copied()
+        .unwrap_or_default();
+    assert_eq!(p.plan(&g, end, [1.6, 0.3])?.status, PlanStatus::NoPath);
+    Ok(())
+}
+
+#[test]
+fn horizon_keeps_the_path_near_the_start() -> TestResult {
+    // 4 m × 4 m of free floor with a wall from x = 2 m, y = −2 m up to y = 1 m: the way
+    // round its end passes 1.8 m from the start at (1, 0).
+    let mut g = OccupancyGrid::filled(RES, [0.0, -2.0], 80, 80, FREE)?;
+    for r in 0..60 {
+        g.set(40, r, OCCUPIED);
+    }
+    let mut p = Planner::new(PlannerConfig::default())?;
+    let (start, goal) = ([1.0, 0.0], [3.0, 0.0]);
+    let free = p.plan_within(&g, start, goal, Some(3.0))?;
+    assert_eq!(free.status, PlanStatus::Found);
+    assert_eq!(free.waypoints_m.last(), Some(&goal));
+    // Within 1.5 m the way round is cut: the goal is beyond the horizon, so the path leads
+    // to the reachable cell nearest to it, and stays inside the horizon.
+    let near = p.plan_within(&g, start, goal, Some(1.5))?;
+    assert_eq!(near.status, PlanStatus::TowardGoal);
+    for q in &near.waypoints_m {
+        assert!(
+            (q[0] - start[0]).hypot(q[1] - start[1]) <= 1.5 + RES,
+            "{q:?}"
+        );
+    }
+    let end = near.waypoints_m.last().copied().unwrap_or_default();
+    assert!(
+        end[0] < 2.0 - 0.205 && end[0] > 2.0 - 0.205 - 0.06,
+        "{end:?}"
+    );
+    assert!(p.plan_within(&g, start, goal, Some(f64::NAN)).is_err());
+    assert!(p.plan_within(&g, start, goal, Some(0.0)).is_err());
     Ok(())
 }
 

@@ -388,9 +388,11 @@ fn plan(
         .with_context(|| format!("cannot read grid {}", grid_path.display()))?;
     let grid = OccupancyGrid::from_json(&text)
         .with_context(|| format!("{} is not a valid grid", grid_path.display()))?;
-    // The command plans exactly the request: a goal outside the grid is `goal_outside`.
+    // The command plans exactly the request: a goal outside the grid is `goal_outside`, one
+    // that cannot be reached `goal_blocked` or `no_path`.
     let mut config = PlannerConfig {
         toward_outside_goal: false,
+        toward_unreachable_goal: false,
         ..Default::default()
     };
     if let Some(r) = robot_radius {
