@@ -85,9 +85,6 @@ const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
 const RECOVERY_TURN_RAD_S: f64 = 0.3;
 
-/// Clearance kept beside the robot's footprint when checking the corridor ahead, metres.
-const SIDE_CLEARANCE_M: f64 = 0.05;
-
 fn now_ns() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -301,7 +298,10 @@ pub async fn run(
         } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
             Some("no fresh result")
         } else if latest_map.as_ref().is_some_and(|(m, at)| {
-            obstacle_ahead(m, *at, odom, stopping + radius, radius + SIDE_CLEARANCE_M)
+            // The corridor is the footprint's sweep: the planner keeps its clearance (less
+            // in a tight gap, see `robot.min_clearance_m`), this only catches what the path
+            // would hit.
+            obstacle_ahead(m, *at, odom, stopping + radius, radius)
         }) {
             Some("obstacle inside the stopping distance")
         } else if opts.goal.is_none() {

@@ -50,6 +50,9 @@ pub struct RobotConfig {
     /// Extra clearance the planner keeps from obstacles beyond the robot's radius, metres:
     /// covers the stereo error on obstacle edges and path-following error.
     pub clearance_m: f64,
+    /// The clearance accepted instead in a gap too narrow for `clearance_m`, metres (the
+    /// planner's tight radius is the robot's radius plus this).
+    pub min_clearance_m: f64,
 }
 
 impl Default for RobotConfig {
@@ -58,6 +61,7 @@ impl Default for RobotConfig {
             diameter_m: 0.41,
             height_m: 0.6,
             clearance_m: 0.12,
+            min_clearance_m: 0.05,
         }
     }
 }
@@ -154,6 +158,10 @@ impl Pipeline {
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
         let mut plan_cfg = config.planner.clone();
         plan_cfg.robot_radius_m = config.robot.diameter_m / 2.0 + config.robot.clearance_m;
+        plan_cfg.tight_radius_m = Some(
+            config.robot.diameter_m / 2.0
+                + config.robot.min_clearance_m.min(config.robot.clearance_m),
+        );
         Ok(Self {
             stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
             ground: GroundCalibrator::new(config.ground.clone(), camera)?,

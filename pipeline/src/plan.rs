@@ -61,6 +61,10 @@ pub struct PlannerConfig {
     /// (status `toward_goal`) instead of failing with `goal_blocked` / `no_path`: a robot
     /// drives up to where it can look again, and a false obstacle seen from afar clears.
     pub toward_unreachable_goal: bool,
+    /// A smaller inflation radius, metres, tried when the goal cannot be reached with
+    /// `robot_radius_m`: a gap narrower than the robot plus its clearance but wider than
+    /// the robot is then passed with less clearance. `None`: never.
+    pub tight_radius_m: Option<f64>,
 }
 
 impl Default for PlannerConfig {
@@ -73,6 +77,7 @@ impl Default for PlannerConfig {
             window_slack: 1.3,
             toward_outside_goal: true,
             toward_unreachable_goal: true,
+            tight_radius_m: None,
         }
     }
 }
@@ -196,6 +201,13 @@ impl Planner {
                 c.window_slack >= 1.0 && c.window_slack <= 10.0,
                 "1 to 10",
             ),
+            (
+                "tight_radius_m",
+                c.tight_radius_m.unwrap_or(0.0),
+                c.tight_radius_m
+                    .is_none_or(|r| r >= 0.0 && r <= c.robot_radius_m),
+                "0 to robot_radius_m metres",
+            ),
         ] {
             if !(v.is_finite() && ok) {
                 return Err(PlanError::Config {
@@ -264,10 +276,7 @@ impl Planner {
         let t0 = std::time::Instant::now();
         self.last_window = None;
         let (w, h) = (grid.width as usize, grid.height as usize);
-        self.inflate(grid);
-        if let Some(r) = horizon_m {
-            self.block_beyond(grid, start, r);
-        }
+        self.obstacles(grid, self.config.robot_radius_m, start, horizon_m);
         let t1 = std::time::Instant::now();
         let mut plan = Plan {
             status: PlanStatus::Found,
@@ -321,10 +330,34 @@ impl Planner {
         // The goal cell; for a goal outside the map (or, if so configured, one that cannot be
         // reached) the reachable cell nearest to it.
         let inside = goal_cell.map(|(gc, gr)| gr as usize * w + gc as usize);
-        let (gi, goal, status) = match inside {
-            Some(gi) if !self.blocked[gi] && self.from_start[gi] != UNREACHED => {
-                (gi, goal, PlanStatus::Found)
+        let reachable = |p: &Self, gi: usize| !p.blocked[gi] && p.from_start[gi] != UNREACHED;
+        // Out of reach with the full clearance: try the tight radius, keep it if it reaches.
+        if let (Some(gi), Some(tight)) = (inside, self.config.tight_radius_m)
+            && !reachable(self, gi)
+        {
+            self.obstacles(grid, tight, start, horizon_m);
+            wavefront(
+                &self.blocked,
+                w,
+                h,
+                si,
+                &mut self.from_start,
+                &mut self.queue,
+            );
+            if !reachable(self, gi) {
+                self.obstacles(grid, self.config.robot_radius_m, start, horizon_m);
+                wavefront(
+                    &self.blocked,
+                    w,
+                    h,
+                    si,
+                    &mut self.from_start,
+                    &mut self.queue,
+                );
             }
+        }
+        let (gi, goal, status) = match inside {
+            Some(gi) if reachable(self, gi) => (gi, goal, PlanStatus::Found),
             Some(gi) if !self.config.toward_unreachable_goal => {
                 let status = if self.blocked[gi] {
                     PlanStatus::GoalBlocked
@@ -456,11 +489,11 @@ impl Planner {
 
     /// Marks cells within the robot radius of an obstacle (and unknown cells, if so
     /// configured) as blocked.
-    fn inflate(&mut self, grid: &OccupancyGrid) {
+    fn inflate(&mut self, grid: &OccupancyGrid, radius_m: f64) {
         let (w, h) = (grid.width as i64, grid.height as i64);
         self.blocked.clear();
         self.blocked.resize((w * h) as usize, false);
-        let rad = self.config.robot_radius_m / grid.resolution_m;
+        let rad = radius_m / grid.resolution_m;
         let reach = rad.floor() as i64;
         // Disk offsets: a cell is blocked when its centre is within the radius of an
         // obstacle cell's centre.
@@ -487,6 +520,21 @@ impl Planner {
                     }
                 }
             }
+        }
+    }
+
+    /// The cells a path may not enter: obstacles inflated by `radius_m`, and with a
+    /// horizon the cells beyond it.
+    fn obstacles(
+        &mut self,
+        grid: &OccupancyGrid,
+        radius_m: f64,
+        start: [f64; 2],
+        horizon_m: Option<f64>,
+    ) {
+        self.inflate(grid, radius_m);
+        if let Some(r) = horizon_m {
+            self.block_beyond(grid, start, r);
         }
     }
 

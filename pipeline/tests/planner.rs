@@ -327,6 +327,53 @@ fn horizon_keeps_the_path_near_the_start() -> TestResult {
 }
 
 #[test]
+fn tight_gap_is_passed_with_the_tight_radius_only() -> TestResult {
+    // A wall across x = 1 m with a gap of 12 cells (0.6 m, rows 14..=25): the wall cells
+    // beside it (centres at y = ∓0.325 m) are 0.3 m from the gap's middle row, beyond the
+    // tight radius (0.255 m) but not beyond the full one (0.325 m).
+    let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
+    for r in (0..14).chain(26..40) {
+        g.set(20, r, OCCUPIED);
+    }
+    let (start, goal) = ([0.3, 0.0], [1.7, 0.0]);
+    let full = PlannerConfig {
+        robot_radius_m: 0.325,
+        toward_unreachable_goal: false,
+        ..Default::default()
+    };
+    let mut p = Planner::new(full.clone())?;
+    assert_eq!(p.plan(&g, start, goal)?.status, PlanStatus::NoPath);
+    let mut p = Planner::new(PlannerConfig {
+        tight_radius_m: Some(0.255),
+        ..full.clone()
+    })?;
+    let plan = p.plan(&g, start, goal)?;
+    assert_eq!(plan.status, PlanStatus::Found);
+    assert_eq!(plan.waypoints_m.last(), Some(&goal));
+    // Through the gap, at least the tight radius from both of its sides (edges at y = −0.3
+    // and y = 0.35 m, wall cells' centres 0.025 m inside).
+    for pair in plan.waypoints_m.windows(2) {
+        let ([x0, y0], [x1, y1]) = (pair[0], pair[1]);
+        if (x0 - 1.025) * (x1 - 1.025) <= 0.0 && (x1 - x0).abs() > 1e-9 {
+            let y = y0 + (y1 - y0) * (1.025 - x0) / (x1 - x0);
+            assert!(
+                y > -0.325 + 0.255 - 0.026 && y < 0.375 - 0.255 + 0.026,
+                "crosses at {y}"
+            );
+        }
+    }
+    // A tight radius above the full one is refused.
+    assert!(
+        Planner::new(PlannerConfig {
+            tight_radius_m: Some(0.4),
+            ..full
+        })
+        .is_err()
+    );
+    Ok(())
+}
+
+#[test]
 fn long_corridor_does_not_underflow() -> TestResult {
     // A 3190-cell corridor: after 3·L iterations u at the start is about e^(−800), below
     // even f64's smallest number (e^(−745)); only the rescaled field keeps it.
