@@ -14,11 +14,14 @@
 //!    removal of small speckles. Invalid pixels are marked, never guessed.
 //!
 //! Speed: the forward paths (top-left to bottom-right) and the backward paths run on two
-//! threads; each stores the aggregated costs of the half it sweeps first and, in its second
-//! half, adds the other thread's stored sums and runs the winner-take-all at once, so the
-//! aggregated volume is written and read only once. Inner loops run over the disparity axis
-//! on contiguous slices, which the compiler vectorises: each path's costs in `u8` lanes
-//! (16 per SSE register; `L_r` never exceeds 64 + P2 ≤ 255), the path sums in `i16`.
+//! threads. With four paths the horizontal paths need no previous row, so each thread's
+//! first half runs only its vertical path and stores it (`u8`, one byte per cost); its
+//! second half runs its own vertical path and both horizontal paths of each row, adds the
+//! other thread's stored vertical path and runs the winner-take-all at once, finding each
+//! pixel's minimum on the way. With eight paths the diagonals need the previous row too: each
+//! thread stores the `i16` sums of its first half instead. Inner loops run over the
+//! disparity axis on contiguous slices, which the compiler vectorises: each path's costs in
+//! `u8` lanes (16 per SSE register; `L_r` never exceeds 64 + P2 ≤ 255), the sums in `i16`.
 
 use crate::image::GrayImage;
 
@@ -221,12 +224,15 @@ struct SweepState {
     horiz_next: Vec<u8>,
     /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
     total: Vec<i16>,
+    /// With 4 paths: the row's horizontal path cost in the direction opposite to the
+    /// sweep's, W × D.
+    opposite: Vec<u8>,
     /// Right-image packed best cost and disparity of the row.
     right: Vec<i32>,
     /// Left winners of the row, packed.
     winners: Vec<i32>,
-    /// 0, 1, …, D − 1.
-    iota: Vec<i16>,
+    /// With 4 paths: each pixel's minimum total cost, found by the aggregation.
+    best: Vec<i16>,
     /// The path costs a path starts from: zeros, padded with [`PATH_SENTINEL`].
     zero: Vec<u8>,
 }
@@ -244,9 +250,10 @@ impl SweepState {
             horiz: vec![PATH_SENTINEL; d + 2],
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
+            opposite: vec![0; width * d],
             right: vec![0; width],
             winners: vec![0; width],
-            iota: (0..d as i16).collect(),
+            best: vec![0; width],
             zero: {
                 let mut z = vec![0; d + 2];
                 z[0] = PATH_SENTINEL;
@@ -271,8 +278,10 @@ pub struct StereoMatcher {
     census_scratch: [Vec<u16>; 2],
     /// Matching cost volume, H × W × D.
     cost: Vec<u8>,
-    /// Path-cost sums of the half each sweep covers first, H × W × D.
+    /// With 8 paths: path-cost sums of the half each sweep covers first, H × W × D.
     stored: Vec<i16>,
+    /// With 4 paths: the vertical path cost of the half each sweep covers first, H × W × D.
+    stored_vertical: Vec<u8>,
     forward: SweepState,
     backward: SweepState,
     disparity: DisparityImage,
@@ -371,7 +380,16 @@ impl StereoMatcher {
                 vec![0; CENSUS_GROUPS * w * h],
             ],
             cost: vec![0; w * h * d],
-            stored: vec![0; w * h * d],
+            stored: if config.paths == SgmPaths::Eight {
+                vec![0; w * h * d]
+            } else {
+                Vec::new()
+            },
+            stored_vertical: if config.paths == SgmPaths::Four {
+                vec![0; w * h * d]
+            } else {
+                Vec::new()
+            },
             forward: SweepState::new(w, d),
             backward: SweepState::new(w, d),
             disparity: DisparityImage::new_invalid(width, height),
@@ -552,6 +570,17 @@ impl StereoMatcher {
     }
 
     fn aggregate_and_select(&mut self) {
+        match self.config.paths {
+            SgmPaths::Four => self.aggregate_four_and_select(),
+            SgmPaths::Eight => self.aggregate_sums_and_select(true),
+        }
+    }
+
+    /// Both sweeps store the path-cost sums of their first half (`i16`, two bytes per cost)
+    /// for the other's second half. With 8 paths the diagonals need the previous row too, so
+    /// this is their scheme; with `diagonals` false it sums the same four paths as
+    /// [`Self::aggregate_four_and_select`] (the tests check that the two agree).
+    fn aggregate_sums_and_select(&mut self, diagonals: bool) {
         let (w, h, d) = (self.width, self.height, self.d);
         let mid = h / 2;
         let params = SweepParams {
@@ -559,7 +588,7 @@ impl StereoMatcher {
             d,
             p1: self.config.p1 as u8,
             p2: self.config.p2 as u8,
-            diagonals: self.config.paths == SgmPaths::Eight,
+            diagonals,
             uniqueness: self.config.uniqueness_percent,
             lr_max_diff: self.config.lr_max_diff_px,
         };
@@ -626,6 +655,84 @@ impl StereoMatcher {
                         y == h - 1,
                         true,
                         RowSink::Select { other, out },
+                    );
+                }
+            },
+        );
+    }
+
+    /// Four paths with less memory traffic than [`Self::aggregate_and_select`]'s scheme: the
+    /// horizontal paths need no previous row, so each sweep's first half runs only its
+    /// vertical path and stores it as `u8` (one byte per cost instead of a two-byte sum).
+    /// Each second half then runs its own vertical path and both horizontal paths of the
+    /// row (the opposite one first, into a row buffer), adds the other sweep's stored
+    /// vertical path and selects the row's disparities. The sums are the same four paths as
+    /// ever, so the result is identical.
+    fn aggregate_four_and_select(&mut self) {
+        let (w, h, d) = (self.width, self.height, self.d);
+        let mid = h / 2;
+        let params = SweepParams {
+            width: w,
+            d,
+            p1: self.config.p1 as u8,
+            p2: self.config.p2 as u8,
+            diagonals: false,
+            uniqueness: self.config.uniqueness_percent,
+            lr_max_diff: self.config.lr_max_diff_px,
+        };
+        let cost = &self.cost;
+        let (stored_top, stored_bottom) = self.stored_vertical.split_at_mut(mid * w * d);
+        let (disp_top, disp_bottom) = self.disparity.data.split_at_mut(mid * w);
+        let (fwd, bwd) = (&mut self.forward, &mut self.backward);
+        let row = w * d;
+        rayon::join(
+            || {
+                for y in 0..mid {
+                    let out = &mut stored_top[y * row..(y + 1) * row];
+                    vertical_row(&params, fwd, cost_row(cost, y, w, d), y == 0, out);
+                }
+            },
+            || {
+                for y in (mid..h).rev() {
+                    let o = (y - mid) * row;
+                    let out = &mut stored_bottom[o..o + row];
+                    vertical_row(&params, bwd, cost_row(cost, y, w, d), y == h - 1, out);
+                }
+            },
+        );
+        rayon::join(
+            || {
+                for y in mid..h {
+                    let o = (y - mid) * row;
+                    let other = &stored_bottom[o..o + row];
+                    let out = &mut disp_bottom[(y - mid) * w..(y - mid + 1) * w];
+                    let c = cost_row(cost, y, w, d);
+                    horizontal_row(&params, fwd, c, true);
+                    total_row(&params, fwd, c, y == 0, false, other);
+                    select_row(
+                        &params,
+                        &mut fwd.total,
+                        Some(&fwd.best),
+                        &mut fwd.right,
+                        &mut fwd.winners,
+                        out,
+                    );
+                }
+            },
+            || {
+                for y in (0..mid).rev() {
+                    let other = &stored_top[y * row..(y + 1) * row];
+                    let out = &mut disp_top[y * w..(y + 1) * w];
+                    let c = cost_row(cost, y, w, d);
+                    horizontal_row(&params, bwd, c, false);
+                    total_row(&params, bwd, c, y == h - 1, true, other);
+                    select_row(
+                        &params,
+                        &mut bwd.total,
+                        Some(&bwd.best),
+                        &mut bwd.right,
+                        &mut bwd.winners,
+                        out,
                     );
                 }
             },
@@ -778,8 +885,19 @@ fn census_transform(
                     }
                 }
             }
-            for (i, out) in row[x0..x1].iter_mut().enumerate() {
-                *out = census_combine(std::array::from_fn(|g| groups[g * w + i]));
+            // Four planes zipped into one: the compiler widens and merges them in vector
+            // registers (indexing four planes per pixel stays scalar).
+            let (g0, rest) = groups.split_at(w);
+            let (g1, rest) = rest.split_at(w);
+            let (g2, g3) = rest.split_at(w);
+            for ((((out, &a), &b), &c), &e) in row[x0..x1]
+                .iter_mut()
+                .zip(&g0[..n])
+                .zip(&g1[..n])
+                .zip(&g2[..n])
+                .zip(&g3[..n])
+            {
+                *out = census_combine([a, b, c, e]);
             }
             // Border columns, with clamped coordinates, in the same bit layout.
             for x in (0..x0).chain(x1..w) {
@@ -996,17 +1114,187 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(p, &st.total, &mut st.right, &mut st.winners, &st.iota, out);
+        select_row(p, &mut st.total, None, &mut st.right, &mut st.winners, out);
     }
 }
 
+/// The vertical path of one row (from the previous row's, a path starting from zeros on
+/// the first row), written to `out` (W × D) as well as kept for the next row.
+fn vertical_row(
+    p: &SweepParams,
+    st: &mut SweepState,
+    cost: &[u8],
+    first_row: bool,
+    out: &mut [u8],
+) {
+    let (w, d) = (p.width, p.d);
+    let dp = d + 2;
+    for x in 0..w {
+        let (v_prev, v_min) = if first_row {
+            (&st.zero[..], 0)
+        } else {
+            (&st.prev[0][x * dp..(x + 1) * dp], st.prev_min[0][x])
+        };
+        let v_out = &mut st.cur[0][x * dp + 1..x * dp + 1 + d];
+        st.cur_min[0][x] = path_step_copy(
+            &cost[x * d..(x + 1) * d],
+            v_prev,
+            v_min,
+            p.p1,
+            p.p2,
+            v_out,
+            &mut out[x * d..(x + 1) * d],
+        );
+    }
+    std::mem::swap(&mut st.prev[0], &mut st.cur[0]);
+    std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
+}
+
+/// The horizontal path of one row into `st.opposite`: right to left with `right_to_left`,
+/// else left to right.
+fn horizontal_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], right_to_left: bool) {
+    let (w, d) = (p.width, p.d);
+    let mut h_min = 0u8;
+    for i in 0..w {
+        let x = if right_to_left { w - 1 - i } else { i };
+        let h_prev = if i == 0 { &st.zero[..] } else { &st.horiz[..] };
+        h_min = path_step_copy(
+            &cost[x * d..(x + 1) * d],
+            h_prev,
+            if i == 0 { 0 } else { h_min },
+            p.p1,
+            p.p2,
+            &mut st.horiz_next[1..d + 1],
+            &mut st.opposite[x * d..(x + 1) * d],
+        );
+        std::mem::swap(&mut st.horiz, &mut st.horiz_next);
+    }
+}
+
+/// The sweep's own horizontal and vertical paths of one row (see [`path_pair_step`]),
+/// summed with the opposite horizontal path (`st.opposite`) and the other sweep's vertical
+/// path (`other`) into `st.total`.
+fn total_row(
+    p: &SweepParams,
+    st: &mut SweepState,
+    cost: &[u8],
+    first_row: bool,
+    reverse: bool,
+    other: &[u8],
+) {
+    let (w, d) = (p.width, p.d);
+    let dp = d + 2;
+    let mut horiz_min = 0u8;
+    for i in 0..w {
+        let x = if reverse { w - 1 - i } else { i };
+        let (h_prev, h_min) = if i == 0 {
+            (&st.zero[..], 0)
+        } else {
+            (&st.horiz[..], horiz_min)
+        };
+        let (v_prev, v_min) = if first_row {
+            (&st.zero[..], 0)
+        } else {
+            (&st.prev[0][x * dp..(x + 1) * dp], st.prev_min[0][x])
+        };
+        let cells = x * d..(x + 1) * d;
+        let (hm, vm, best) = path_pair_step_total(
+            &cost[cells.clone()],
+            p.p1,
+            p.p2,
+            (h_prev, h_min, &mut st.horiz_next[1..d + 1]),
+            (v_prev, v_min, &mut st.cur[0][x * dp + 1..x * dp + 1 + d]),
+            (&st.opposite[cells.clone()], &other[cells.clone()]),
+            &mut st.total[cells],
+        );
+        horiz_min = hm;
+        st.cur_min[0][x] = vm;
+        st.best[x] = best;
+        std::mem::swap(&mut st.horiz, &mut st.horiz_next);
+    }
+    std::mem::swap(&mut st.prev[0], &mut st.cur[0]);
+    std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
+}
+
+/// One path step (see [`path_step`]) that writes the new path costs to `out` and `copy`.
+#[inline(always)]
+fn path_step_copy(
+    cost: &[u8],
+    prev: &[u8],
+    prev_min: u8,
+    p1: u8,
+    p2: u8,
+    out: &mut [u8],
+    copy: &mut [u8],
+) -> u8 {
+    let n = out.len();
+    let (cost, copy) = (&cost[..n], &mut copy[..n]);
+    let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
+    // Bounds as in `path_step`: no lane overflows.
+    let cap = prev_min + p2;
+    let mut m = u8::MAX;
+    for i in 0..n {
+        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
+        out[i] = v;
+        copy[i] = v;
+        m = m.min(v);
+    }
+    m
+}
+
+/// [`path_pair_step`] whose sum also takes the two other paths' costs (`u8` each); returns
+/// the minima of the two new path-cost vectors and of the sum.
+#[inline(always)]
+fn path_pair_step_total(
+    cost: &[u8],
+    p1: u8,
+    p2: u8,
+    (h_prev, h_min, h_out): (&[u8], u8, &mut [u8]),
+    (v_prev, v_min, v_out): (&[u8], u8, &mut [u8]),
+    (opposite, other): (&[u8], &[u8]),
+    acc: &mut [i16],
+) -> (u8, u8, i16) {
+    let n = acc.len();
+    let cost = &cost[..n];
+    let (h_out, v_out) = (&mut h_out[..n], &mut v_out[..n]);
+    let (opposite, other) = (&opposite[..n], &other[..n]);
+    let mut am = i16::MAX;
+    let (h_lo, h_here, h_hi) = (&h_prev[..n], &h_prev[1..n + 1], &h_prev[2..n + 2]);
+    let (v_lo, v_here, v_hi) = (&v_prev[..n], &v_prev[1..n + 1], &v_prev[2..n + 2]);
+    let (h_cap, v_cap) = (h_min + p2, v_min + p2);
+    let (mut hm, mut vm) = (u8::MAX, u8::MAX);
+    for i in 0..n {
+        let c = cost[i];
+        let h = c
+            + (h_here[i]
+                .min(h_lo[i].min(h_hi[i]).saturating_add(p1))
+                .min(h_cap)
+                - h_min);
+        let v = c
+            + (v_here[i]
+                .min(v_lo[i].min(v_hi[i]).saturating_add(p1))
+                .min(v_cap)
+                - v_min);
+        h_out[i] = h;
+        v_out[i] = v;
+        hm = hm.min(h);
+        vm = vm.min(v);
+        let sum = i16::from(h) + i16::from(v) + i16::from(opposite[i]) + i16::from(other[i]);
+        acc[i] = sum;
+        am = am.min(sum);
+    }
+    (hm, vm, am)
+}
+
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
+/// `best` holds each pixel's minimum over all D costs when the aggregation found it on the
+/// way (`None`: found here); `total` is scratch, overwritten around each winner.
 fn select_row(
     p: &SweepParams,
-    total: &[i16],
+    total: &mut [i16],
+    best: Option<&[i16]>,
     right: &mut [i32],
     winners: &mut [i32],
-    iota: &[i16],
     out: &mut [f32],
 ) {
     let d = p.d;
@@ -1018,10 +1306,14 @@ fn select_row(
     for (x, win) in winners.iter_mut().enumerate() {
         let reach = d.min(x + 1);
         let s = &total[x * d..x * d + reach];
-        // The minimum cost with 16-bit lanes, then the first disparity that has it.
-        let best = min_of(s);
-        let bd = first_index_of(s, best);
-        let packed = (i32::from(best) << DISPARITY_BITS) | bd as i32;
+        // The minimum cost with 16-bit lanes (near the left edge only over the disparities
+        // in view), then the first disparity that has it.
+        let min = match best {
+            Some(b) if reach == d => b[x],
+            _ => min_of(s),
+        };
+        let bd = first_index_of(s, min);
+        let packed = (i32::from(min) << DISPARITY_BITS) | bd as i32;
         *win = packed;
         let xr = x - bd;
         right[xr] = right[xr].min(packed);
@@ -1029,15 +1321,9 @@ fn select_row(
     let u = i32::from(p.uniqueness);
     for (x, (o, &packed)) in out.iter_mut().zip(winners.iter()).enumerate() {
         let reach = d.min(x + 1);
-        let s = &total[x * d..x * d + reach];
+        let s = &mut total[x * d..x * d + reach];
         let best = packed >> DISPARITY_BITS;
         let bd = (packed & DISPARITY_MASK) as usize;
-        // Second best away from the winner's neighbours: one masked minimum.
-        let second = i32::from(masked_min(s, &iota[..reach], bd as i16));
-        if second * 100 <= best * (100 + u) {
-            *o = INVALID_DISPARITY;
-            continue;
-        }
         let mut disp = bd as f32;
         if bd > 0 && bd + 1 < reach {
             let (a, b, c) = (f32::from(s[bd - 1]), f32::from(s[bd]), f32::from(s[bd + 1]));
@@ -1045,6 +1331,14 @@ fn select_row(
             if denom > 0.0 {
                 disp += (a - c) / (2.0 * denom);
             }
+        }
+        // Second best away from the winner's neighbours: the winner and its neighbours
+        // masked out in place, then a plain minimum.
+        s[bd.saturating_sub(1)..(bd + 2).min(reach)].fill(i16::MAX);
+        let second = i32::from(min_of(s));
+        if second * 100 <= best * (100 + u) {
+            *o = INVALID_DISPARITY;
+            continue;
         }
         let xr = x as isize - disp.round() as isize;
         let consistent = xr >= 0 && {
@@ -1088,35 +1382,6 @@ fn first_index_of(s: &[i16], value: i16) -> usize {
         }
     }
     0
-}
-
-/// Minimum of `s` without the elements whose index `k` (from `iota`) is within one of
-/// `centre`.
-#[inline]
-fn masked_min(s: &[i16], iota: &[i16], centre: i16) -> i16 {
-    // |k − centre| ≤ 1 as one unsigned compare.
-    let keep = |v: i16, k: i16| {
-        if (k.wrapping_sub(centre).wrapping_add(1) as u16) <= 2 {
-            i16::MAX
-        } else {
-            v
-        }
-    };
-    let mut m = [i16::MAX; LANES];
-    let chunks = s.chunks_exact(LANES);
-    let tail_start = s.len() - chunks.remainder().len();
-    let tail = chunks
-        .remainder()
-        .iter()
-        .zip(&iota[tail_start..])
-        .map(|(&v, &k)| keep(v, k))
-        .fold(i16::MAX, i16::min);
-    for (c, k) in chunks.zip(iota.chunks_exact(LANES)) {
-        for j in 0..LANES {
-            m[j] = m[j].min(keep(c[j], k[j]));
-        }
-    }
-    m.iter().copied().fold(tail, i16::min)
 }
 
 #[cfg(test)]
@@ -1175,6 +1440,52 @@ mod tests {
         }
         assert!(valid > 120 * 60 * 9 / 10, "valid {valid}");
         assert!(good as f64 > 0.99 * valid as f64, "good {good} of {valid}");
+        Ok(())
+    }
+
+    #[test]
+    fn four_path_schemes_agree() -> Result<(), StereoError> {
+        // A random-dot pair with a slanted step in disparity (7 px left of the step, 12 px
+        // right of it), so that every path matters: right pixel x sees scene point x + d.
+        let (w, h) = (150usize, 40usize);
+        let (l, _) = shifted_pair(w as u32 + 12, h as u32, 0);
+        let scene = l.pixels();
+        let left: Vec<u16> = (0..h)
+            .flat_map(|y| scene[y * (w + 12)..y * (w + 12) + w].iter().copied())
+            .collect();
+        let right: Vec<u16> = (0..h)
+            .flat_map(|y| (0..w).map(move |x| (y, x)))
+            .map(|(y, x)| scene[y * (w + 12) + x + if x < 60 + y { 7 } else { 12 }])
+            .collect();
+        let l = GrayImage::from_vec(w as u32, h as u32, left).expect("size");
+        let right = GrayImage::from_vec(w as u32, h as u32, right).expect("size");
+        let config = StereoConfig {
+            max_disparity: 32,
+            ..Default::default()
+        };
+        let mut m = StereoMatcher::new(w as u32, h as u32, config)?;
+        let four = m.disparity_from_stereo(&l, &right)?.clone();
+        m.stored = vec![0; w * h * 32];
+        m.aggregate_sums_and_select(false);
+        let sums = m.disparity.clone();
+        // The filters after the selection run in `disparity_from_stereo` only; compare the
+        // selections (the four-path result before its filters equals `sums`).
+        m.aggregate_four_and_select();
+        assert_eq!(m.disparity.values(), sums.values());
+        // Not a vacuous comparison: both disparities are found.
+        let near = |v: f32| {
+            sums.values()
+                .iter()
+                .filter(|&&d| (d - v).abs() < 0.5)
+                .count()
+        };
+        assert!(
+            near(7.0) > 1000 && near(12.0) > 1000,
+            "{} {}",
+            near(7.0),
+            near(12.0)
+        );
+        assert!(four.valid_fraction() > 0.3, "{}", four.valid_fraction());
         Ok(())
     }
 
