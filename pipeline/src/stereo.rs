@@ -224,9 +224,12 @@ struct SweepState {
     horiz_next: Vec<u8>,
     /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
     total: Vec<i16>,
-    /// With 4 paths: the row's horizontal path cost in the direction opposite to the
-    /// sweep's, W × D.
-    opposite: Vec<u8>,
+    /// With 4 paths: the row's horizontal path costs, left to right and right to left,
+    /// W × D each, and the second horizontal path's previous pixel.
+    left_to_right: Vec<u8>,
+    right_to_left: Vec<u8>,
+    horiz_back: Vec<u8>,
+    horiz_back_next: Vec<u8>,
     /// Right-image packed best cost and disparity of the row.
     right: Vec<i32>,
     /// Left winners of the row, packed.
@@ -250,7 +253,10 @@ impl SweepState {
             horiz: vec![PATH_SENTINEL; d + 2],
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
-            opposite: vec![0; width * d],
+            left_to_right: vec![0; width * d],
+            right_to_left: vec![0; width * d],
+            horiz_back: vec![PATH_SENTINEL; d + 2],
+            horiz_back_next: vec![PATH_SENTINEL; d + 2],
             right: vec![0; width],
             winners: vec![0; width],
             best: vec![0; width],
@@ -661,13 +667,12 @@ impl StereoMatcher {
         );
     }
 
-    /// Four paths with less memory traffic than [`Self::aggregate_and_select`]'s scheme: the
+    /// Four paths with less memory traffic than [`Self::aggregate_sums_and_select`]: the
     /// horizontal paths need no previous row, so each sweep's first half runs only its
     /// vertical path and stores it as `u8` (one byte per cost instead of a two-byte sum).
-    /// Each second half then runs its own vertical path and both horizontal paths of the
-    /// row (the opposite one first, into a row buffer), adds the other sweep's stored
-    /// vertical path and selects the row's disparities. The sums are the same four paths as
-    /// ever, so the result is identical.
+    /// Each second half then runs both horizontal paths of a row (into row buffers) and its
+    /// own vertical path, adds the other sweep's stored vertical path and selects the row's
+    /// disparities. The sums are the same four paths, so the result is identical.
     fn aggregate_four_and_select(&mut self) {
         let (w, h, d) = (self.width, self.height, self.d);
         let mid = h / 2;
@@ -707,8 +712,8 @@ impl StereoMatcher {
                     let other = &stored_bottom[o..o + row];
                     let out = &mut disp_bottom[(y - mid) * w..(y - mid + 1) * w];
                     let c = cost_row(cost, y, w, d);
-                    horizontal_row(&params, fwd, c, true);
-                    total_row(&params, fwd, c, y == 0, false, other);
+                    horizontal_rows(&params, fwd, c);
+                    total_row(&params, fwd, c, y == 0, other);
                     select_row(
                         &params,
                         &mut fwd.total,
@@ -724,8 +729,8 @@ impl StereoMatcher {
                     let other = &stored_top[y * row..(y + 1) * row];
                     let out = &mut disp_top[y * w..(y + 1) * w];
                     let c = cost_row(cost, y, w, d);
-                    horizontal_row(&params, bwd, c, false);
-                    total_row(&params, bwd, c, y == h - 1, true, other);
+                    horizontal_rows(&params, bwd, c);
+                    total_row(&params, bwd, c, y == h - 1, other);
                     select_row(
                         &params,
                         &mut bwd.total,
@@ -1150,67 +1155,70 @@ fn vertical_row(
     std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
 }
 
-/// The horizontal path of one row into `st.opposite`: right to left with `right_to_left`,
-/// else left to right.
-fn horizontal_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], right_to_left: bool) {
+/// Both horizontal paths of one row, into `st.left_to_right` and `st.right_to_left`. The
+/// two run in one loop, one pixel of each per step: each path depends on its previous
+/// pixel's result, and two independent chains keep the core busy while each waits for the
+/// last.
+fn horizontal_rows(p: &SweepParams, st: &mut SweepState, cost: &[u8]) {
     let (w, d) = (p.width, p.d);
-    let mut h_min = 0u8;
+    let (mut a_min, mut b_min) = (0u8, 0u8);
     for i in 0..w {
-        let x = if right_to_left { w - 1 - i } else { i };
-        let h_prev = if i == 0 { &st.zero[..] } else { &st.horiz[..] };
-        h_min = path_step_copy(
-            &cost[x * d..(x + 1) * d],
-            h_prev,
-            if i == 0 { 0 } else { h_min },
+        let (xa, xb) = (i, w - 1 - i);
+        let (a_prev, b_prev) = if i == 0 {
+            (&st.zero[..], &st.zero[..])
+        } else {
+            (&st.horiz[..], &st.horiz_back[..])
+        };
+        a_min = path_step_copy(
+            &cost[xa * d..(xa + 1) * d],
+            a_prev,
+            a_min,
             p.p1,
             p.p2,
             &mut st.horiz_next[1..d + 1],
-            &mut st.opposite[x * d..(x + 1) * d],
+            &mut st.left_to_right[xa * d..(xa + 1) * d],
+        );
+        b_min = path_step_copy(
+            &cost[xb * d..(xb + 1) * d],
+            b_prev,
+            b_min,
+            p.p1,
+            p.p2,
+            &mut st.horiz_back_next[1..d + 1],
+            &mut st.right_to_left[xb * d..(xb + 1) * d],
         );
         std::mem::swap(&mut st.horiz, &mut st.horiz_next);
+        std::mem::swap(&mut st.horiz_back, &mut st.horiz_back_next);
     }
 }
 
-/// The sweep's own horizontal and vertical paths of one row (see [`path_pair_step`]),
-/// summed with the opposite horizontal path (`st.opposite`) and the other sweep's vertical
-/// path (`other`) into `st.total`.
-fn total_row(
-    p: &SweepParams,
-    st: &mut SweepState,
-    cost: &[u8],
-    first_row: bool,
-    reverse: bool,
-    other: &[u8],
-) {
+/// The sweep's vertical path of one row (see [`path_step`]), summed with both horizontal
+/// paths ([`horizontal_rows`]) and the other sweep's vertical path (`other`) into
+/// `st.total`, each pixel's minimum into `st.best`.
+fn total_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], first_row: bool, other: &[u8]) {
     let (w, d) = (p.width, p.d);
     let dp = d + 2;
-    let mut horiz_min = 0u8;
-    for i in 0..w {
-        let x = if reverse { w - 1 - i } else { i };
-        let (h_prev, h_min) = if i == 0 {
-            (&st.zero[..], 0)
-        } else {
-            (&st.horiz[..], horiz_min)
-        };
+    for x in 0..w {
         let (v_prev, v_min) = if first_row {
             (&st.zero[..], 0)
         } else {
             (&st.prev[0][x * dp..(x + 1) * dp], st.prev_min[0][x])
         };
         let cells = x * d..(x + 1) * d;
-        let (hm, vm, best) = path_pair_step_total(
+        let (vm, best) = path_step_total(
             &cost[cells.clone()],
+            (v_prev, v_min, &mut st.cur[0][x * dp + 1..x * dp + 1 + d]),
             p.p1,
             p.p2,
-            (h_prev, h_min, &mut st.horiz_next[1..d + 1]),
-            (v_prev, v_min, &mut st.cur[0][x * dp + 1..x * dp + 1 + d]),
-            (&st.opposite[cells.clone()], &other[cells.clone()]),
+            [
+                &st.left_to_right[cells.clone()],
+                &st.right_to_left[cells.clone()],
+                &other[cells.clone()],
+            ],
             &mut st.total[cells],
         );
-        horiz_min = hm;
         st.cur_min[0][x] = vm;
         st.best[x] = best;
-        std::mem::swap(&mut st.horiz, &mut st.horiz_next);
     }
     std::mem::swap(&mut st.prev[0], &mut st.cur[0]);
     std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
@@ -1242,48 +1250,33 @@ fn path_step_copy(
     m
 }
 
-/// [`path_pair_step`] whose sum also takes the two other paths' costs (`u8` each); returns
-/// the minima of the two new path-cost vectors and of the sum.
+/// One path step (see [`path_step`]) whose sum `acc` also takes three other paths' costs
+/// (`u8` each); returns the minima of the new path-cost vector and of the sum.
 #[inline(always)]
-fn path_pair_step_total(
+fn path_step_total(
     cost: &[u8],
+    (prev, prev_min, out): (&[u8], u8, &mut [u8]),
     p1: u8,
     p2: u8,
-    (h_prev, h_min, h_out): (&[u8], u8, &mut [u8]),
-    (v_prev, v_min, v_out): (&[u8], u8, &mut [u8]),
-    (opposite, other): (&[u8], &[u8]),
+    others: [&[u8]; 3],
     acc: &mut [i16],
-) -> (u8, u8, i16) {
+) -> (u8, i16) {
     let n = acc.len();
-    let cost = &cost[..n];
-    let (h_out, v_out) = (&mut h_out[..n], &mut v_out[..n]);
-    let (opposite, other) = (&opposite[..n], &other[..n]);
-    let mut am = i16::MAX;
-    let (h_lo, h_here, h_hi) = (&h_prev[..n], &h_prev[1..n + 1], &h_prev[2..n + 2]);
-    let (v_lo, v_here, v_hi) = (&v_prev[..n], &v_prev[1..n + 1], &v_prev[2..n + 2]);
-    let (h_cap, v_cap) = (h_min + p2, v_min + p2);
-    let (mut hm, mut vm) = (u8::MAX, u8::MAX);
+    let (cost, out) = (&cost[..n], &mut out[..n]);
+    let [a, b, c] = others.map(|o| &o[..n]);
+    let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
+    // Bounds as in `path_step`: no lane overflows.
+    let cap = prev_min + p2;
+    let (mut m, mut am) = (u8::MAX, i16::MAX);
     for i in 0..n {
-        let c = cost[i];
-        let h = c
-            + (h_here[i]
-                .min(h_lo[i].min(h_hi[i]).saturating_add(p1))
-                .min(h_cap)
-                - h_min);
-        let v = c
-            + (v_here[i]
-                .min(v_lo[i].min(v_hi[i]).saturating_add(p1))
-                .min(v_cap)
-                - v_min);
-        h_out[i] = h;
-        v_out[i] = v;
-        hm = hm.min(h);
-        vm = vm.min(v);
-        let sum = i16::from(h) + i16::from(v) + i16::from(opposite[i]) + i16::from(other[i]);
+        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
+        out[i] = v;
+        m = m.min(v);
+        let sum = i16::from(v) + i16::from(a[i]) + i16::from(b[i]) + i16::from(c[i]);
         acc[i] = sum;
         am = am.min(sum);
     }
-    (hm, vm, am)
+    (m, am)
 }
 
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
