@@ -953,6 +953,13 @@ enum RowSink<'a> {
     },
 }
 
+/// One lane of a path step: `C + min(L(d), L(d±1) + P1, cap) − min L` from the previous
+/// path costs `[L(d − 1), L(d), L(d + 1)]`, with `cap = min L + P2` (bounds in [`path_step`]).
+#[inline(always)]
+fn path_cost(cost: u8, [lo, here, hi]: [u8; 3], p1: u8, cap: u8, prev_min: u8) -> u8 {
+    cost + (here.min(lo.min(hi).saturating_add(p1)).min(cap) - prev_min)
+}
+
 /// One SGM path step over exactly `out.len()` disparities:
 /// `out(d) = C(d) + min(prev(d), prev(d±1) + P1, min prev + P2) − min prev`, folded into the
 /// pixel's sum `acc` (set when `START`, else added). `prev` is padded: `prev[0]` and
@@ -980,7 +987,7 @@ fn path_step<const START: bool>(
     let cap = prev_min + p2;
     let mut m = u8::MAX;
     for i in 0..n {
-        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
+        let v = path_cost(cost[i], [lo[i], here[i], hi[i]], p1, cap, prev_min);
         out[i] = v;
         m = m.min(v);
         acc[i] = if START {
@@ -1017,17 +1024,8 @@ fn path_pair_step<const ADD_OTHER: bool>(
     let (h_cap, v_cap) = (h_min + p2, v_min + p2);
     let (mut hm, mut vm) = (u8::MAX, u8::MAX);
     for i in 0..n {
-        let c = cost[i];
-        let h = c
-            + (h_here[i]
-                .min(h_lo[i].min(h_hi[i]).saturating_add(p1))
-                .min(h_cap)
-                - h_min);
-        let v = c
-            + (v_here[i]
-                .min(v_lo[i].min(v_hi[i]).saturating_add(p1))
-                .min(v_cap)
-                - v_min);
+        let h = path_cost(cost[i], [h_lo[i], h_here[i], h_hi[i]], p1, h_cap, h_min);
+        let v = path_cost(cost[i], [v_lo[i], v_here[i], v_hi[i]], p1, v_cap, v_min);
         h_out[i] = h;
         v_out[i] = v;
         hm = hm.min(h);
@@ -1242,7 +1240,7 @@ fn path_step_copy(
     let cap = prev_min + p2;
     let mut m = u8::MAX;
     for i in 0..n {
-        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
+        let v = path_cost(cost[i], [lo[i], here[i], hi[i]], p1, cap, prev_min);
         out[i] = v;
         copy[i] = v;
         m = m.min(v);
@@ -1269,7 +1267,7 @@ fn path_step_total(
     let cap = prev_min + p2;
     let (mut m, mut am) = (u8::MAX, i16::MAX);
     for i in 0..n {
-        let v = cost[i] + (here[i].min(lo[i].min(hi[i]).saturating_add(p1)).min(cap) - prev_min);
+        let v = path_cost(cost[i], [lo[i], here[i], hi[i]], p1, cap, prev_min);
         out[i] = v;
         m = m.min(v);
         let sum = i16::from(v) + i16::from(a[i]) + i16::from(b[i]) + i16::from(c[i]);
