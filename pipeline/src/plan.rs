@@ -58,8 +58,10 @@ pub struct PlannerConfig {
     /// to it (status `toward_goal`) instead of failing with `goal_outside`.
     pub toward_outside_goal: bool,
     /// A goal in the map that is blocked or cannot be reached is approached the same way
-    /// (status `toward_goal`) instead of failing with `goal_blocked` / `no_path`: a robot
-    /// drives up to where it can look again, and a false obstacle seen from afar clears.
+    /// (status `toward_goal`) instead of failing with `goal_blocked` / `no_path`. Off by
+    /// default: with unknown space planned as free, the reachable cell nearest to a goal
+    /// beyond a stair can lie past the stair's unseen side, and a robot sent there drove
+    /// along the edge and over it (seen in `tests/closed_loop.rs`).
     pub toward_unreachable_goal: bool,
     /// A smaller inflation radius, metres, tried when the goal cannot be reached with
     /// `robot_radius_m`: a gap narrower than the robot plus its clearance but wider than
@@ -76,7 +78,7 @@ impl Default for PlannerConfig {
             unknown_is_free: true,
             window_slack: 1.3,
             toward_outside_goal: true,
-            toward_unreachable_goal: true,
+            toward_unreachable_goal: false,
             tight_radius_m: None,
         }
     }

@@ -268,7 +268,10 @@ fn unreachable_and_blocked_goals_are_approached() -> TestResult {
     for r in 0..40 {
         g.set(20, r, OCCUPIED);
     }
-    let mut p = Planner::new(PlannerConfig::default())?;
+    let mut p = Planner::new(PlannerConfig {
+        toward_unreachable_goal: true,
+        ..Default::default()
+    })?;
     let start = [0.2, -0.5];
     for goal in [[1.6, 0.3], [1.025, 0.3]] {
         let plan = p.plan(&g, start, goal)?;
@@ -282,6 +285,16 @@ fn unreachable_and_blocked_goals_are_approached() -> TestResult {
         );
         assert!((end[1] - 0.3).abs() < 0.051, "{end:?}");
     }
+    // By default such goals are answered as they are.
+    let mut strict = Planner::new(PlannerConfig::default())?;
+    assert_eq!(
+        strict.plan(&g, start, [1.6, 0.3])?.status,
+        PlanStatus::NoPath
+    );
+    assert_eq!(
+        strict.plan(&g, start, [1.025, 0.3])?.status,
+        PlanStatus::GoalBlocked
+    );
     // Standing at that end, there is nowhere nearer: no path.
     let end = p
         .plan(&g, start, [1.6, 0.3])?
