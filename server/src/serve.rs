@@ -100,9 +100,7 @@ impl ServeConfig {
         if flags.no_zenoh {
             c.zenoh.enabled = false;
         }
-        if c.workers == 0 {
-            c.workers = std::thread::available_parallelism().map_or(2, |n| n.get());
-        }
+        c.workers = worker_count(c.workers);
         anyhow::ensure!(c.max_sessions > 0, "max_sessions must be at least 1");
         anyhow::ensure!(
             c.max_frame_bytes >= 1024,
@@ -112,14 +110,24 @@ impl ServeConfig {
     }
 }
 
+/// The worker threads for a configured count: 0 means one per core.
+fn worker_count(configured: usize) -> usize {
+    if configured == 0 {
+        std::thread::available_parallelism().map_or(2, |n| n.get())
+    } else {
+        configured
+    }
+}
+
 /// Serves gRPC on `grpc` and REST on `http` until `shutdown` resolves, then finishes the
 /// frames in flight (at most [`SHUTDOWN_GRACE`]).
 pub async fn run(
     grpc: tokio::net::TcpListener,
     http: tokio::net::TcpListener,
-    config: ServeConfig,
+    mut config: ServeConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<()> {
+    config.workers = worker_count(config.workers);
     let (engine, workers) = Engine::start(EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
