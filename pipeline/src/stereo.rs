@@ -575,6 +575,18 @@ impl StereoMatcher {
             });
     }
 
+    fn sweep_params(&self, diagonals: bool) -> SweepParams {
+        SweepParams {
+            width: self.width,
+            d: self.d,
+            p1: self.config.p1 as u8,
+            p2: self.config.p2 as u8,
+            diagonals,
+            uniqueness: self.config.uniqueness_percent,
+            lr_max_diff: self.config.lr_max_diff_px,
+        }
+    }
+
     fn aggregate_and_select(&mut self) {
         match self.config.paths {
             SgmPaths::Four => self.aggregate_four_and_select(),
@@ -589,15 +601,7 @@ impl StereoMatcher {
     fn aggregate_sums_and_select(&mut self, diagonals: bool) {
         let (w, h, d) = (self.width, self.height, self.d);
         let mid = h / 2;
-        let params = SweepParams {
-            width: w,
-            d,
-            p1: self.config.p1 as u8,
-            p2: self.config.p2 as u8,
-            diagonals,
-            uniqueness: self.config.uniqueness_percent,
-            lr_max_diff: self.config.lr_max_diff_px,
-        };
+        let params = self.sweep_params(diagonals);
         let cost = &self.cost;
         let (stored_top, stored_bottom) = self.stored.split_at_mut(mid * w * d);
         let (disp_top, disp_bottom) = self.disparity.data.split_at_mut(mid * w);
@@ -676,15 +680,7 @@ impl StereoMatcher {
     fn aggregate_four_and_select(&mut self) {
         let (w, h, d) = (self.width, self.height, self.d);
         let mid = h / 2;
-        let params = SweepParams {
-            width: w,
-            d,
-            p1: self.config.p1 as u8,
-            p2: self.config.p2 as u8,
-            diagonals: false,
-            uniqueness: self.config.uniqueness_percent,
-            lr_max_diff: self.config.lr_max_diff_px,
-        };
+        let params = self.sweep_params(false);
         let cost = &self.cost;
         let (stored_top, stored_bottom) = self.stored_vertical.split_at_mut(mid * w * d);
         let (disp_top, disp_bottom) = self.disparity.data.split_at_mut(mid * w);
@@ -1278,12 +1274,12 @@ fn path_step_total(
 }
 
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
-/// `best` holds each pixel's minimum over all D costs when the aggregation found it on the
-/// way (`None`: found here); `total` is scratch, overwritten around each winner.
+/// `pixel_min` holds each pixel's minimum over all D costs when the aggregation found it
+/// on the way (`None`: found here); `total` is scratch, overwritten around each winner.
 fn select_row(
     p: &SweepParams,
     total: &mut [i16],
-    best: Option<&[i16]>,
+    pixel_min: Option<&[i16]>,
     right: &mut [i32],
     winners: &mut [i32],
     out: &mut [f32],
@@ -1299,8 +1295,8 @@ fn select_row(
         let s = &total[x * d..x * d + reach];
         // The minimum cost with 16-bit lanes (near the left edge only over the disparities
         // in view), then the first disparity that has it.
-        let min = match best {
-            Some(b) if reach == d => b[x],
+        let min = match pixel_min {
+            Some(m) if reach == d => m[x],
             _ => min_of(s),
         };
         let bd = first_index_of(s, min);

@@ -100,7 +100,6 @@ impl ServeConfig {
         if flags.no_zenoh {
             c.zenoh.enabled = false;
         }
-        c.workers = worker_count(c.workers);
         anyhow::ensure!(c.max_sessions > 0, "max_sessions must be at least 1");
         anyhow::ensure!(
             c.max_frame_bytes >= 1024,
