@@ -86,9 +86,15 @@ pub enum StereoError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum SgmPaths {
-    /// Left, right, up, down.
+    /// Left, right and down (top to bottom), in one top-down pass over the image (the
+    /// paths of OpenCV's 3-way SGBM): no cost volume is stored.
+    Three,
+    /// Left, right, down and the two downward diagonals, in one top-down pass (the paths
+    /// of OpenCV's default SGBM mode): no cost volume is stored.
+    Five,
+    /// Left, right, up, down: two passes over a stored cost volume.
     Four,
-    /// The four axes and the four diagonals.
+    /// The four axes and the four diagonals: two passes over a stored cost volume.
     Eight,
 }
 
@@ -222,8 +228,14 @@ struct SweepState {
     /// Horizontal path cost of the previous pixel in the row.
     horiz: Vec<u8>,
     horiz_next: Vec<u8>,
-    /// Total aggregated cost of a row (both sweeps), W × D, for the winner-take-all.
-    total: Vec<i16>,
+    /// Total aggregated cost of a row, W × D, packed for the winner-take-all (see
+    /// [`pack_cost`]).
+    total: Vec<u16>,
+    /// With 8 paths: the row's sums before packing, W × D.
+    sums: Vec<i16>,
+    /// Each disparity's index within its chunk of 64 (`d & 63`), D: the low bits of a packed
+    /// cost.
+    chunk_index: Vec<u16>,
     /// With 4 paths: the row's horizontal path costs, left to right and right to left,
     /// W × D each, and the second horizontal path's previous pixel.
     left_to_right: Vec<u8>,
@@ -234,10 +246,12 @@ struct SweepState {
     right: Vec<i32>,
     /// Left winners of the row, packed.
     winners: Vec<i32>,
-    /// With 4 paths: each pixel's minimum total cost, found by the aggregation.
-    best: Vec<i16>,
+    /// Each pixel's minimum packed total cost, found by the aggregation.
+    best: Vec<u16>,
     /// The path costs a path starts from: zeros, padded with [`PATH_SENTINEL`].
     zero: Vec<u8>,
+    /// With the one-pass schemes: the row's matching costs, W × D.
+    cost: Vec<u8>,
 }
 
 impl SweepState {
@@ -253,6 +267,8 @@ impl SweepState {
             horiz: vec![PATH_SENTINEL; d + 2],
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
+            sums: vec![0; width * d],
+            chunk_index: (0..d).map(|k| (k % WTA_CHUNK) as u16).collect(),
             left_to_right: vec![0; width * d],
             right_to_left: vec![0; width * d],
             horiz_back: vec![PATH_SENTINEL; d + 2],
@@ -266,6 +282,7 @@ impl SweepState {
                 z[d + 1] = PATH_SENTINEL;
                 z
             },
+            cost: vec![0; width * d],
         }
     }
 }
@@ -282,7 +299,7 @@ pub struct StereoMatcher {
     census_right: Vec<u64>,
     /// 16-bit census groups of the left and right image, 4 × W × H each.
     census_scratch: [Vec<u16>; 2],
-    /// Matching cost volume, H × W × D.
+    /// Matching cost volume, H × W × D (the two-pass schemes only).
     cost: Vec<u8>,
     /// With 8 paths: path-cost sums of the half each sweep covers first, H × W × D.
     stored: Vec<i16>,
@@ -290,6 +307,8 @@ pub struct StereoMatcher {
     stored_vertical: Vec<u8>,
     forward: SweepState,
     backward: SweepState,
+    /// With the one-pass schemes: one state per strip of [`STRIP_ROWS`] rows.
+    strips: Vec<SweepState>,
     disparity: DisparityImage,
     /// Speckle filter: run id of each pixel, and per run its union-find parent and pixel
     /// count (at most one run per pixel).
@@ -375,6 +394,7 @@ impl StereoMatcher {
             height as usize,
             config.max_disparity as usize,
         );
+        let one_pass = matches!(config.paths, SgmPaths::Three | SgmPaths::Five);
         Ok(Self {
             width: w,
             height: h,
@@ -385,7 +405,11 @@ impl StereoMatcher {
                 vec![0; CENSUS_GROUPS * w * h],
                 vec![0; CENSUS_GROUPS * w * h],
             ],
-            cost: vec![0; w * h * d],
+            cost: if one_pass {
+                Vec::new()
+            } else {
+                vec![0; w * h * d]
+            },
             stored: if config.paths == SgmPaths::Eight {
                 vec![0; w * h * d]
             } else {
@@ -398,6 +422,13 @@ impl StereoMatcher {
             },
             forward: SweepState::new(w, d),
             backward: SweepState::new(w, d),
+            strips: if one_pass {
+                (0..h.div_ceil(STRIP_ROWS))
+                    .map(|_| SweepState::new(w, d))
+                    .collect()
+            } else {
+                Vec::new()
+            },
             disparity: DisparityImage::new_invalid(width, height),
             speckle_run: vec![0; w * h],
             speckle_parent: vec![0; w * h],
@@ -551,27 +582,20 @@ impl StereoMatcher {
             });
     }
 
+    /// The cost volume of the two-pass schemes (the one-pass ones compute each row's
+    /// costs when they reach it).
     fn compute_costs(&mut self) {
         use rayon::prelude::*;
+        if self.cost.is_empty() {
+            return;
+        }
         let (w, d) = (self.width, self.d);
         let (cl, cr) = (&self.census_left, &self.census_right);
         self.cost
             .par_chunks_mut(w * d)
             .enumerate()
             .for_each(|(y, row)| {
-                let l = &cl[y * w..(y + 1) * w];
-                // The right census row is stored mirrored: right pixel x − d sits at
-                // w − 1 − x + d, so the disparity loop reads forwards and vectorises.
-                let r = &cr[y * w..(y + 1) * w];
-                for (x, px) in row.chunks_exact_mut(d).enumerate() {
-                    let lx = l[x];
-                    let reach = d.min(x + 1);
-                    let k0 = w - 1 - x;
-                    for (c, &rv) in px[..reach].iter_mut().zip(&r[k0..k0 + reach]) {
-                        *c = (lx ^ rv).count_ones() as u8;
-                    }
-                    px[reach..].fill(COST_OUT_OF_VIEW);
-                }
+                costs_of_row(&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w], d, row);
             });
     }
 
@@ -589,9 +613,57 @@ impl StereoMatcher {
 
     fn aggregate_and_select(&mut self) {
         match self.config.paths {
+            SgmPaths::Three => self.aggregate_downward_and_select(false),
+            SgmPaths::Five => self.aggregate_downward_and_select(true),
             SgmPaths::Four => self.aggregate_four_and_select(),
             SgmPaths::Eight => self.aggregate_sums_and_select(true),
         }
+    }
+
+    /// The one-pass schemes: every path runs left to right, right to left or downwards, so
+    /// one top-down pass over the rows aggregates, with only row buffers (no cost volume).
+    /// The image is cut into strips of [`STRIP_ROWS`] rows that run in parallel; a strip's
+    /// downward paths start [`STRIP_WARM_UP_ROWS`] rows above it (costs and downward paths
+    /// only, no selection), so they arrive with the image's content above the strip, as
+    /// OpenCV's 3-way SGBM does with overlapping stripes. The strips are fixed by the
+    /// image, so the result does not depend on the number of threads.
+    fn aggregate_downward_and_select(&mut self, diagonals: bool) {
+        use rayon::prelude::*;
+        let (w, d) = (self.width, self.d);
+        let params = self.sweep_params(diagonals);
+        let (cl, cr) = (&self.census_left, &self.census_right);
+        self.disparity
+            .data
+            .par_chunks_mut(STRIP_ROWS * w)
+            .zip(self.strips.par_iter_mut())
+            .enumerate()
+            .for_each(|(s, (out, st))| {
+                let y0 = s * STRIP_ROWS;
+                let y1 = y0 + out.len() / w;
+                let start = y0.saturating_sub(STRIP_WARM_UP_ROWS);
+                for y in start..y1 {
+                    let row = y * w..(y + 1) * w;
+                    let cost = std::mem::take(&mut st.cost);
+                    let mut cost = cost;
+                    costs_of_row(&cl[row.clone()], &cr[row], d, &mut cost);
+                    if y < y0 {
+                        downward_row::<false>(&params, st, &cost, y == start);
+                    } else {
+                        horizontal_rows(&params, st, &cost);
+                        downward_row::<true>(&params, st, &cost, y == start);
+                        let out = &mut out[(y - y0) * w..(y - y0 + 1) * w];
+                        select_row(
+                            &params,
+                            &st.total,
+                            &st.best,
+                            &mut st.right,
+                            &mut st.winners,
+                            out,
+                        );
+                    }
+                    st.cost = cost;
+                }
+            });
     }
 
     /// Both sweeps store the path-cost sums of their first half (`i16`, two bytes per cost)
@@ -712,8 +784,8 @@ impl StereoMatcher {
                     total_row(&params, fwd, c, y == 0, other);
                     select_row(
                         &params,
-                        &mut fwd.total,
-                        Some(&fwd.best),
+                        &fwd.total,
+                        &fwd.best,
                         &mut fwd.right,
                         &mut fwd.winners,
                         out,
@@ -729,8 +801,8 @@ impl StereoMatcher {
                     total_row(&params, bwd, c, y == h - 1, other);
                     select_row(
                         &params,
-                        &mut bwd.total,
-                        Some(&bwd.best),
+                        &bwd.total,
+                        &bwd.best,
                         &mut bwd.right,
                         &mut bwd.winners,
                         out,
@@ -832,6 +904,30 @@ fn union_runs(parent: &mut [u32], a: u32, b: u32) {
 #[inline]
 fn cost_row(cost: &[u8], y: usize, w: usize, d: usize) -> &[u8] {
     &cost[y * w * d..(y + 1) * w * d]
+}
+
+/// Rows of a strip of the one-pass schemes (see `aggregate_downward_and_select`).
+const STRIP_ROWS: usize = 128;
+/// Rows above a strip that its downward paths run through first: far enough that a
+/// path's start (zeros) is forgotten almost everywhere (OpenCV overlaps its stripes by a
+/// tenth of a stripe and the window).
+const STRIP_WARM_UP_ROWS: usize = 32;
+
+/// The matching costs of one row (W × D) from the census rows of both images: the Hamming
+/// distance of the signatures of left pixel x and right pixel x − d.
+fn costs_of_row(left: &[u64], right: &[u64], d: usize, out: &mut [u8]) {
+    let w = left.len();
+    // The right census row is stored mirrored: right pixel x − d sits at w − 1 − x + d, so
+    // the disparity loop reads forwards and vectorises.
+    for (x, px) in out.chunks_exact_mut(d).enumerate() {
+        let lx = left[x];
+        let reach = d.min(x + 1);
+        let k0 = w - 1 - x;
+        for (c, &rv) in px[..reach].iter_mut().zip(&right[k0..k0 + reach]) {
+            *c = (lx ^ rv).count_ones() as u8;
+        }
+        px[reach..].fill(COST_OUT_OF_VIEW);
+    }
 }
 
 /// Census bits are built in 16-bit groups (16 window offsets each): 16-bit lanes need no
@@ -1049,7 +1145,7 @@ fn sweep_row(
     let mut horiz_min = 0u8;
     let (dest, select): (&mut [i16], SelectTarget<'_>) = match sink {
         RowSink::Store(out) => (out, None),
-        RowSink::Select { other, out } => (&mut st.total[..], Some((other, out))),
+        RowSink::Select { other, out } => (&mut st.sums[..], Some((other, out))),
     };
     for i in 0..w {
         let x = if reverse { w - 1 - i } else { i };
@@ -1113,7 +1209,18 @@ fn sweep_row(
         std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
     }
     if let Some((_, out)) = select {
-        select_row(p, &mut st.total, None, &mut st.right, &mut st.winners, out);
+        // Pack the sums for the winner-take-all, each pixel's minimum on the way.
+        for (x, best) in st.best.iter_mut().enumerate() {
+            let cells = x * d..(x + 1) * d;
+            let (sums, total) = (&st.sums[cells.clone()], &mut st.total[cells]);
+            let mut m = u16::MAX;
+            for ((t, &sum), &k) in total.iter_mut().zip(sums).zip(&st.chunk_index) {
+                *t = pack_cost(sum, k);
+                m = m.min(*t);
+            }
+            *best = m;
+        }
+        select_row(p, &st.total, &st.best, &mut st.right, &mut st.winners, out);
     }
 }
 
@@ -1209,6 +1316,7 @@ fn total_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], first_row: bool,
                 &st.right_to_left[cells.clone()],
                 &other[cells.clone()],
             ],
+            &st.chunk_index,
             &mut st.total[cells],
         );
         st.cur_min[0][x] = vm;
@@ -1216,6 +1324,163 @@ fn total_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], first_row: bool,
     }
     std::mem::swap(&mut st.prev[0], &mut st.cur[0]);
     std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
+}
+
+/// The downward paths of one row of the one-pass schemes, from the previous row's: the
+/// vertical path, and with diagonals the two diagonal ones (from x − 1 and x + 1); paths
+/// start from zeros on `first_row` and at the image's sides. With `SUM`, they are summed
+/// with both horizontal paths ([`horizontal_rows`]) into `st.total`, each pixel's minimum
+/// into `st.best`; without (the warm-up rows above a strip) they are only advanced.
+fn downward_row<const SUM: bool>(
+    p: &SweepParams,
+    st: &mut SweepState,
+    cost: &[u8],
+    first_row: bool,
+) {
+    let (w, d) = (p.width, p.d);
+    let dp = d + 2;
+    let zero = &st.zero[..];
+    let [prev0, prev1, prev2] = &st.prev;
+    let [min0, min1, min2] = &st.prev_min;
+    let [cur0, cur1, cur2] = &mut st.cur;
+    let [cmin0, cmin1, cmin2] = &mut st.cur_min;
+    // A path from source pixel `sx` of the previous row (zeros where there is none).
+    fn path_from<'a>(
+        zero: &'a [u8],
+        prev: &'a [u8],
+        mins: &[u8],
+        sx: Option<usize>,
+        dp: usize,
+    ) -> (&'a [u8], u8) {
+        match sx {
+            Some(sx) => (&prev[sx * dp..(sx + 1) * dp], mins[sx]),
+            None => (zero, 0),
+        }
+    }
+    let from =
+        |prev, mins, sx: Option<usize>| path_from(zero, prev, mins, sx.filter(|_| !first_row), dp);
+    for x in 0..w {
+        let cells = x * d..(x + 1) * d;
+        let padded = x * dp + 1..x * dp + 1 + d;
+        let horizontal = [
+            &st.left_to_right[cells.clone()],
+            &st.right_to_left[cells.clone()],
+        ];
+        let acc = &mut st.total[cells.clone()];
+        let chunk_index = &st.chunk_index[..];
+        let vertical = from(prev0, min0, Some(x));
+        let (mins, best) = if p.diagonals {
+            let left = from(prev1, min1, x.checked_sub(1));
+            let right = from(prev2, min2, (x + 1 < w).then_some(x + 1));
+            let (m, best) = path_steps_sum::<3, SUM>(
+                &cost[cells],
+                [vertical, left, right],
+                [
+                    &mut cur0[padded.clone()],
+                    &mut cur1[padded.clone()],
+                    &mut cur2[padded],
+                ],
+                p,
+                horizontal,
+                (chunk_index, acc),
+            );
+            cmin1[x] = m[1];
+            cmin2[x] = m[2];
+            (m[0], best)
+        } else {
+            let (m, best) = path_steps_sum::<1, SUM>(
+                &cost[cells],
+                [vertical],
+                [&mut cur0[padded]],
+                p,
+                horizontal,
+                (chunk_index, acc),
+            );
+            (m[0], best)
+        };
+        cmin0[x] = mins;
+        if SUM {
+            st.best[x] = best;
+        }
+    }
+    let n = if p.diagonals { 3 } else { 1 };
+    for k in 0..n {
+        std::mem::swap(&mut st.prev[k], &mut st.cur[k]);
+        std::mem::swap(&mut st.prev_min[k], &mut st.cur_min[k]);
+    }
+}
+
+/// `P` path steps of one pixel (see [`path_step`]) in one pass over the disparities; with
+/// `SUM`, their costs and the two `horizontal` paths' are summed into `acc`. Returns the
+/// minima of the new path-cost vectors and of the sum.
+#[inline(always)]
+fn path_steps_sum<const P: usize, const SUM: bool>(
+    cost: &[u8],
+    prev: [(&[u8], u8); P],
+    out: [&mut [u8]; P],
+    p: &SweepParams,
+    horizontal: [&[u8]; 2],
+    (chunk_index, acc): (&[u16], &mut [u16]),
+) -> ([u8; P], u16) {
+    let n = cost.len();
+    let (acc, [ha, hb]) = (&mut acc[..n], horizontal.map(|h| &h[..n]));
+    let chunk_index = &chunk_index[..n];
+    let lo = prev.map(|(v, _)| &v[..n]);
+    let here = prev.map(|(v, _)| &v[1..n + 1]);
+    let hi = prev.map(|(v, _)| &v[2..n + 2]);
+    let prev_min = prev.map(|(_, m)| m);
+    let out = out.map(|o| &mut o[..n]);
+    // Bounds as in `path_step`: no lane overflows.
+    let cap = prev_min.map(|m| m + p.p2);
+    let mut mins = [u8::MAX; P];
+    // The path steps in `u8` lanes, then the sum in 16-bit lanes: in one loop the
+    // compiler would run the steps at the sum's width too.
+    for i in 0..n {
+        for k in 0..P {
+            let v = path_cost(
+                cost[i],
+                [lo[k][i], here[k][i], hi[k][i]],
+                p.p1,
+                cap[k],
+                prev_min[k],
+            );
+            out[k][i] = v;
+            mins[k] = mins[k].min(v);
+        }
+    }
+    if !SUM {
+        return (mins, u16::MAX);
+    }
+    let out = out.map(|o| &*o);
+    (mins, sum_and_pack([ha, hb], out, chunk_index, acc))
+}
+
+/// The sums of `K + P` paths' costs, packed ([`pack_cost`]) into `acc`; returns their
+/// minimum.
+#[inline(always)]
+fn sum_and_pack<const K: usize, const P: usize>(
+    parts: [&[u8]; K],
+    more: [&[u8]; P],
+    chunk_index: &[u16],
+    acc: &mut [u16],
+) -> u16 {
+    let n = acc.len();
+    let (parts, more) = (parts.map(|p| &p[..n]), more.map(|p| &p[..n]));
+    let chunk_index = &chunk_index[..n];
+    let mut m = u16::MAX;
+    for i in 0..n {
+        let mut sum = 0i16;
+        for part in &parts {
+            sum += i16::from(part[i]);
+        }
+        for part in &more {
+            sum += i16::from(part[i]);
+        }
+        let packed = pack_cost(sum, chunk_index[i]);
+        acc[i] = packed;
+        m = m.min(packed);
+    }
+    m
 }
 
 /// One path step (see [`path_step`]) that writes the new path costs to `out` and `copy`.
@@ -1253,33 +1518,33 @@ fn path_step_total(
     p1: u8,
     p2: u8,
     others: [&[u8]; 3],
-    acc: &mut [i16],
-) -> (u8, i16) {
+    chunk_index: &[u16],
+    acc: &mut [u16],
+) -> (u8, u16) {
     let n = acc.len();
-    let (cost, out) = (&cost[..n], &mut out[..n]);
+    let (cost, out, chunk_index) = (&cost[..n], &mut out[..n], &chunk_index[..n]);
     let [a, b, c] = others.map(|o| &o[..n]);
     let (lo, here, hi) = (&prev[..n], &prev[1..n + 1], &prev[2..n + 2]);
     // Bounds as in `path_step`: no lane overflows.
     let cap = prev_min + p2;
-    let (mut m, mut am) = (u8::MAX, i16::MAX);
+    let mut m = u8::MAX;
+    // The step in `u8` lanes, then the sum in 16-bit lanes (see `path_steps_sum`).
     for i in 0..n {
         let v = path_cost(cost[i], [lo[i], here[i], hi[i]], p1, cap, prev_min);
         out[i] = v;
         m = m.min(v);
-        let sum = i16::from(v) + i16::from(a[i]) + i16::from(b[i]) + i16::from(c[i]);
-        acc[i] = sum;
-        am = am.min(sum);
     }
-    (m, am)
+    (m, sum_and_pack([out, a, b, c], [], chunk_index, acc))
 }
 
 /// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
-/// `pixel_min` holds each pixel's minimum over all D costs when the aggregation found it
-/// on the way (`None`: found here); `total` is scratch, overwritten around each winner.
+/// `total` holds the row's packed aggregated costs ([`pack_cost`]), `pixel_min` each
+/// pixel's minimum of them (over all D; near the left edge, where only the first x + 1
+/// disparities are in view, it is found again here).
 fn select_row(
     p: &SweepParams,
-    total: &mut [i16],
-    pixel_min: Option<&[i16]>,
+    total: &[u16],
+    pixel_min: &[u16],
     right: &mut [i32],
     winners: &mut [i32],
     out: &mut [f32],
@@ -1292,38 +1557,49 @@ fn select_row(
     right.fill(i32::MAX);
     for (x, win) in winners.iter_mut().enumerate() {
         let reach = d.min(x + 1);
-        let s = &total[x * d..x * d + reach];
-        // The minimum cost with 16-bit lanes (near the left edge only over the disparities
-        // in view), then the first disparity that has it.
-        let min = match pixel_min {
-            Some(m) if reach == d => m[x],
-            _ => min_of(s),
+        let s = &total[x * d..(x + 1) * d];
+        let m = if reach == d {
+            pixel_min[x]
+        } else {
+            masked_min::<true>(s, NO_DISPARITY, reach)
         };
-        let bd = first_index_of(s, min);
-        let packed = (i32::from(min) << DISPARITY_BITS) | bd as i32;
+        // The packed minimum gives the cost and the disparity's index within its chunk of
+        // 64; the first chunk that holds it is the disparity (the first among equal costs).
+        let within = usize::from(m) & (WTA_CHUNK - 1);
+        let bd = (within..reach)
+            .step_by(WTA_CHUNK)
+            .find(|&k| s[k] == m)
+            .unwrap_or(within);
+        let cost = i32::from(m >> WTA_INDEX_BITS);
+        let packed = (cost << DISPARITY_BITS) | bd as i32;
         *win = packed;
-        let xr = x - bd;
+        let xr = x - bd.min(x);
         right[xr] = right[xr].min(packed);
     }
     let u = i32::from(p.uniqueness);
+    let cost_of = |v: u16| f32::from(v >> WTA_INDEX_BITS);
     for (x, (o, &packed)) in out.iter_mut().zip(winners.iter()).enumerate() {
         let reach = d.min(x + 1);
-        let s = &mut total[x * d..x * d + reach];
+        let s = &total[x * d..(x + 1) * d];
         let best = packed >> DISPARITY_BITS;
         let bd = (packed & DISPARITY_MASK) as usize;
         let mut disp = bd as f32;
         if bd > 0 && bd + 1 < reach {
-            let (a, b, c) = (f32::from(s[bd - 1]), f32::from(s[bd]), f32::from(s[bd + 1]));
+            let (a, b, c) = (cost_of(s[bd - 1]), cost_of(s[bd]), cost_of(s[bd + 1]));
             let denom = a - 2.0 * b + c;
             if denom > 0.0 {
                 disp += (a - c) / (2.0 * denom);
             }
         }
-        // Second best away from the winner's neighbours: the winner and its neighbours
-        // masked out in place, then a plain minimum.
-        s[bd.saturating_sub(1)..(bd + 2).min(reach)].fill(i16::MAX);
-        let second = i32::from(min_of(s));
-        if second * 100 <= best * (100 + u) {
+        // Second best away from the winner's neighbours; a winner whose cost saturated
+        // the packed cost has no meaningful margin.
+        let second = if reach == d {
+            masked_min::<false>(s, bd, d)
+        } else {
+            masked_min::<true>(s, bd, reach)
+        };
+        let second = i32::from(second >> WTA_INDEX_BITS);
+        if best >= i32::from(WTA_MAX_COST) || second * 100 <= best * (100 + u) {
             *o = INVALID_DISPARITY;
             continue;
         }
@@ -1340,35 +1616,52 @@ fn select_row(
 /// registers (every full disparity range is a multiple of 16).
 const LANES: usize = 16;
 
-/// Minimum of `s`.
-#[inline]
-fn min_of(s: &[i16]) -> i16 {
-    let mut m = [i16::MAX; LANES];
-    let chunks = s.chunks_exact(LANES);
-    let tail = chunks.remainder().iter().copied().fold(i16::MAX, i16::min);
-    for c in chunks {
-        for j in 0..LANES {
-            m[j] = m[j].min(c[j]);
-        }
-    }
-    m.iter().copied().fold(tail, i16::min)
+/// Disparities per chunk of packed costs: the index within a chunk takes the low 6 bits.
+const WTA_CHUNK: usize = 64;
+const WTA_INDEX_BITS: u32 = 6;
+/// Largest aggregated cost a packed cost holds (the 10 bits above the index): three or
+/// four paths never exceed it (4 × 255); with five or eight, costs above it saturate, and a
+/// pixel whose best cost does is left without disparity.
+const WTA_MAX_COST: u16 = (1 << (16 - WTA_INDEX_BITS)) - 1;
+/// A disparity no pixel has: `masked_min` with it skips nothing but the out-of-view ones.
+const NO_DISPARITY: usize = 1 << 15;
+
+/// An aggregated cost packed with its disparity's index within its chunk of 64,
+/// `min(cost, 1023) << 6 | d & 63`: one unsigned minimum over packed costs finds the
+/// cheapest disparity's cost and index, the first among equal costs in a chunk.
+#[inline(always)]
+fn pack_cost(sum: i16, chunk_index: u16) -> u16 {
+    ((sum as u16).min(WTA_MAX_COST) << WTA_INDEX_BITS) | chunk_index
 }
 
-/// Index of the first element equal to `value` (0 when there is none): a branch-free
-/// "contains" test per chunk, then a scalar search in the one chunk that has it.
-#[inline]
-fn first_index_of(s: &[i16], value: i16) -> usize {
-    for (c, chunk) in s.chunks(LANES).enumerate() {
-        let mut hit = 0u16;
-        for &v in chunk {
-            hit |= u16::from(v == value);
-        }
-        if hit != 0 {
-            let within = chunk.iter().position(|&v| v == value).unwrap_or(0);
-            return c * LANES + within;
+/// Minimum of a pixel's packed costs `s` (D of them, a multiple of 16) away from disparity
+/// `skip` and its neighbours, and with `EDGE` among the first `reach` only (`u16::MAX` when
+/// nothing is left).
+#[inline(always)]
+fn masked_min<const EDGE: bool>(s: &[u16], skip: usize, reach: usize) -> u16 {
+    // Disparities skip − 1 ..= skip + 1 are left out: `k − lo ≤ span` (wrapping) marks
+    // them; an all-ones mask turns a cost into u16::MAX, which never wins.
+    let lo = (skip.saturating_sub(1) & 0xffff) as u16;
+    let span = if skip == NO_DISPARITY {
+        0
+    } else {
+        (skip + 1 - skip.saturating_sub(1)) as u16
+    };
+    let lo = if skip == NO_DISPARITY { u16::MAX } else { lo };
+    let reach = (reach & 0xffff) as u16;
+    let mut m = [u16::MAX; LANES];
+    for (c, lanes) in s.chunks_exact(LANES).enumerate() {
+        let base = (c * LANES) as u16;
+        for j in 0..LANES {
+            let k = base + j as u16;
+            let mut out = u16::from(k.wrapping_sub(lo) <= span);
+            if EDGE {
+                out |= u16::from(k >= reach);
+            }
+            m[j] = m[j].min(lanes[j] | out.wrapping_neg());
         }
     }
-    0
+    m.iter().copied().fold(u16::MAX, u16::min)
 }
 
 #[cfg(test)]
