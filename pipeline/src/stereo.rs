@@ -815,46 +815,44 @@ impl StereoMatcher {
     /// Invalidates connected regions of similar disparity smaller than the configured size
     /// (4-connected, neighbours within `speckle_max_step_px`). Regions are labelled with
     /// union-find over horizontal runs: each row is split into runs of joined neighbours,
-    /// and vertically joined pixels unite their runs.
+    /// and vertically joined pixels unite their runs. Bands of rows are labelled in parallel
+    /// (a band's run ids start at its first pixel's index, so they never collide and stay
+    /// ordered), then the bands' seams are united; the regions do not depend on the bands.
     fn remove_speckles(&mut self) {
+        use rayon::prelude::*;
         let max_size = self.config.speckle_max_pixels;
         if max_size == 0 {
             return;
         }
         let step = self.config.speckle_max_step_px;
-        let w = self.width;
+        let (w, h) = (self.width, self.height);
+        let joined = move |a: f32, b: f32| a >= 0.0 && b >= 0.0 && (a - b).abs() <= step;
+        let band_rows = h.div_ceil(rayon::current_num_threads().clamp(1, SPECKLE_MAX_BANDS));
+        let band = band_rows * w;
         let data = &mut self.disparity.data;
         let run = &mut self.speckle_run;
         let parent = &mut self.speckle_parent;
         let count = &mut self.speckle_count;
-        let joined = |a: f32, b: f32| a >= 0.0 && b >= 0.0 && (a - b).abs() <= step;
-        let mut runs: usize = 0;
-        for y in 0..data.len() / w {
-            let o = y * w;
-            // The last (run, run above) pair united, to skip repeats along a run.
+        let used: Vec<usize> = data
+            .par_chunks(band)
+            .zip(run.par_chunks_mut(band))
+            .zip(parent.par_chunks_mut(band))
+            .zip(count.par_chunks_mut(band))
+            .enumerate()
+            .map(|(b, (((data, run), parent), count))| {
+                label_runs(data, w, (b * band) as u32, joined, run, parent, count)
+            })
+            .collect();
+        // Seams: the first row of each band against the last row of the band above.
+        for b in 1..used.len() {
+            let o = b * band;
             let mut last_union = (NO_RUN, NO_RUN);
             for x in 0..w {
-                let dv = data[o + x];
-                if dv < 0.0 {
-                    run[o + x] = NO_RUN;
-                    continue;
-                }
-                let r = if x > 0 && joined(dv, data[o + x - 1]) {
-                    run[o + x - 1]
-                } else {
-                    parent[runs] = runs as u32;
-                    count[runs] = 0;
-                    runs += 1;
-                    (runs - 1) as u32
-                };
-                run[o + x] = r;
-                // Pixels of the run itself; regions are summed at the end.
-                count[r as usize] += 1;
-                if y > 0 && joined(dv, data[o + x - w]) {
-                    let above = run[o + x - w];
-                    if (r, above) != last_union {
-                        last_union = (r, above);
-                        union_runs(parent, r, above);
+                if joined(data[o + x], data[o + x - w]) {
+                    let pair = (run[o + x], run[o + x - w]);
+                    if pair != last_union {
+                        last_union = pair;
+                        union_runs(parent, pair.0, pair.1);
                     }
                 }
             }
@@ -862,21 +860,88 @@ impl StereoMatcher {
         // Region sizes: every root has a lower id than its runs, so one ascending pass adds
         // each run's pixels to its root (the root's own count is final by then), and a
         // second one flattens the parents.
-        for r in 0..runs {
+        let ids = || {
+            used.iter()
+                .enumerate()
+                .flat_map(move |(b, &n)| b * band..b * band + n)
+        };
+        for r in ids() {
             let root = find_run(parent, r as u32) as usize;
             if root != r {
                 count[root] += count[r];
             }
         }
-        for r in 0..runs {
+        for r in ids() {
             parent[r] = find_run(parent, r as u32);
         }
-        for (d, &r) in data.iter_mut().zip(run.iter()) {
-            if r != NO_RUN && count[parent[r as usize] as usize] < max_size {
-                *d = INVALID_DISPARITY;
+        let (parent, count) = (&*parent, &*count);
+        data.par_chunks_mut(w)
+            .zip(run.par_chunks(w))
+            .for_each(|(data, run)| {
+                for (d, &r) in data.iter_mut().zip(run) {
+                    if r != NO_RUN && count[parent[r as usize] as usize] < max_size {
+                        *d = INVALID_DISPARITY;
+                    }
+                }
+            });
+    }
+}
+
+/// Most bands the speckle labelling is split into (more threads than that gain little).
+const SPECKLE_MAX_BANDS: usize = 16;
+
+/// Labels the runs of one band of rows (`data`, whole rows of width `w`): `run` gets each
+/// pixel's run id (`first_id` + index into `parent` / `count`), `parent` the band's
+/// union-find forest (roots have the lowest id of their tree), `count` each run's own pixels.
+/// Returns the number of runs.
+fn label_runs(
+    data: &[f32],
+    w: usize,
+    first_id: u32,
+    joined: impl Fn(f32, f32) -> bool,
+    run: &mut [u32],
+    parent: &mut [u32],
+    count: &mut [u32],
+) -> usize {
+    let mut runs: usize = 0;
+    for y in 0..data.len() / w {
+        let o = y * w;
+        // The last (run, run above) pair united, to skip repeats along a run.
+        let mut last_union = (NO_RUN, NO_RUN);
+        for x in 0..w {
+            let dv = data[o + x];
+            if dv < 0.0 {
+                run[o + x] = NO_RUN;
+                continue;
+            }
+            let r = if x > 0 && joined(dv, data[o + x - 1]) {
+                run[o + x - 1]
+            } else {
+                parent[runs] = runs as u32;
+                count[runs] = 0;
+                runs += 1;
+                (runs - 1) as u32
+            };
+            run[o + x] = r;
+            // Pixels of the run itself; regions are summed at the end.
+            count[r as usize] += 1;
+            if y > 0 && joined(dv, data[o + x - w]) {
+                let above = run[o + x - w];
+                if (r, above) != last_union {
+                    last_union = (r, above);
+                    union_runs(parent, r, above);
+                }
             }
         }
     }
+    // Local ids to the image's: parents and runs shift by the band's first id.
+    for p in &mut parent[..runs] {
+        *p += first_id;
+    }
+    for r in run.iter_mut().filter(|r| **r != NO_RUN) {
+        *r += first_id;
+    }
+    runs
 }
 
 /// Marks a pixel without a speckle run.
@@ -907,7 +972,7 @@ fn cost_row(cost: &[u8], y: usize, w: usize, d: usize) -> &[u8] {
 }
 
 /// Rows of a strip of the one-pass schemes (see `aggregate_downward_and_select`).
-const STRIP_ROWS: usize = 128;
+const STRIP_ROWS: usize = 256;
 /// Rows above a strip that its downward paths run through first: far enough that a
 /// path's start (zeros) is forgotten almost everywhere (OpenCV overlaps its stripes by a
 /// tenth of a stripe and the window).
@@ -1650,15 +1715,16 @@ fn masked_min<const EDGE: bool>(s: &[u16], skip: usize, reach: usize) -> u16 {
     let lo = if skip == NO_DISPARITY { u16::MAX } else { lo };
     let reach = (reach & 0xffff) as u16;
     let mut m = [u16::MAX; LANES];
-    for (c, lanes) in s.chunks_exact(LANES).enumerate() {
-        let base = (c * LANES) as u16;
+    // Each lane's disparity, advanced by a whole vector per chunk.
+    let mut k: [u16; LANES] = std::array::from_fn(|j| j as u16);
+    for lanes in s.chunks_exact(LANES) {
         for j in 0..LANES {
-            let k = base + j as u16;
-            let mut out = u16::from(k.wrapping_sub(lo) <= span);
+            let mut out = u16::from(k[j].wrapping_sub(lo) <= span);
             if EDGE {
-                out |= u16::from(k >= reach);
+                out |= u16::from(k[j] >= reach);
             }
             m[j] = m[j].min(lanes[j] | out.wrapping_neg());
+            k[j] += LANES as u16;
         }
     }
     m.iter().copied().fold(u16::MAX, u16::min)
