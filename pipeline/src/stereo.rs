@@ -819,6 +819,11 @@ impl StereoMatcher {
     /// (a band's run ids start at its first pixel's index, so they never collide and stay
     /// ordered), then the bands' seams are united; the regions do not depend on the bands.
     fn remove_speckles(&mut self) {
+        self.remove_speckles_in_bands(rayon::current_num_threads().clamp(1, SPECKLE_MAX_BANDS));
+    }
+
+    /// [`Self::remove_speckles`] with the rows cut into `bands` bands.
+    fn remove_speckles_in_bands(&mut self, bands: usize) {
         use rayon::prelude::*;
         let max_size = self.config.speckle_max_pixels;
         if max_size == 0 {
@@ -827,7 +832,7 @@ impl StereoMatcher {
         let step = self.config.speckle_max_step_px;
         let (w, h) = (self.width, self.height);
         let joined = move |a: f32, b: f32| a >= 0.0 && b >= 0.0 && (a - b).abs() <= step;
-        let band_rows = h.div_ceil(rayon::current_num_threads().clamp(1, SPECKLE_MAX_BANDS));
+        let band_rows = h.div_ceil(bands.max(1));
         let band = band_rows * w;
         let data = &mut self.disparity.data;
         let run = &mut self.speckle_run;
@@ -1964,6 +1969,92 @@ mod tests {
         assert_eq!(out[16 * w + 12], INVALID_DISPARITY, "step splits regions");
         let kept = out.iter().filter(|&&d| d >= 0.0).count();
         assert_eq!(kept, 24, "exactly the U survives");
+        Ok(())
+    }
+
+    #[test]
+    fn speckle_bands_match_a_flood_fill() -> Result<(), StereoError> {
+        // Random blobs of a few disparity levels with holes: many regions of all sizes,
+        // most of them crossing the bands' seams.
+        let (w, h) = (64usize, 45usize);
+        let mut seed = 99u32;
+        let mut rnd = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 17;
+            seed ^= seed << 5;
+            seed
+        };
+        // Blocks of 4 × 3 pixels (12: at the size limit) at one of four levels, of which
+        // two are joined (0.5 px apart), with one pixel in eight missing.
+        let levels = [0.0, 0.5, 2.0, 4.0];
+        let block: Vec<f32> = (0..(w / 4) * (h / 3))
+            .map(|_| levels[(rnd() % 4) as usize])
+            .collect();
+        let data: Vec<f32> = (0..w * h)
+            .map(|i| match rnd() % 8 {
+                0 => INVALID_DISPARITY,
+                _ => block[(i / w / 3) * (w / 4) + (i % w) / 4] + 10.0,
+            })
+            .collect();
+        let config = StereoConfig {
+            max_disparity: 16,
+            speckle_max_pixels: 12,
+            speckle_max_step_px: 1.0,
+            ..Default::default()
+        };
+        // Reference: 4-connected flood fill.
+        let mut expected = data.clone();
+        let mut seen = vec![false; w * h];
+        for start in 0..w * h {
+            if seen[start] || data[start] < 0.0 {
+                continue;
+            }
+            let (mut region, mut stack) = (vec![start], vec![start]);
+            seen[start] = true;
+            while let Some(i) = stack.pop() {
+                let (x, y) = (i % w, i / w);
+                let mut near = Vec::new();
+                if x > 0 {
+                    near.push(i - 1);
+                }
+                if x + 1 < w {
+                    near.push(i + 1);
+                }
+                if y > 0 {
+                    near.push(i - w);
+                }
+                if y + 1 < h {
+                    near.push(i + w);
+                }
+                for j in near {
+                    if !seen[j] && data[j] >= 0.0 && (data[j] - data[i]).abs() <= 1.0 {
+                        seen[j] = true;
+                        region.push(j);
+                        stack.push(j);
+                    }
+                }
+            }
+            if region.len() < 12 {
+                for i in region {
+                    expected[i] = INVALID_DISPARITY;
+                }
+            }
+        }
+        let removed = data.iter().zip(&expected).filter(|(a, b)| a != b).count();
+        assert!(
+            removed > 200 && removed < w * h / 2,
+            "{removed} pixels removed"
+        );
+        for bands in [1, 2, 3, 7, 45] {
+            let mut m = StereoMatcher::new(w as u32, h as u32, config.clone())?;
+            m.disparity.data.copy_from_slice(&data);
+            m.remove_speckles_in_bands(bands);
+            let wrong = (m.disparity.values().iter())
+                .zip(&expected)
+                .filter(|(a, b)| a != b)
+                .count();
+            assert_eq!(wrong, 0, "{bands} bands: pixels unlike the flood fill");
+        }
         Ok(())
     }
 }
