@@ -297,8 +297,13 @@ pub struct StereoMatcher {
     d: usize,
     census_left: Vec<u64>,
     census_right: Vec<u64>,
-    /// 16-bit census groups of the left and right image, 4 × W × H each.
-    census_scratch: [Vec<u16>; 2],
+    /// Census comparison bits of the left and right image, per band of
+    /// [`CENSUS_BAND_ROWS`] rows: 16-bit words (4 × W per band) for 16-bit images, 8-bit
+    /// words (8 × W per band) for 8-bit ones.
+    census_words16: [Vec<u16>; 2],
+    census_words8: [Vec<u8>; 2],
+    /// The images as 8-bit grey when both are 8-bit (every pixel a multiple of 257).
+    luma8: [Vec<u8>; 2],
     /// Matching cost volume, H × W × D (the two-pass schemes only).
     cost: Vec<u8>,
     /// With 8 paths: path-cost sums of the half each sweep covers first, H × W × D.
@@ -401,10 +406,15 @@ impl StereoMatcher {
             d,
             census_left: vec![0; w * h],
             census_right: vec![0; w * h],
-            census_scratch: [
-                vec![0; CENSUS_GROUPS * w * h],
-                vec![0; CENSUS_GROUPS * w * h],
-            ],
+            census_words16: {
+                let n = h.div_ceil(CENSUS_BAND_ROWS) * <u16 as CensusPixel>::GROUPS * w;
+                [vec![0; n], vec![0; n]]
+            },
+            census_words8: {
+                let n = h.div_ceil(CENSUS_BAND_ROWS) * <u8 as CensusPixel>::GROUPS * w;
+                [vec![0; n], vec![0; n]]
+            },
+            luma8: [vec![0; w * h], vec![0; w * h]],
             cost: if one_pass {
                 Vec::new()
             } else {
@@ -474,29 +484,51 @@ impl StereoMatcher {
         }
         let (w, h) = (self.width, self.height);
         let t0 = std::time::Instant::now();
-        let [scratch_left, scratch_right] = &mut self.census_scratch;
-        rayon::join(
-            || {
-                census_transform(
-                    left.pixels(),
-                    w,
-                    h,
-                    false,
-                    scratch_left,
-                    &mut self.census_left,
-                )
-            },
-            || {
-                census_transform(
-                    right.pixels(),
-                    w,
-                    h,
-                    true,
-                    scratch_right,
-                    &mut self.census_right,
-                )
-            },
-        );
+        // 8-bit images (the usual camera) are compared in 8-bit lanes, twice as many per
+        // vector; the signatures differ in bit order only, which no Hamming distance sees.
+        let eight_bit = |img: &GrayImage| {
+            img.pixels()
+                .iter()
+                .fold(0u16, |a, &p| a | ((p >> 8) ^ (p & 0xff)))
+                == 0
+        };
+        if eight_bit(left) && eight_bit(right) {
+            let [l8, r8] = &mut self.luma8;
+            for (dst, img) in [(&mut *l8, left), (&mut *r8, right)] {
+                for (d, &p) in dst.iter_mut().zip(img.pixels()) {
+                    *d = (p >> 8) as u8;
+                }
+            }
+            let [words_left, words_right] = &mut self.census_words8;
+            rayon::join(
+                || census_transform(l8, w, h, false, words_left, &mut self.census_left),
+                || census_transform(r8, w, h, true, words_right, &mut self.census_right),
+            );
+        } else {
+            let [words_left, words_right] = &mut self.census_words16;
+            rayon::join(
+                || {
+                    census_transform(
+                        left.pixels(),
+                        w,
+                        h,
+                        false,
+                        words_left,
+                        &mut self.census_left,
+                    )
+                },
+                || {
+                    census_transform(
+                        right.pixels(),
+                        w,
+                        h,
+                        true,
+                        words_right,
+                        &mut self.census_right,
+                    )
+                },
+            );
+        }
         let t1 = std::time::Instant::now();
         self.compute_costs();
         let t2 = std::time::Instant::now();
@@ -1000,94 +1032,144 @@ fn costs_of_row(left: &[u64], right: &[u64], d: usize, out: &mut [u8]) {
     }
 }
 
-/// Census bits are built in 16-bit groups (16 window offsets each): 16-bit lanes need no
-/// widening of the 16-bit pixel comparisons, so the row loops vectorise 4× wider than with
-/// 64-bit signatures.
-const CENSUS_GROUPS: usize = 4;
-const CENSUS_GROUP_BITS: usize = 16;
+/// Rows per band of the census transform (each band reuses one row of words).
+const CENSUS_BAND_ROWS: usize = 16;
+/// Comparison bits of the 9×7 census window (all but the centre).
+const CENSUS_BITS: usize = (2 * CENSUS_HALF_W + 1) * (2 * CENSUS_HALF_H + 1) - 1;
 
-/// Combines the 16-bit groups of a pixel into its 64-bit signature.
-#[inline]
-fn census_combine(g: [u16; CENSUS_GROUPS]) -> u64 {
-    (u64::from(g[0]) << 48) | (u64::from(g[1]) << 32) | (u64::from(g[2]) << 16) | u64::from(g[3])
+/// A pixel type the census compares, and the words its comparison bits are gathered in:
+/// words as wide as the pixels, so the row loops need no widening and run as many lanes
+/// as the pixels fill.
+trait CensusPixel: Copy + PartialOrd + Send + Sync {
+    type Word: Copy
+        + Send
+        + Sync
+        + std::ops::Shl<u32, Output = Self::Word>
+        + std::ops::BitOr<Output = Self::Word>
+        + From<bool>
+        + Into<u64>;
+    /// Bits per word and words per signature.
+    const WORD_BITS: usize;
+    const GROUPS: usize = CENSUS_BITS.div_ceil(Self::WORD_BITS);
+    /// Interior signatures of one row from the row's word planes (`GROUPS` planes of
+    /// `out.len()` words, the first word in the highest bits).
+    fn combine(planes: &[Self::Word], stride: usize, out: &mut [u64]);
+}
+
+impl CensusPixel for u16 {
+    type Word = u16;
+    const WORD_BITS: usize = 16;
+    fn combine(planes: &[u16], stride: usize, out: &mut [u64]) {
+        // Four planes zipped into one: the compiler widens and merges them in vector
+        // registers (indexing four planes per pixel stays scalar).
+        let n = out.len();
+        let p = |g: usize| &planes[g * stride..g * stride + n];
+        for ((((o, &a), &b), &c), &e) in out.iter_mut().zip(p(0)).zip(p(1)).zip(p(2)).zip(p(3)) {
+            *o = (u64::from(a) << 48) | (u64::from(b) << 32) | (u64::from(c) << 16) | u64::from(e);
+        }
+    }
+}
+
+impl CensusPixel for u8 {
+    type Word = u8;
+    const WORD_BITS: usize = 8;
+    fn combine(planes: &[u8], stride: usize, out: &mut [u64]) {
+        let n = out.len();
+        let p = |g: usize| &planes[g * stride..g * stride + n];
+        let (p0, p1, p2, p3, p4, p5, p6, p7) = (p(0), p(1), p(2), p(3), p(4), p(5), p(6), p(7));
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = u64::from_be_bytes([p0[i], p1[i], p2[i], p3[i], p4[i], p5[i], p6[i], p7[i]]);
+        }
+    }
 }
 
 /// Census transform with a 9×7 window, borders clamped. Interior pixels are built one
-/// window offset at a time across the whole row, which vectorises; `scratch` holds the
-/// 16-bit groups (4 × W per row). With `mirror`, each output row is stored right to left.
-fn census_transform(
-    img: &[u16],
+/// window offset at a time across the whole row, which vectorises; `words` holds the
+/// comparison words of one row per band of [`CENSUS_BAND_ROWS`] rows. With `mirror`, each
+/// output row is stored right to left.
+fn census_transform<P: CensusPixel>(
+    img: &[P],
     w: usize,
     h: usize,
     mirror: bool,
-    scratch: &mut [u16],
+    words: &mut [P::Word],
     out: &mut [u64],
 ) {
     use rayon::prelude::*;
-    out.par_chunks_mut(w)
-        .zip(scratch.par_chunks_mut(CENSUS_GROUPS * w))
+    let groups = P::GROUPS;
+    out.par_chunks_mut(CENSUS_BAND_ROWS * w)
+        .zip(words.par_chunks_mut(groups * w))
         .enumerate()
-        .for_each(|(y, (row, groups))| {
-            let rows: [&[u16]; 2 * CENSUS_HALF_H + 1] = std::array::from_fn(|k| {
-                let yy = (y + k).saturating_sub(CENSUS_HALF_H).min(h - 1);
-                &img[yy * w..(yy + 1) * w]
-            });
-            let centre_row = rows[CENSUS_HALF_H];
-            let (x0, x1) = (CENSUS_HALF_W, w - CENSUS_HALF_W);
-            let n = x1 - x0;
-            groups.fill(0);
-            let centre = &centre_row[x0..x1];
-            let mut offset = 0;
-            for (k, r) in rows.iter().enumerate() {
-                for j in 0..=2 * CENSUS_HALF_W {
-                    if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
-                        continue;
-                    }
-                    let g = offset / CENSUS_GROUP_BITS;
-                    offset += 1;
-                    let sig = &mut groups[g * w..g * w + n];
-                    let nb = &r[j..j + n];
-                    for ((s, &p), &c) in sig.iter_mut().zip(nb).zip(centre) {
-                        *s = (*s << 1) | u16::from(p < c);
-                    }
+        .for_each(|(band, (rows_out, words))| {
+            for (k, row) in rows_out.chunks_exact_mut(w).enumerate() {
+                census_row(img, w, h, band * CENSUS_BAND_ROWS + k, words, row);
+                if mirror {
+                    row.reverse();
                 }
-            }
-            // Four planes zipped into one: the compiler widens and merges them in vector
-            // registers (indexing four planes per pixel stays scalar).
-            let (g0, rest) = groups.split_at(w);
-            let (g1, rest) = rest.split_at(w);
-            let (g2, g3) = rest.split_at(w);
-            for ((((out, &a), &b), &c), &e) in row[x0..x1]
-                .iter_mut()
-                .zip(&g0[..n])
-                .zip(&g1[..n])
-                .zip(&g2[..n])
-                .zip(&g3[..n])
-            {
-                *out = census_combine([a, b, c, e]);
-            }
-            // Border columns, with clamped coordinates, in the same bit layout.
-            for x in (0..x0).chain(x1..w) {
-                let c = centre_row[x];
-                let mut bits = [0u16; CENSUS_GROUPS];
-                let mut offset = 0;
-                for (k, r) in rows.iter().enumerate() {
-                    for j in 0..=2 * CENSUS_HALF_W {
-                        if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
-                            continue;
-                        }
-                        let xx = (x + j).saturating_sub(CENSUS_HALF_W).min(w - 1);
-                        let g = offset / CENSUS_GROUP_BITS;
-                        offset += 1;
-                        bits[g] = (bits[g] << 1) | u16::from(r[xx] < c);
-                    }
-                }
-                row[x] = census_combine(bits);
-            }
-            if mirror {
-                row.reverse();
             }
         });
+}
+
+/// One row of [`census_transform`].
+fn census_row<P: CensusPixel>(
+    img: &[P],
+    w: usize,
+    h: usize,
+    y: usize,
+    words: &mut [P::Word],
+    row: &mut [u64],
+) {
+    let word_bits = P::WORD_BITS;
+    let zero = P::Word::from(false);
+    let rows: [&[P]; 2 * CENSUS_HALF_H + 1] = std::array::from_fn(|k| {
+        let yy = (y + k).saturating_sub(CENSUS_HALF_H).min(h - 1);
+        &img[yy * w..(yy + 1) * w]
+    });
+    let centre_row = rows[CENSUS_HALF_H];
+    let (x0, x1) = (CENSUS_HALF_W, w - CENSUS_HALF_W);
+    let n = x1 - x0;
+    words.fill(zero);
+    let centre = &centre_row[x0..x1];
+    let mut offset = 0;
+    for (k, r) in rows.iter().enumerate() {
+        for j in 0..=2 * CENSUS_HALF_W {
+            if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
+                continue;
+            }
+            let g = offset / word_bits;
+            offset += 1;
+            let sig = &mut words[g * w..g * w + n];
+            let nb = &r[j..j + n];
+            for ((s, &p), &c) in sig.iter_mut().zip(nb).zip(centre) {
+                *s = (*s << 1) | P::Word::from(p < c);
+            }
+        }
+    }
+    // The last word holds the remaining bits (14 or 6) in its low bits; the border pixels
+    // below are built in the same layout.
+    P::combine(words, w, &mut row[x0..x1]);
+    // Border columns, with clamped coordinates, in the same bit layout.
+    for x in (0..x0).chain(x1..w) {
+        let c = centre_row[x];
+        let mut sig = 0u64;
+        let mut word = zero;
+        let mut offset = 0;
+        for (k, r) in rows.iter().enumerate() {
+            for j in 0..=2 * CENSUS_HALF_W {
+                if k == CENSUS_HALF_H && j == CENSUS_HALF_W {
+                    continue;
+                }
+                let xx = (x + j).saturating_sub(CENSUS_HALF_W).min(w - 1);
+                word = (word << 1) | P::Word::from(r[xx] < c);
+                offset += 1;
+                if offset % word_bits == 0 || offset == CENSUS_BITS {
+                    sig = (sig << word_bits) | word.into();
+                    word = zero;
+                }
+            }
+        }
+        row[x] = sig;
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -1970,6 +2052,36 @@ mod tests {
         let kept = out.iter().filter(|&&d| d >= 0.0).count();
         assert_eq!(kept, 24, "exactly the U survives");
         Ok(())
+    }
+
+    #[test]
+    fn eight_bit_census_matches_sixteen_bit() {
+        // Same comparisons in either lane width: every Hamming distance agrees (the bit
+        // orders differ), interior and border pixels alike.
+        let (w, h) = (37usize, 21usize);
+        let (l, _) = shifted_pair(w as u32, h as u32, 0);
+        let img8: Vec<u8> = l.pixels().iter().map(|&p| (p >> 8) as u8).collect();
+        let img16: Vec<u16> = img8.iter().map(|&p| u16::from(p) * 257).collect();
+        let mut sig8 = vec![0u64; w * h];
+        let mut sig16 = vec![0u64; w * h];
+        let bands = h.div_ceil(CENSUS_BAND_ROWS);
+        let mut words8 = vec![0u8; bands * <u8 as CensusPixel>::GROUPS * w];
+        let mut words16 = vec![0u16; bands * <u16 as CensusPixel>::GROUPS * w];
+        census_transform(&img8, w, h, false, &mut words8, &mut sig8);
+        census_transform(&img16, w, h, false, &mut words16, &mut sig16);
+        let mut differing = 0;
+        for i in 0..w * h {
+            assert_eq!(sig8[i].count_ones(), sig16[i].count_ones(), "pixel {i}");
+            for j in [0, w / 2, w * h / 2, w * h - 1, (i * 7 + 3) % (w * h)] {
+                let (a, b) = (
+                    (sig8[i] ^ sig8[j]).count_ones(),
+                    (sig16[i] ^ sig16[j]).count_ones(),
+                );
+                assert_eq!(a, b, "pixels {i} and {j}");
+                differing += usize::from(a > 0);
+            }
+        }
+        assert!(differing > 4 * w * h, "{differing} pairs differ");
     }
 
     #[test]
