@@ -131,9 +131,9 @@ impl Default for StereoConfig {
             max_disparity: 64,
             p1: 10,
             p2: 80,
-            // Four paths score within 0.1 point of eight on the motorcycle pair (bad-2) at
-            // three quarters of the time.
-            paths: SgmPaths::Four,
+            // Three paths in one pass score within 0.2 points of four and eight on the
+            // motorcycle pair (bad-2 15.6 % against 15.5 %) at three quarters of the time.
+            paths: SgmPaths::Three,
             uniqueness_percent: 5,
             lr_max_diff_px: 1.0,
             speckle_max_pixels: 100,
@@ -1876,24 +1876,82 @@ mod tests {
         Ok(())
     }
 
-    #[test]
-    fn four_path_schemes_agree() -> Result<(), StereoError> {
-        // A random-dot pair with a slanted step in disparity (7 px left of the step, 12 px
-        // right of it), so that every path matters: right pixel x sees scene point x + d.
+    /// A random-dot pair (150 × 40) with a slanted step in disparity: 7 px left of the
+    /// step (x < 60 + y), 12 px right of it, so that every path matters; with `eight_bit`
+    /// the dots are 8-bit values scaled to 16 bits (the 8-bit census).
+    fn step_pair(eight_bit: bool) -> (GrayImage, GrayImage) {
         let (w, h) = (150usize, 40usize);
         let (l, _) = shifted_pair(w as u32 + 12, h as u32, 0);
-        let scene = l.pixels();
+        let scene: Vec<u16> = l
+            .pixels()
+            .iter()
+            .map(|&p| if eight_bit { (p >> 8) * 257 } else { p })
+            .collect();
         let left: Vec<u16> = (0..h)
             .flat_map(|y| scene[y * (w + 12)..y * (w + 12) + w].iter().copied())
             .collect();
+        // Right pixel x sees the scene point of left pixel x + d.
         let right: Vec<u16> = (0..h)
             .flat_map(|y| (0..w).map(move |x| (y, x)))
             .map(|(y, x)| scene[y * (w + 12) + x + if x < 60 + y { 7 } else { 12 }])
             .collect();
-        let l = GrayImage::from_vec(w as u32, h as u32, left).expect("size");
-        let right = GrayImage::from_vec(w as u32, h as u32, right).expect("size");
+        (
+            GrayImage::from_vec(w as u32, h as u32, left).expect("size"),
+            GrayImage::from_vec(w as u32, h as u32, right).expect("size"),
+        )
+    }
+
+    #[test]
+    fn every_scheme_finds_the_step() -> Result<(), StereoError> {
+        for eight_bit in [false, true] {
+            let (l, r) = step_pair(eight_bit);
+            for paths in [
+                SgmPaths::Three,
+                SgmPaths::Five,
+                SgmPaths::Four,
+                SgmPaths::Eight,
+            ] {
+                let config = StereoConfig {
+                    max_disparity: 32,
+                    paths,
+                    ..Default::default()
+                };
+                let mut m = StereoMatcher::new(150, 40, config)?;
+                let disp = m.disparity_from_stereo(&l, &r)?;
+                // Right of the left margin (the first 12 columns see no match), away from
+                // the step's occlusion: the true disparity within half a pixel (all four
+                // schemes: 95-96 % of the valid pixels).
+                let (mut good, mut valid, mut total) = (0, 0, 0);
+                for v in 0..40u32 {
+                    for u in 16..150u32 {
+                        let step = 60 + v;
+                        if u + 14 > step && u < step + 2 {
+                            continue;
+                        }
+                        total += 1;
+                        let truth = if u < step { 7.0 } else { 12.0 };
+                        if let Some(d) = disp.get(u, v) {
+                            valid += 1;
+                            good += usize::from((d - truth).abs() < 0.5);
+                        }
+                    }
+                }
+                assert!(
+                    valid * 10 > total * 9 && good * 100 > valid * 94,
+                    "{paths:?} (8-bit {eight_bit}): {good} good of {valid} valid, {total} pixels"
+                );
+            }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn four_path_schemes_agree() -> Result<(), StereoError> {
+        let (w, h) = (150usize, 40usize);
+        let (l, right) = step_pair(false);
         let config = StereoConfig {
             max_disparity: 32,
+            paths: SgmPaths::Four,
             ..Default::default()
         };
         let mut m = StereoMatcher::new(w as u32, h as u32, config)?;
