@@ -65,7 +65,8 @@ def main():
         bench = subprocess.run([a.bin, "bench"] + args[2:-2] + ["-n", str(a.runs)], check=True,
                                capture_output=True, text=True).stdout
         stereo = [l for l in bench.splitlines() if l.startswith("stereo")][0].split()
-        rows.append(("stereonav census/SGM 4-path", bad2(ours, gt), float(stereo[2]), float(stereo[1])))
+        paths = bench.split("SGM paths ")[1].split(",")[0]
+        rows.append((f"stereonav census/SGM, {paths} paths", bad2(ours, gt), float(stereo[2]), float(stereo[1])))
     print(f"{os.path.basename(os.path.normpath(a.data))}: {left.shape[1]}x{left.shape[0]}, {nd} disparities, "
           f"OpenCV {cv2.__version__}, {os.cpu_count()} cores")
     print(f"| matcher | bad-2 (all GT px, missing = bad) | median ms | min ms |")

@@ -627,7 +627,8 @@ impl StereoMatcher {
             .par_chunks_mut(w * d)
             .enumerate()
             .for_each(|(y, row)| {
-                costs_of_row(&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w], d, row);
+                let row_census = (&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w]);
+                costs_of_row(row_census.0, row_census.1, Runtime(d), row);
             });
     }
 
@@ -661,7 +662,7 @@ impl StereoMatcher {
     /// image, so the result does not depend on the number of threads.
     fn aggregate_downward_and_select(&mut self, diagonals: bool) {
         use rayon::prelude::*;
-        let (w, d) = (self.width, self.d);
+        let w = self.width;
         let params = self.sweep_params(diagonals);
         let (cl, cr) = (&self.census_left, &self.census_right);
         self.disparity
@@ -670,30 +671,14 @@ impl StereoMatcher {
             .zip(self.strips.par_iter_mut())
             .enumerate()
             .for_each(|(s, (out, st))| {
-                let y0 = s * STRIP_ROWS;
-                let y1 = y0 + out.len() / w;
-                let start = y0.saturating_sub(STRIP_WARM_UP_ROWS);
-                for y in start..y1 {
-                    let row = y * w..(y + 1) * w;
-                    let cost = std::mem::take(&mut st.cost);
-                    let mut cost = cost;
-                    costs_of_row(&cl[row.clone()], &cr[row], d, &mut cost);
-                    if y < y0 {
-                        downward_row::<false>(&params, st, &cost, y == start);
-                    } else {
-                        horizontal_rows(&params, st, &cost);
-                        downward_row::<true>(&params, st, &cost, y == start);
-                        let out = &mut out[(y - y0) * w..(y - y0 + 1) * w];
-                        select_row(
-                            &params,
-                            &st.total,
-                            &st.best,
-                            &mut st.right,
-                            &mut st.winners,
-                            out,
-                        );
-                    }
-                    st.cost = cost;
+                let census = (&cl[..], &cr[..]);
+                // The common ranges get code of their own (see `DisparityCount`).
+                match params.d {
+                    64 => downward_strip(&params, Fixed::<64>, st, census, s * STRIP_ROWS, out),
+                    80 => downward_strip(&params, Fixed::<80>, st, census, s * STRIP_ROWS, out),
+                    96 => downward_strip(&params, Fixed::<96>, st, census, s * STRIP_ROWS, out),
+                    128 => downward_strip(&params, Fixed::<128>, st, census, s * STRIP_ROWS, out),
+                    d => downward_strip(&params, Runtime(d), st, census, s * STRIP_ROWS, out),
                 }
             });
     }
@@ -812,10 +797,11 @@ impl StereoMatcher {
                     let other = &stored_bottom[o..o + row];
                     let out = &mut disp_bottom[(y - mid) * w..(y - mid + 1) * w];
                     let c = cost_row(cost, y, w, d);
-                    horizontal_rows(&params, fwd, c);
+                    horizontal_rows(&params, Runtime(d), fwd, c);
                     total_row(&params, fwd, c, y == 0, other);
                     select_row(
                         &params,
+                        Runtime(d),
                         &fwd.total,
                         &fwd.best,
                         &mut fwd.right,
@@ -829,10 +815,11 @@ impl StereoMatcher {
                     let other = &stored_top[y * row..(y + 1) * row];
                     let out = &mut disp_top[y * w..(y + 1) * w];
                     let c = cost_row(cost, y, w, d);
-                    horizontal_rows(&params, bwd, c);
+                    horizontal_rows(&params, Runtime(d), bwd, c);
                     total_row(&params, bwd, c, y == h - 1, other);
                     select_row(
                         &params,
+                        Runtime(d),
                         &bwd.total,
                         &bwd.best,
                         &mut bwd.right,
@@ -1008,6 +995,72 @@ fn cost_row(cost: &[u8], y: usize, w: usize, d: usize) -> &[u8] {
     &cost[y * w * d..(y + 1) * w * d]
 }
 
+/// The number of disparities the per-pixel kernels run over: a constant for the common
+/// ranges (their loops then have a known length: they unroll and lose their bounds checks
+/// and remainders, ~10 % less time) or the matcher's range.
+trait DisparityCount: Copy {
+    fn get(self) -> usize;
+}
+
+/// A disparity range known at compile time.
+#[derive(Debug, Clone, Copy)]
+struct Fixed<const D: usize>;
+
+impl<const D: usize> DisparityCount for Fixed<D> {
+    #[inline(always)]
+    fn get(self) -> usize {
+        D
+    }
+}
+
+/// A disparity range known at run time.
+#[derive(Debug, Clone, Copy)]
+struct Runtime(usize);
+
+impl DisparityCount for Runtime {
+    #[inline(always)]
+    fn get(self) -> usize {
+        self.0
+    }
+}
+
+/// One strip of the one-pass schemes (see `aggregate_downward_and_select`): rows `y0` ..
+/// `y0 + out.len() / W` into `out`, after the warm-up rows above.
+fn downward_strip(
+    p: &SweepParams,
+    d: impl DisparityCount,
+    st: &mut SweepState,
+    (cl, cr): (&[u64], &[u64]),
+    y0: usize,
+    out: &mut [f32],
+) {
+    let w = p.width;
+    let y1 = y0 + out.len() / w;
+    let start = y0.saturating_sub(STRIP_WARM_UP_ROWS);
+    let mut cost = std::mem::take(&mut st.cost);
+    for y in start..y1 {
+        let row = y * w..(y + 1) * w;
+        costs_of_row(&cl[row.clone()], &cr[row], d, &mut cost);
+        if y < y0 {
+            downward_row::<false>(p, d, st, &cost, y == start);
+        } else {
+            horizontal_rows(p, d, st, &cost);
+            downward_row::<true>(p, d, st, &cost, y == start);
+            let out = &mut out[(y - y0) * w..(y - y0 + 1) * w];
+            select_row(
+                p,
+                d,
+                &st.total,
+                &st.best,
+                &mut st.right,
+                &mut st.winners,
+                out,
+            );
+        }
+    }
+    st.cost = cost;
+}
+
 /// Rows of a strip of the one-pass schemes (see `aggregate_downward_and_select`).
 const STRIP_ROWS: usize = 256;
 /// Rows above a strip that its downward paths run through first: far enough that a
@@ -1017,8 +1070,8 @@ const STRIP_WARM_UP_ROWS: usize = 32;
 
 /// The matching costs of one row (W × D) from the census rows of both images: the Hamming
 /// distance of the signatures of left pixel x and right pixel x − d.
-fn costs_of_row(left: &[u64], right: &[u64], d: usize, out: &mut [u8]) {
-    let w = left.len();
+fn costs_of_row(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
+    let (w, d) = (left.len(), d.get());
     // The right census row is stored mirrored: right pixel x − d sits at w − 1 − x + d, so
     // the disparity loop reads forwards and vectorises.
     for (x, px) in out.chunks_exact_mut(d).enumerate() {
@@ -1372,7 +1425,15 @@ fn sweep_row(
             }
             *best = m;
         }
-        select_row(p, &st.total, &st.best, &mut st.right, &mut st.winners, out);
+        select_row(
+            p,
+            Runtime(p.d),
+            &st.total,
+            &st.best,
+            &mut st.right,
+            &mut st.winners,
+            out,
+        );
     }
 }
 
@@ -1412,8 +1473,8 @@ fn vertical_row(
 /// two run in one loop, one pixel of each per step: each path depends on its previous
 /// pixel's result, and two independent chains keep the core busy while each waits for the
 /// last.
-fn horizontal_rows(p: &SweepParams, st: &mut SweepState, cost: &[u8]) {
-    let (w, d) = (p.width, p.d);
+fn horizontal_rows(p: &SweepParams, d: impl DisparityCount, st: &mut SweepState, cost: &[u8]) {
+    let (w, d) = (p.width, d.get());
     let (mut a_min, mut b_min) = (0u8, 0u8);
     for i in 0..w {
         let (xa, xb) = (i, w - 1 - i);
@@ -1485,11 +1546,12 @@ fn total_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], first_row: bool,
 /// into `st.best`; without (the warm-up rows above a strip) they are only advanced.
 fn downward_row<const SUM: bool>(
     p: &SweepParams,
+    d: impl DisparityCount,
     st: &mut SweepState,
     cost: &[u8],
     first_row: bool,
 ) {
-    let (w, d) = (p.width, p.d);
+    let (w, d) = (p.width, d.get());
     let dp = d + 2;
     let zero = &st.zero[..];
     let [prev0, prev1, prev2] = &st.prev;
@@ -1695,13 +1757,14 @@ fn path_step_total(
 /// disparities are in view, it is found again here).
 fn select_row(
     p: &SweepParams,
+    d: impl DisparityCount,
     total: &[u16],
     pixel_min: &[u16],
     right: &mut [i32],
     winners: &mut [i32],
     out: &mut [f32],
 ) {
-    let d = p.d;
+    let d = d.get();
     // Winners are packed as `cost << DISPARITY_BITS | d`: one integer minimum over them
     // finds the right image's best match. The right image's disparity comes from the left
     // winners (as OpenCV's SGBM does): the right pixel x − d keeps the cheapest left pixel

@@ -436,12 +436,13 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         runs.push(pipeline.process(&left, &right)?.timing);
     }
     outln!(
-        "{}x{}, {} disparities, {} runs ({} threads)",
+        "{}x{}, {} disparities, SGM paths {}, {} runs ({} threads)",
         camera.width,
         camera.height,
         config
             .max_disparity
             .unwrap_or_else(|| camera.disparity_range()),
+        sgm_paths_name(config.stereo.paths),
         runs.len(),
         rayon_threads()
     );
@@ -468,6 +469,11 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
     for (name, f) in stages {
         let mut v: Vec<f64> = runs.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
+        // The one-pass schemes compute the costs inside the aggregation.
+        if name == "  cost" && v.iter().all(|&ms| ms == 0.0) {
+            outln!("{:<22} {:>8}", name, "(in aggregate)");
+            continue;
+        }
         outln!(
             "{:<22} {:>8.2} {:>8.2} {:>8.2}",
             name,
@@ -477,6 +483,17 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// The config name of an SGM path scheme (as in `[stereo] paths`).
+fn sgm_paths_name(paths: stereonav_pipeline::stereo::SgmPaths) -> &'static str {
+    use stereonav_pipeline::stereo::SgmPaths;
+    match paths {
+        SgmPaths::Three => "three",
+        SgmPaths::Five => "five",
+        SgmPaths::Four => "four",
+        SgmPaths::Eight => "eight",
+    }
 }
 
 /// Reads one stage's milliseconds from a frame's timing.

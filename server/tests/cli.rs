@@ -42,7 +42,14 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
         String::from_utf8_lossy(&out.stderr)
     );
     let text = String::from_utf8(out.stdout)?;
-    assert!(text.contains("calibration: pitch 20.0"), "{text}");
+    // The room's camera is pitched 20° down: the re-calibration finds it within 0.1°.
+    let pitch: f64 = text
+        .split("calibration: pitch ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .ok_or("no calibration line")?
+        .parse()?;
+    assert!((pitch - 20.0).abs() < 0.1, "{text}");
     // The closed loop ran over the service, safely, and left its picture and log. (Reaching
     // goals is tested in tests/closed_loop.rs; the demo's room can, rarely, end in a timeout.)
     let traj: serde_json::Value =
@@ -227,6 +234,8 @@ fn bench_prints_per_stage_statistics() -> TestResult {
     for stage in ["stereo", "census", "ground", "floor", "segment", "total"] {
         assert!(text.contains(stage), "{stage} missing in {text}");
     }
+    // The default scheme, named as in the config.
+    assert!(text.contains("SGM paths three"), "{text}");
     Ok(())
 }
 
