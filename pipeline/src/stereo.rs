@@ -6,15 +6,24 @@
 //!
 //! 1. 9×7 census transform of both images (a 62-bit signature per pixel);
 //! 2. matching cost `C(p, d)` = Hamming distance of the signatures of `p` and `p − d`;
-//! 3. SGM aggregation along 4 or 8 image paths,
+//! 3. SGM aggregation along 3, 5, 4 or 8 image paths ([`SgmPaths`]),
 //!    `L_r(p, d) = C(p, d) + min(L_r(p−r, d), L_r(p−r, d±1) + P1, min_k L_r(p−r, k) + P2)
 //!    − min_k L_r(p−r, k)`, summed over the paths;
 //! 4. winner-take-all with a uniqueness test, parabola sub-pixel fit, a left-right
 //!    consistency check (the right view's disparity from the same aggregated volume), and
 //!    removal of small speckles. Invalid pixels are marked, never guessed.
 //!
-//! Speed: the forward paths (top-left to bottom-right) and the backward paths run on two
-//! threads. With four paths the horizontal paths need no previous row, so each thread's
+//! Speed, one-pass schemes (three paths, the default, and five): every path runs along the
+//! row or downwards, so one top-down pass aggregates with row buffers only: per row the
+//! costs, both horizontal paths, the downward paths with the sum, and the winner-take-all.
+//! Strips of rows run in parallel, each starting its downward paths a few rows above
+//! itself. The kernels are compiled for the common disparity ranges as constants
+//! (`DisparityCount`). The winner-take-all packs each aggregated cost with its
+//! disparity's index into one `u16` (`pack_cost`), so one unsigned minimum finds both.
+//!
+//! Speed, two-pass schemes (four and eight paths): the forward paths (top-left to
+//! bottom-right) and the backward paths run on two threads over a stored cost volume.
+//! With four paths the horizontal paths need no previous row, so each thread's
 //! first half runs only its vertical path and stores it (`u8`, one byte per cost); its
 //! second half runs its own vertical path and both horizontal paths of each row, adds the
 //! other thread's stored vertical path and runs the winner-take-all at once, finding each
@@ -1764,7 +1773,7 @@ fn select_row(
     winners: &mut [i32],
     out: &mut [f32],
 ) {
-    let d = d.get();
+    let (d, width) = (d.get(), out.len());
     // Winners are packed as `cost << DISPARITY_BITS | d`: one integer minimum over them
     // finds the right image's best match. The right image's disparity comes from the left
     // winners (as OpenCV's SGBM does): the right pixel x − d keeps the cheapest left pixel
@@ -1818,8 +1827,14 @@ fn select_row(
             *o = INVALID_DISPARITY;
             continue;
         }
+        // Both census windows must lie inside their images: a window clamped at the border
+        // compares repeated pixels, and its matches are guesses (seen: floor 2 m away
+        // matched against the right image's first columns, off by pixels, became a
+        // 0.25 m tall obstacle).
         let xr = x as isize - disp.round() as isize;
-        let consistent = xr >= 0 && {
+        let inside =
+            |x: isize| x >= CENSUS_HALF_W as isize && x + (CENSUS_HALF_W as isize) < width as isize;
+        let consistent = inside(x as isize) && inside(xr) && {
             let r = right[xr as usize];
             r != i32::MAX && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
         };
@@ -2005,6 +2020,28 @@ mod tests {
                 );
             }
         }
+        Ok(())
+    }
+
+    #[test]
+    fn matches_need_both_census_windows_inside() -> Result<(), StereoError> {
+        // Constant shift 9: left pixel x matches right pixel x − 9. No disparity where
+        // either window is clamped (x < 4 + 9, or within 4 px of the right edge); found
+        // just inside.
+        let (l, r) = shifted_pair(160, 60, 9);
+        let config = StereoConfig {
+            max_disparity: 32,
+            ..Default::default()
+        };
+        let mut m = StereoMatcher::new(160, 60, config)?;
+        let disp = m.disparity_from_stereo(&l, &r)?;
+        for v in 4..56 {
+            for u in (0..13).chain(156..160) {
+                assert_eq!(disp.get(u, v), None, "({u}, {v})");
+            }
+        }
+        let inside = (4..56).filter(|&v| disp.get(14, v).is_some()).count();
+        assert!(inside > 40, "{inside} rows matched at u = 14");
         Ok(())
     }
 
