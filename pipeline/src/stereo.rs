@@ -550,7 +550,8 @@ impl StereoMatcher {
         let ms = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64() * 1e3;
         self.timing = StereoTiming {
             census_ms: ms(t0, t1),
-            cost_ms: ms(t1, t2),
+            // The one-pass schemes compute the costs inside the aggregation.
+            cost_ms: if self.cost.is_empty() { 0.0 } else { ms(t1, t2) },
             aggregate_ms: ms(t2, t3),
             texture_ms: ms(t3, t4),
             speckle_ms: ms(t4, t5),
