@@ -551,7 +551,11 @@ impl StereoMatcher {
         self.timing = StereoTiming {
             census_ms: ms(t0, t1),
             // The one-pass schemes compute the costs inside the aggregation.
-            cost_ms: if self.cost.is_empty() { 0.0 } else { ms(t1, t2) },
+            cost_ms: if self.cost.is_empty() {
+                0.0
+            } else {
+                ms(t1, t2)
+            },
             aggregate_ms: ms(t2, t3),
             texture_ms: ms(t3, t4),
             speckle_ms: ms(t4, t5),
