@@ -508,34 +508,16 @@ impl StereoMatcher {
                     *d = (p >> 8) as u8;
                 }
             }
-            let [words_left, words_right] = &mut self.census_words8;
-            rayon::join(
-                || census_transform(l8, w, h, false, words_left, &mut self.census_left),
-                || census_transform(r8, w, h, true, words_right, &mut self.census_right),
-            );
+            let out = [&mut self.census_left, &mut self.census_right];
+            census_pair([l8, r8], w, h, &mut self.census_words8, out);
         } else {
-            let [words_left, words_right] = &mut self.census_words16;
-            rayon::join(
-                || {
-                    census_transform(
-                        left.pixels(),
-                        w,
-                        h,
-                        false,
-                        words_left,
-                        &mut self.census_left,
-                    )
-                },
-                || {
-                    census_transform(
-                        right.pixels(),
-                        w,
-                        h,
-                        true,
-                        words_right,
-                        &mut self.census_right,
-                    )
-                },
+            let out = [&mut self.census_left, &mut self.census_right];
+            census_pair(
+                [left.pixels(), right.pixels()],
+                w,
+                h,
+                &mut self.census_words16,
+                out,
             );
         }
         let t1 = std::time::Instant::now();
@@ -641,8 +623,8 @@ impl StereoMatcher {
             .par_chunks_mut(w * d)
             .enumerate()
             .for_each(|(y, row)| {
-                let row_census = (&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w]);
-                costs_of_row(row_census.0, row_census.1, Runtime(d), row);
+                let (l, r) = (&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w]);
+                costs_of_row(l, r, Runtime(d), row);
             });
     }
 
@@ -1175,6 +1157,20 @@ fn census_transform<P: CensusPixel>(
                 }
             }
         });
+}
+
+/// The census of both images at once, the right one mirrored (see [`costs_of_row`]).
+fn census_pair<P: CensusPixel>(
+    [left, right]: [&[P]; 2],
+    w: usize,
+    h: usize,
+    [words_left, words_right]: &mut [Vec<P::Word>; 2],
+    [out_left, out_right]: [&mut Vec<u64>; 2],
+) {
+    rayon::join(
+        || census_transform(left, w, h, false, words_left, out_left),
+        || census_transform(right, w, h, true, words_right, out_right),
+    );
 }
 
 /// One row of [`census_transform`].
@@ -1876,13 +1872,12 @@ fn pack_cost(sum: i16, chunk_index: u16) -> u16 {
 fn masked_min<const EDGE: bool>(s: &[u16], skip: usize, reach: usize) -> u16 {
     // Disparities skip − 1 ..= skip + 1 are left out: `k − lo ≤ span` (wrapping) marks
     // them; an all-ones mask turns a cost into u16::MAX, which never wins.
-    let lo = (skip.saturating_sub(1) & 0xffff) as u16;
-    let span = if skip == NO_DISPARITY {
-        0
+    let (lo, span) = if skip == NO_DISPARITY {
+        (u16::MAX, 0)
     } else {
-        (skip + 1 - skip.saturating_sub(1)) as u16
+        let lo = skip.saturating_sub(1);
+        (lo as u16, (skip + 1 - lo) as u16)
     };
-    let lo = if skip == NO_DISPARITY { u16::MAX } else { lo };
     let reach = (reach & 0xffff) as u16;
     let mut m = [u16::MAX; LANES];
     // Each lane's disparity, advanced by a whole vector per chunk.

@@ -442,7 +442,10 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         config
             .max_disparity
             .unwrap_or_else(|| camera.disparity_range()),
-        sgm_paths_name(config.stereo.paths),
+        // The scheme's name as in the config (`[stereo] paths`).
+        serde_json::to_value(config.stereo.paths)?
+            .as_str()
+            .unwrap_or("?"),
         runs.len(),
         rayon_threads()
     );
@@ -483,17 +486,6 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// The config name of an SGM path scheme (as in `[stereo] paths`).
-fn sgm_paths_name(paths: stereonav_pipeline::stereo::SgmPaths) -> &'static str {
-    use stereonav_pipeline::stereo::SgmPaths;
-    match paths {
-        SgmPaths::Three => "three",
-        SgmPaths::Five => "five",
-        SgmPaths::Four => "four",
-        SgmPaths::Eight => "eight",
-    }
 }
 
 /// Reads one stage's milliseconds from a frame's timing.
