@@ -186,6 +186,11 @@ impl Pipeline {
         &self.camera
     }
 
+    /// The stereo matcher (its configuration and the cost kernel it runs).
+    pub fn stereo(&self) -> &StereoMatcher {
+        &self.stereo
+    }
+
     /// The re-calibration state.
     pub fn calibrator(&mut self) -> &mut GroundCalibrator {
         &mut self.ground

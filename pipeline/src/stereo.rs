@@ -20,6 +20,9 @@
 //! itself. The kernels are compiled for the common disparity ranges as constants
 //! (`DisparityCount`). The winner-take-all packs each aggregated cost with its
 //! disparity's index into one `u16` (`pack_cost`), so one unsigned minimum finds both.
+//! On a CPU with AVX-512 VPOPCNTDQ the matching costs run in code compiled for it
+//! (`CostKernel`, chosen at run time: eight Hamming distances an instruction instead of
+//! one); the output is the same bit for bit.
 //!
 //! Speed, two-pass schemes (four and eight paths): the forward paths (top-left to
 //! bottom-right) and the backward paths run on two threads over a stored cost volume.
@@ -333,6 +336,8 @@ pub struct StereoMatcher {
     texture_rows: Vec<u32>,
     /// Column window sums of `texture_rows`, W × H.
     texture_window: Vec<u32>,
+    /// How the matching costs are computed on this CPU.
+    kernel: CostKernel,
     timing: StereoTiming,
 }
 
@@ -413,6 +418,7 @@ impl StereoMatcher {
             width: w,
             height: h,
             d,
+            kernel: CostKernel::detect(),
             census_left: vec![0; w * h],
             census_right: vec![0; w * h],
             census_words16: {
@@ -467,6 +473,11 @@ impl StereoMatcher {
     /// Time spent in each step of the last [`Self::disparity_from_stereo`] call.
     pub fn timing(&self) -> StereoTiming {
         self.timing
+    }
+
+    /// The matching-cost kernel this CPU runs: `"avx512-vpopcntdq"` or `"portable"`.
+    pub fn cost_kernel(&self) -> &'static str {
+        self.kernel.name()
     }
 
     /// The configuration the matcher was built with.
@@ -618,13 +629,13 @@ impl StereoMatcher {
             return;
         }
         let (w, d) = (self.width, self.d);
-        let (cl, cr) = (&self.census_left, &self.census_right);
+        let (cl, cr, kernel) = (&self.census_left, &self.census_right, self.kernel);
         self.cost
             .par_chunks_mut(w * d)
             .enumerate()
             .for_each(|(y, row)| {
                 let (l, r) = (&cl[y * w..(y + 1) * w], &cr[y * w..(y + 1) * w]);
-                costs_of_row(l, r, Runtime(d), row);
+                kernel.costs_of_row(l, r, Runtime(d), row);
             });
     }
 
@@ -637,6 +648,7 @@ impl StereoMatcher {
             diagonals,
             uniqueness: self.config.uniqueness_percent,
             lr_max_diff: self.config.lr_max_diff_px,
+            kernel: self.kernel,
         }
     }
 
@@ -1036,7 +1048,8 @@ fn downward_strip(
     let mut cost = std::mem::take(&mut st.cost);
     for y in start..y1 {
         let row = y * w..(y + 1) * w;
-        costs_of_row(&cl[row.clone()], &cr[row], d, &mut cost);
+        p.kernel
+            .costs_of_row(&cl[row.clone()], &cr[row], d, &mut cost);
         if y < y0 {
             downward_row::<false>(p, d, st, &cost, y == start);
         } else {
@@ -1064,16 +1077,101 @@ const STRIP_ROWS: usize = 256;
 /// tenth of a stripe and the window).
 const STRIP_WARM_UP_ROWS: usize = 32;
 
+/// How the matching costs are computed: the Hamming distances are a third of the one-pass
+/// aggregation's time with one scalar `popcnt` per cost; AVX-512's `vpopcntq` counts eight
+/// at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CostKernel {
+    /// Portable code (x86-64-v2: one `popcnt` per cost).
+    Portable,
+    /// The same code compiled for AVX-512 with VPOPCNTDQ, chosen when the CPU has it.
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl CostKernel {
+    /// The fastest kernel this CPU runs.
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        if avx512_popcount::available() {
+            return Self::Avx512;
+        }
+        Self::Portable
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Portable => "portable",
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => "avx512-vpopcntdq",
+        }
+    }
+
+    /// The matching costs of one row (see [`costs_of_row`]).
+    #[inline(always)]
+    fn costs_of_row(self, left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
+        match self {
+            Self::Portable => costs_of_row(left, right, d, out),
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => avx512_popcount::costs_of_row(left, right, d, out),
+        }
+    }
+}
+
+/// The cost kernel compiled for AVX-512 with VPOPCNTDQ (Ice Lake, Sapphire Rapids, Zen 4
+/// and later): the plain loop of [`costs_of_row`], which the compiler then vectorises with
+/// `vpopcntq`, eight costs an instruction.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx512_popcount {
+    use super::DisparityCount;
+
+    /// Whether this CPU has the features [`costs_of_row`] is compiled for.
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
+    }
+
+    /// [`super::costs_of_row`] on a CPU with the features of [`available`]. Only
+    /// `CostKernel::detect` makes the kernel that calls this, and only when `available()`.
+    #[inline(always)]
+    pub(super) fn costs_of_row(
+        left: &[u64],
+        right: &[u64],
+        d: impl DisparityCount,
+        out: &mut [u8],
+    ) {
+        // SAFETY: the one precondition of a `target_feature` function is that the CPU has
+        // the features; `CostKernel::Avx512` exists only after `available()` said so.
+        unsafe { costs_of_row_avx512(left, right, d, out) }
+    }
+
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq")]
+    fn costs_of_row_avx512(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
+        super::costs_of_row(left, right, d, out);
+    }
+}
+
 /// The matching costs of one row (W × D) from the census rows of both images: the Hamming
 /// distance of the signatures of left pixel x and right pixel x − d.
+#[inline(always)]
 fn costs_of_row(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
     let (w, d) = (left.len(), d.get());
     // The right census row is stored mirrored: right pixel x − d sits at w − 1 − x + d, so
     // the disparity loop reads forwards and vectorises.
     for (x, px) in out.chunks_exact_mut(d).enumerate() {
         let lx = left[x];
-        let reach = d.min(x + 1);
         let k0 = w - 1 - x;
+        if x + 1 >= d {
+            // Every disparity in view: a loop of the kernel's fixed length.
+            for (c, &rv) in px.iter_mut().zip(&right[k0..k0 + d]) {
+                *c = (lx ^ rv).count_ones() as u8;
+            }
+            continue;
+        }
+        let reach = x + 1;
         for (c, &rv) in px[..reach].iter_mut().zip(&right[k0..k0 + reach]) {
             *c = (lx ^ rv).count_ones() as u8;
         }
@@ -1244,6 +1342,7 @@ struct SweepParams {
     diagonals: bool,
     uniqueness: u16,
     lr_max_diff: f32,
+    kernel: CostKernel,
 }
 
 /// The other sweep's stored sums and the output row, when a row is selected.
@@ -2210,6 +2309,43 @@ mod tests {
         let kept = out.iter().filter(|&&d| d >= 0.0).count();
         assert_eq!(kept, 24, "exactly the U survives");
         Ok(())
+    }
+
+    /// Both cost kernels give every pixel's Hamming distances against the right pixel
+    /// x − d (stored mirrored) and the out-of-view cost beyond the image's left edge. On a
+    /// CPU without AVX-512 VPOPCNTDQ both runs take the portable kernel.
+    #[test]
+    fn cost_kernels_match_the_definition() {
+        let w = 300;
+        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state & ((1 << CENSUS_BITS) - 1)
+        };
+        let left: Vec<u64> = (0..w).map(|_| next()).collect();
+        let right: Vec<u64> = (0..w).map(|_| next()).collect();
+        let mirrored: Vec<u64> = right.iter().rev().copied().collect();
+        for kernel in [CostKernel::Portable, CostKernel::detect()] {
+            for d in [64, 128, 48] {
+                let mut out = vec![0u8; w * d];
+                match d {
+                    64 => kernel.costs_of_row(&left, &mirrored, Fixed::<64>, &mut out),
+                    128 => kernel.costs_of_row(&left, &mirrored, Fixed::<128>, &mut out),
+                    _ => kernel.costs_of_row(&left, &mirrored, Runtime(d), &mut out),
+                }
+                for x in 0..w {
+                    for k in 0..d {
+                        let want = match x.checked_sub(k) {
+                            Some(xr) => (left[x] ^ right[xr]).count_ones() as u8,
+                            None => COST_OUT_OF_VIEW,
+                        };
+                        assert_eq!(out[x * d + k], want, "{kernel:?}, D {d}, x {x}, d {k}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -436,7 +436,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         runs.push(pipeline.process(&left, &right)?.timing);
     }
     outln!(
-        "{}x{}, {} disparities, SGM paths {}, {} runs ({} threads)",
+        "{}x{}, {} disparities, SGM paths {}, costs {}, {} runs ({} threads)",
         camera.width,
         camera.height,
         config
@@ -446,6 +446,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         serde_json::to_value(config.stereo.paths)?
             .as_str()
             .unwrap_or("?"),
+        pipeline.stereo().cost_kernel(),
         runs.len(),
         rayon_threads()
     );
