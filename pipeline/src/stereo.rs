@@ -1583,6 +1583,26 @@ fn vertical_row(
 /// pixel's result, and two independent chains keep the core busy while each waits for the
 /// last.
 fn horizontal_rows(p: &SweepParams, d: impl DisparityCount, st: &mut SweepState, cost: &[u8]) {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "ssse3",
+        target_feature = "sse4.1"
+    ))]
+    if d.get() <= sse_paths::MAX_DISPARITIES {
+        let (l, r) = (&mut st.left_to_right, &mut st.right_to_left);
+        return sse_paths::horizontal_rows(p, d, cost, l, r);
+    }
+    horizontal_rows_portable(p, d, st, cost);
+}
+
+/// [`horizontal_rows`] in portable code: each step reads its previous pixel's path costs
+/// at byte offsets −1, 0, +1 from memory.
+fn horizontal_rows_portable(
+    p: &SweepParams,
+    d: impl DisparityCount,
+    st: &mut SweepState,
+    cost: &[u8],
+) {
     let (w, d) = (p.width, d.get());
     let (mut a_min, mut b_min) = (0u8, 0u8);
     for i in 0..w {
@@ -1612,6 +1632,139 @@ fn horizontal_rows(p: &SweepParams, d: impl DisparityCount, st: &mut SweepState,
         );
         std::mem::swap(&mut st.horiz, &mut st.horiz_next);
         std::mem::swap(&mut st.horiz_back, &mut st.horiz_back_next);
+    }
+}
+
+/// The horizontal paths with SSSE3/SSE4.1 (part of the x86-64-v2 baseline the workspace
+/// builds for): a pixel's path costs stay in registers for the next pixel, and the
+/// neighbours `L(d ± 1)` are byte shifts across registers (`palignr`). The portable code
+/// reads them from memory at offsets −1 and +1 right after storing them, which the CPU
+/// cannot forward from the store: every step of the chain waited for it.
+#[cfg(all(
+    target_arch = "x86_64",
+    target_feature = "ssse3",
+    target_feature = "sse4.1"
+))]
+#[allow(unsafe_code)]
+mod sse_paths {
+    use super::{DisparityCount, SweepParams};
+    use core::arch::x86_64::{
+        __m128i, _mm_add_epi8, _mm_adds_epu8, _mm_alignr_epi8, _mm_and_si128, _mm_cvtsi128_si32,
+        _mm_min_epu8, _mm_minpos_epu16, _mm_set1_epi8, _mm_set1_epi16, _mm_setzero_si128,
+        _mm_srli_epi16, _mm_sub_epi8,
+    };
+
+    /// Bytes per register.
+    const LANES: usize = 16;
+    /// Registers per path-cost vector at most.
+    const MAX_VECTORS: usize = 8;
+    /// Largest disparity range this code takes (larger ones run the portable code).
+    pub(super) const MAX_DISPARITIES: usize = LANES * MAX_VECTORS;
+
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn load(s: &[u8]) -> __m128i {
+        bytemuck::pod_read_unaligned(&s[..LANES])
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn store(s: &mut [u8], v: __m128i) {
+        s[..LANES].copy_from_slice(bytemuck::bytes_of(&v));
+    }
+
+    /// The smallest of 16 bytes.
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn min_byte(v: __m128i) -> u8 {
+        // Pairs of bytes to one 16-bit lane each, then the SSE4.1 minimum of eight lanes.
+        let pairs = _mm_and_si128(
+            _mm_min_epu8(v, _mm_srli_epi16::<8>(v)),
+            _mm_set1_epi16(0xff),
+        );
+        (_mm_cvtsi128_si32(_mm_minpos_epu16(pairs)) & 0xff) as u8
+    }
+
+    /// One path's state: its last pixel's path costs (`n` registers) and their minimum.
+    struct Path {
+        costs: [__m128i; MAX_VECTORS],
+        min: u8,
+    }
+
+    impl Path {
+        #[inline]
+        #[target_feature(enable = "sse2,ssse3,sse4.1")]
+        fn start() -> Self {
+            // A path starts from zeros (its first step returns the matching cost).
+            Self {
+                costs: [_mm_setzero_si128(); MAX_VECTORS],
+                min: 0,
+            }
+        }
+
+        /// One step (as `path_cost`, lane by lane) onto the pixel with matching costs
+        /// `cost`, written to `out`.
+        #[inline]
+        #[target_feature(enable = "sse2,ssse3,sse4.1")]
+        fn step(&mut self, n: usize, cost: &[u8], p1: u8, p2: u8, out: &mut [u8]) {
+            let sentinel = _mm_set1_epi8(-1);
+            let p1 = _mm_set1_epi8(p1 as i8);
+            let prev_min = _mm_set1_epi8(self.min as i8);
+            // No lane overflows (see `path_step`).
+            let cap = _mm_set1_epi8(self.min.wrapping_add(p2) as i8);
+            let prev = self.costs;
+            let mut mins = sentinel;
+            for k in 0..n {
+                let here = prev[k];
+                let below = if k == 0 { sentinel } else { prev[k - 1] };
+                let above = if k + 1 == n { sentinel } else { prev[k + 1] };
+                // L(d − 1) and L(d + 1): the byte shifts across the registers.
+                let lo = _mm_alignr_epi8::<15>(here, below);
+                let hi = _mm_alignr_epi8::<1>(above, here);
+                let jump = _mm_adds_epu8(_mm_min_epu8(lo, hi), p1);
+                let best = _mm_min_epu8(_mm_min_epu8(here, jump), cap);
+                let v = _mm_add_epi8(load(&cost[k * LANES..]), _mm_sub_epi8(best, prev_min));
+                store(&mut out[k * LANES..], v);
+                self.costs[k] = v;
+                mins = _mm_min_epu8(mins, v);
+            }
+            self.min = min_byte(mins);
+        }
+    }
+
+    /// Both horizontal paths of one row (see `super::horizontal_rows`).
+    #[inline(always)]
+    pub(super) fn horizontal_rows(
+        p: &SweepParams,
+        d: impl DisparityCount,
+        cost: &[u8],
+        left_to_right: &mut [u8],
+        right_to_left: &mut [u8],
+    ) {
+        // SAFETY: the one precondition of a `target_feature` function is that the CPU has
+        // the features; this module is compiled only where the build enables them for
+        // every function (x86-64-v2), so the whole program already requires them.
+        unsafe { horizontal_rows_sse(p, d, cost, left_to_right, right_to_left) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn horizontal_rows_sse(
+        p: &SweepParams,
+        d: impl DisparityCount,
+        cost: &[u8],
+        left_to_right: &mut [u8],
+        right_to_left: &mut [u8],
+    ) {
+        let (w, d) = (p.width, d.get());
+        let n = d / LANES;
+        let (mut a, mut b) = (Path::start(), Path::start());
+        for i in 0..w {
+            let (xa, xb) = (i, w - 1 - i);
+            let (ca, cb) = (xa * d..(xa + 1) * d, xb * d..(xb + 1) * d);
+            a.step(n, &cost[ca.clone()], p.p1, p.p2, &mut left_to_right[ca]);
+            b.step(n, &cost[cb.clone()], p.p1, p.p2, &mut right_to_left[cb]);
+        }
     }
 }
 
@@ -2345,6 +2498,50 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The SSE horizontal paths equal the portable ones, lane for lane, on random costs
+    /// (every cost 0..=64 as the census gives, with P1 and P2 at the extremes).
+    #[test]
+    fn horizontal_path_kernels_agree() {
+        let w = 97;
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (d, p1, p2) in [
+            (64, 7, 86),
+            (128, 1, 2),
+            (48, 30, MAX_P2 as u8),
+            (16, 5, 40),
+        ] {
+            let cost: Vec<u8> = (0..w * d).map(|_| (next() % 65) as u8).collect();
+            let p = SweepParams {
+                width: w,
+                d,
+                p1,
+                p2,
+                diagonals: false,
+                uniqueness: 10,
+                lr_max_diff: 1.0,
+                kernel: CostKernel::Portable,
+            };
+            let mut portable = SweepState::new(w, d);
+            horizontal_rows_portable(&p, Runtime(d), &mut portable, &cost);
+            let mut chosen = SweepState::new(w, d);
+            match d {
+                64 => horizontal_rows(&p, Fixed::<64>, &mut chosen, &cost),
+                128 => horizontal_rows(&p, Fixed::<128>, &mut chosen, &cost),
+                _ => horizontal_rows(&p, Runtime(d), &mut chosen, &cost),
+            }
+            assert_eq!(chosen.left_to_right, portable.left_to_right, "D {d}");
+            assert_eq!(chosen.right_to_left, portable.right_to_left, "D {d}");
+            // Not all costs the same: the paths did aggregate.
+            assert_ne!(portable.left_to_right[w * d - d..], cost[w * d - d..]);
         }
     }
 
