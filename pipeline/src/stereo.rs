@@ -256,8 +256,6 @@ struct SweepState {
     horiz_back_next: Vec<u8>,
     /// Right-image packed best cost and disparity of the row.
     right: Vec<i32>,
-    /// Left winners of the row, packed.
-    winners: Vec<i32>,
     /// Each pixel's minimum packed total cost, found by the aggregation.
     best: Vec<u16>,
     /// The path costs a path starts from: zeros, padded with [`PATH_SENTINEL`].
@@ -286,7 +284,6 @@ impl SweepState {
             horiz_back: vec![PATH_SENTINEL; d + 2],
             horiz_back_next: vec![PATH_SENTINEL; d + 2],
             right: vec![0; width],
-            winners: vec![0; width],
             best: vec![0; width],
             zero: {
                 let mut z = vec![0; d + 2];
@@ -813,7 +810,6 @@ impl StereoMatcher {
                         &fwd.total,
                         &fwd.best,
                         &mut fwd.right,
-                        &mut fwd.winners,
                         out,
                     );
                 }
@@ -831,7 +827,6 @@ impl StereoMatcher {
                         &bwd.total,
                         &bwd.best,
                         &mut bwd.right,
-                        &mut bwd.winners,
                         out,
                     );
                 }
@@ -1056,15 +1051,7 @@ fn downward_strip(
             horizontal_rows(p, d, st, &cost);
             downward_row::<true>(p, d, st, &cost, y == start);
             let out = &mut out[(y - y0) * w..(y - y0 + 1) * w];
-            select_row(
-                p,
-                d,
-                &st.total,
-                &st.best,
-                &mut st.right,
-                &mut st.winners,
-                out,
-            );
+            select_row(p, d, &st.total, &st.best, &mut st.right, out);
         }
     }
     st.cost = cost;
@@ -1534,15 +1521,7 @@ fn sweep_row(
             }
             *best = m;
         }
-        select_row(
-            p,
-            Runtime(p.d),
-            &st.total,
-            &st.best,
-            &mut st.right,
-            &mut st.winners,
-            out,
-        );
+        select_row(p, Runtime(p.d), &st.total, &st.best, &mut st.right, out);
     }
 }
 
@@ -2013,71 +1992,90 @@ fn path_step_total(
     (m, sum_and_pack([out, a, b, c], [], chunk_index, acc))
 }
 
-/// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row.
-/// `total` holds the row's packed aggregated costs ([`pack_cost`]), `pixel_min` each
-/// pixel's minimum of them (over all D; near the left edge, where only the first x + 1
-/// disparities are in view, it is found again here).
+/// Winner-take-all with uniqueness, sub-pixel parabola and left-right check for one row:
+/// [`select_pixel`] for each pixel, then [`check_row`]. `total` holds the row's packed
+/// aggregated costs ([`pack_cost`]), `pixel_min` each pixel's minimum of them (over all D;
+/// near the left edge, where only the first x + 1 disparities are in view, it is found
+/// again here).
 fn select_row(
     p: &SweepParams,
     d: impl DisparityCount,
     total: &[u16],
     pixel_min: &[u16],
     right: &mut [i32],
-    winners: &mut [i32],
     out: &mut [f32],
 ) {
-    let (d, width) = (d.get(), out.len());
-    // Winners are packed as `cost << DISPARITY_BITS | d`: one integer minimum over them
-    // finds the right image's best match. The right image's disparity comes from the left
-    // winners (as OpenCV's SGBM does): the right pixel x − d keeps the cheapest left pixel
-    // that chose it. That is O(W) per row instead of a second O(W·D) search.
+    let d = d.get();
     right.fill(i32::MAX);
-    for (x, win) in winners.iter_mut().enumerate() {
-        let reach = d.min(x + 1);
-        let s = &total[x * d..(x + 1) * d];
-        let m = if reach == d {
-            pixel_min[x]
-        } else {
-            masked_min::<true>(s, NO_DISPARITY, reach)
-        };
-        // The packed minimum gives the cost and the disparity's index within its chunk of
-        // 64; the first chunk that holds it is the disparity (the first among equal costs).
-        let within = usize::from(m) & (WTA_CHUNK - 1);
-        let bd = (within..reach)
-            .step_by(WTA_CHUNK)
-            .find(|&k| s[k] == m)
-            .unwrap_or(within);
-        let cost = i32::from(m >> WTA_INDEX_BITS);
-        let packed = (cost << DISPARITY_BITS) | bd as i32;
-        *win = packed;
-        let xr = x - bd.min(x);
-        right[xr] = right[xr].min(packed);
+    for (x, o) in out.iter_mut().enumerate() {
+        *o = select_pixel(p, d, x, &total[x * d..(x + 1) * d], pixel_min[x], right);
     }
-    let u = i32::from(p.uniqueness);
+    check_row(p, right, out);
+}
+
+/// Winner-take-all of pixel `x` from its packed aggregated costs `s`: the sub-pixel
+/// disparity, or [`INVALID_DISPARITY`] when the uniqueness test fails. Also enters the
+/// winner into `right`, the right image's best match per pixel (packed as
+/// `cost << DISPARITY_BITS | d`), for [`check_row`]: the right image's disparity comes from
+/// the left winners (as OpenCV's SGBM does): the right pixel x − d keeps the cheapest left
+/// pixel that chose it. That is O(W) per row instead of a second O(W·D) search.
+#[inline(always)]
+fn select_pixel(
+    p: &SweepParams,
+    d: usize,
+    x: usize,
+    s: &[u16],
+    pixel_min: u16,
+    right: &mut [i32],
+) -> f32 {
+    let reach = d.min(x + 1);
+    let m = if reach == d {
+        pixel_min
+    } else {
+        masked_min::<true>(s, NO_DISPARITY, reach)
+    };
+    // The packed minimum gives the cost and the disparity's index within its chunk of 64;
+    // the first chunk that holds it is the disparity (the first among equal costs).
+    let within = usize::from(m) & (WTA_CHUNK - 1);
+    let bd = (within..reach)
+        .step_by(WTA_CHUNK)
+        .find(|&k| s[k] == m)
+        .unwrap_or(within);
+    let best = i32::from(m >> WTA_INDEX_BITS);
+    let xr = x - bd.min(x);
+    right[xr] = right[xr].min((best << DISPARITY_BITS) | bd as i32);
     let cost_of = |v: u16| f32::from(v >> WTA_INDEX_BITS);
-    for (x, (o, &packed)) in out.iter_mut().zip(winners.iter()).enumerate() {
-        let reach = d.min(x + 1);
-        let s = &total[x * d..(x + 1) * d];
-        let best = packed >> DISPARITY_BITS;
-        let bd = (packed & DISPARITY_MASK) as usize;
-        let mut disp = bd as f32;
-        if bd > 0 && bd + 1 < reach {
-            let (a, b, c) = (cost_of(s[bd - 1]), cost_of(s[bd]), cost_of(s[bd + 1]));
-            let denom = a - 2.0 * b + c;
-            if denom > 0.0 {
-                disp += (a - c) / (2.0 * denom);
-            }
+    let mut disp = bd as f32;
+    if bd > 0 && bd + 1 < reach {
+        let (a, b, c) = (cost_of(s[bd - 1]), cost_of(s[bd]), cost_of(s[bd + 1]));
+        let denom = a - 2.0 * b + c;
+        if denom > 0.0 {
+            disp += (a - c) / (2.0 * denom);
         }
-        // Second best away from the winner's neighbours; a winner whose cost saturated
-        // the packed cost has no meaningful margin.
-        let second = if reach == d {
-            masked_min::<false>(s, bd, d)
-        } else {
-            masked_min::<true>(s, bd, reach)
-        };
-        let second = i32::from(second >> WTA_INDEX_BITS);
-        if best >= i32::from(WTA_MAX_COST) || second * 100 <= best * (100 + u) {
-            *o = INVALID_DISPARITY;
+    }
+    // Second best away from the winner's neighbours; a winner whose cost saturated the
+    // packed cost has no meaningful margin.
+    let second = if reach == d {
+        masked_min::<false>(s, bd, d)
+    } else {
+        masked_min::<true>(s, bd, reach)
+    };
+    let second = i32::from(second >> WTA_INDEX_BITS);
+    let u = i32::from(p.uniqueness);
+    if best >= i32::from(WTA_MAX_COST) || second * 100 <= best * (100 + u) {
+        INVALID_DISPARITY
+    } else {
+        disp
+    }
+}
+
+/// The left-right check and the border rule over a row of [`select_pixel`] results.
+#[inline(always)]
+fn check_row(p: &SweepParams, right: &[i32], out: &mut [f32]) {
+    let width = out.len();
+    for (x, o) in out.iter_mut().enumerate() {
+        let disp = *o;
+        if disp == INVALID_DISPARITY {
             continue;
         }
         // Both census windows must lie inside their images: a window clamped at the border
@@ -2091,7 +2089,9 @@ fn select_row(
             let r = right[xr as usize];
             r != i32::MAX && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
         };
-        *o = if consistent { disp } else { INVALID_DISPARITY };
+        if !consistent {
+            *o = INVALID_DISPARITY;
+        }
     }
 }
 
