@@ -1626,11 +1626,12 @@ fn horizontal_rows_portable(
 ))]
 #[allow(unsafe_code)]
 mod sse_paths {
-    use super::{DisparityCount, SweepParams};
+    use super::{DisparityCount, SweepParams, SweepState};
     use core::arch::x86_64::{
-        __m128i, _mm_add_epi8, _mm_adds_epu8, _mm_alignr_epi8, _mm_and_si128, _mm_cvtsi128_si32,
-        _mm_min_epu8, _mm_minpos_epu16, _mm_set1_epi8, _mm_set1_epi16, _mm_setzero_si128,
-        _mm_srli_epi16, _mm_sub_epi8,
+        __m128i, _mm_add_epi8, _mm_add_epi16, _mm_adds_epu8, _mm_alignr_epi8, _mm_and_si128,
+        _mm_cvtsi128_si32, _mm_maddubs_epi16, _mm_min_epu8, _mm_min_epu16, _mm_minpos_epu16,
+        _mm_or_si128, _mm_set1_epi8, _mm_set1_epi16, _mm_setzero_si128, _mm_slli_epi16,
+        _mm_srli_epi16, _mm_sub_epi8, _mm_unpackhi_epi8, _mm_unpacklo_epi8,
     };
 
     /// Bytes per register.
@@ -1711,6 +1712,112 @@ mod sse_paths {
         }
     }
 
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn load_u16(s: &[u16]) -> __m128i {
+        bytemuck::pod_read_unaligned(bytemuck::cast_slice(&s[..LANES / 2]))
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn store_u16(s: &mut [u16], v: __m128i) {
+        bytemuck::cast_slice_mut(&mut s[..LANES / 2]).copy_from_slice(bytemuck::bytes_of(&v));
+    }
+
+    /// The vertical path of one row of the three-path scheme and, with `SUM`, its sum with
+    /// both horizontal paths, packed for the winner-take-all (see `super::downward_row`).
+    #[inline(always)]
+    pub(super) fn downward_row<const SUM: bool>(
+        p: &SweepParams,
+        d: impl DisparityCount,
+        st: &mut SweepState,
+        cost: &[u8],
+        first_row: bool,
+    ) {
+        // SAFETY: as in `horizontal_rows`.
+        unsafe { downward_row_sse::<SUM>(p, d, st, cost, first_row) }
+    }
+
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn downward_row_sse<const SUM: bool>(
+        p: &SweepParams,
+        d: impl DisparityCount,
+        st: &mut SweepState,
+        cost: &[u8],
+        first_row: bool,
+    ) {
+        let (w, d) = (p.width, d.get());
+        let (dp, n) = (d + 2, d / LANES);
+        let (p1, ones, zero) = (
+            _mm_set1_epi8(p.p1 as i8),
+            _mm_set1_epi8(1),
+            _mm_setzero_si128(),
+        );
+        let (prev, prev_mins) = (&st.prev[0], &st.prev_min[0]);
+        let (cur, cur_mins) = (&mut st.cur[0], &mut st.cur_min[0]);
+        let chunk_index = &st.chunk_index[..d];
+        for x in 0..w {
+            let (pv, m) = if first_row {
+                (&st.zero[..], 0)
+            } else {
+                (&prev[x * dp..(x + 1) * dp], prev_mins[x])
+            };
+            let prev_min = _mm_set1_epi8(m as i8);
+            // No lane overflows (see `path_step`).
+            let cap = _mm_set1_epi8(m.wrapping_add(p.p2) as i8);
+            let cells = x * d..(x + 1) * d;
+            let c = &cost[cells.clone()];
+            let out = &mut cur[x * dp + 1..x * dp + 1 + d];
+            let (ha, hb) = (
+                &st.left_to_right[cells.clone()],
+                &st.right_to_left[cells.clone()],
+            );
+            let total = &mut st.total[cells];
+            let mut mins = _mm_set1_epi8(-1);
+            let mut sum_mins = _mm_set1_epi16(-1);
+            for k in 0..n {
+                let o = k * LANES;
+                let (lo, here, hi) = (load(&pv[o..]), load(&pv[o + 1..]), load(&pv[o + 2..]));
+                let jump = _mm_adds_epu8(_mm_min_epu8(lo, hi), p1);
+                let best = _mm_min_epu8(_mm_min_epu8(here, jump), cap);
+                let v = _mm_add_epi8(load(&c[o..]), _mm_sub_epi8(best, prev_min));
+                store(&mut out[o..], v);
+                mins = _mm_min_epu8(mins, v);
+                if SUM {
+                    // The three paths' sum in 16-bit lanes: the horizontal pair by a
+                    // multiply-add of interleaved bytes with ones, plus the vertical one.
+                    // Each path is ≤ 255, so the sum (≤ 765) needs no clamp to
+                    // `WTA_MAX_COST` (1023) before `pack_cost`'s shift.
+                    let (a, b) = (load(&ha[o..]), load(&hb[o..]));
+                    let sum_lo = _mm_add_epi16(
+                        _mm_maddubs_epi16(_mm_unpacklo_epi8(a, b), ones),
+                        _mm_unpacklo_epi8(v, zero),
+                    );
+                    let sum_hi = _mm_add_epi16(
+                        _mm_maddubs_epi16(_mm_unpackhi_epi8(a, b), ones),
+                        _mm_unpackhi_epi8(v, zero),
+                    );
+                    let packed_lo =
+                        _mm_or_si128(_mm_slli_epi16::<6>(sum_lo), load_u16(&chunk_index[o..]));
+                    let packed_hi = _mm_or_si128(
+                        _mm_slli_epi16::<6>(sum_hi),
+                        load_u16(&chunk_index[o + LANES / 2..]),
+                    );
+                    store_u16(&mut total[o..], packed_lo);
+                    store_u16(&mut total[o + LANES / 2..], packed_hi);
+                    sum_mins = _mm_min_epu16(sum_mins, _mm_min_epu16(packed_lo, packed_hi));
+                }
+            }
+            cur_mins[x] = min_byte(mins);
+            if SUM {
+                st.best[x] = (_mm_cvtsi128_si32(_mm_minpos_epu16(sum_mins)) & 0xffff) as u16;
+            }
+        }
+        std::mem::swap(&mut st.prev[0], &mut st.cur[0]);
+        std::mem::swap(&mut st.prev_min[0], &mut st.cur_min[0]);
+    }
+
     /// Both horizontal paths of one row (see `super::horizontal_rows`).
     #[inline(always)]
     pub(super) fn horizontal_rows(
@@ -1785,7 +1892,27 @@ fn total_row(p: &SweepParams, st: &mut SweepState, cost: &[u8], first_row: bool,
 /// start from zeros on `first_row` and at the image's sides. With `SUM`, they are summed
 /// with both horizontal paths ([`horizontal_rows`]) into `st.total`, each pixel's minimum
 /// into `st.best`; without (the warm-up rows above a strip) they are only advanced.
+#[inline(always)]
 fn downward_row<const SUM: bool>(
+    p: &SweepParams,
+    d: impl DisparityCount,
+    st: &mut SweepState,
+    cost: &[u8],
+    first_row: bool,
+) {
+    #[cfg(all(
+        target_arch = "x86_64",
+        target_feature = "ssse3",
+        target_feature = "sse4.1"
+    ))]
+    if !p.diagonals && d.get() <= sse_paths::MAX_DISPARITIES {
+        return sse_paths::downward_row::<SUM>(p, d, st, cost, first_row);
+    }
+    downward_row_portable::<SUM>(p, d, st, cost, first_row);
+}
+
+/// [`downward_row`] in portable code.
+fn downward_row_portable<const SUM: bool>(
     p: &SweepParams,
     d: impl DisparityCount,
     st: &mut SweepState,
@@ -2542,6 +2669,59 @@ mod tests {
             assert_eq!(chosen.right_to_left, portable.right_to_left, "D {d}");
             // Not all costs the same: the paths did aggregate.
             assert_ne!(portable.left_to_right[w * d - d..], cost[w * d - d..]);
+        }
+    }
+
+    /// The SSE downward path with its packed sums equals the portable one over a few rows
+    /// (the first from zeros), with and without the sum.
+    #[test]
+    fn downward_path_kernels_agree() {
+        let w = 61;
+        let mut state = 0x6a09_e667_f3bc_c909_u64;
+        let mut next = move |below: u64| {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state % below) as u8
+        };
+        for (d, p1, p2) in [(64, 7, 86), (128, 1, 2), (48, 30, MAX_P2 as u8)] {
+            let p = SweepParams {
+                width: w,
+                d,
+                p1,
+                p2,
+                diagonals: false,
+                uniqueness: 10,
+                lr_max_diff: 1.0,
+                kernel: CostKernel::Portable,
+            };
+            let (mut portable, mut chosen) = (SweepState::new(w, d), SweepState::new(w, d));
+            for row in 0..4 {
+                let cost: Vec<u8> = (0..w * d).map(|_| next(65)).collect();
+                let path_max = 65 + u64::from(p2);
+                let l2r: Vec<u8> = (0..w * d).map(|_| next(path_max)).collect();
+                let r2l: Vec<u8> = (0..w * d).map(|_| next(path_max)).collect();
+                for st in [&mut portable, &mut chosen] {
+                    st.left_to_right.clone_from(&l2r);
+                    st.right_to_left.clone_from(&r2l);
+                }
+                let first = row == 0;
+                if row == 2 {
+                    downward_row_portable::<false>(&p, Runtime(d), &mut portable, &cost, first);
+                    downward_row::<false>(&p, Runtime(d), &mut chosen, &cost, first);
+                } else {
+                    downward_row_portable::<true>(&p, Runtime(d), &mut portable, &cost, first);
+                    match d {
+                        64 => downward_row::<true>(&p, Fixed::<64>, &mut chosen, &cost, first),
+                        128 => downward_row::<true>(&p, Fixed::<128>, &mut chosen, &cost, first),
+                        _ => downward_row::<true>(&p, Runtime(d), &mut chosen, &cost, first),
+                    }
+                    assert_eq!(chosen.total, portable.total, "D {d}, row {row}");
+                    assert_eq!(chosen.best, portable.best, "D {d}, row {row}");
+                }
+                assert_eq!(chosen.prev[0], portable.prev[0], "D {d}, row {row}");
+                assert_eq!(chosen.prev_min[0], portable.prev_min[0], "D {d}, row {row}");
+            }
         }
     }
 
