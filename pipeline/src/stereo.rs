@@ -258,6 +258,9 @@ struct SweepState {
     right: Vec<i32>,
     /// Each pixel's minimum packed total cost, found by the aggregation.
     best: Vec<u16>,
+    /// 3 × D lanes, all zero but D − 1, D, D + 1 (all ones): the slice from D − d masks the
+    /// disparities d − 1 ..= d + 1 of a pixel's costs (see `select_pixel`).
+    neighbour_mask: Vec<u16>,
     /// The path costs a path starts from: zeros, padded with [`PATH_SENTINEL`].
     zero: Vec<u8>,
     /// With the one-pass schemes: the row's matching costs, W × D.
@@ -285,6 +288,15 @@ impl SweepState {
             horiz_back_next: vec![PATH_SENTINEL; d + 2],
             right: vec![0; width],
             best: vec![0; width],
+            neighbour_mask: (0..3 * d)
+                .map(|k| {
+                    if k + 1 >= d && k <= d + 1 {
+                        u16::MAX
+                    } else {
+                        0
+                    }
+                })
+                .collect(),
             zero: {
                 let mut z = vec![0; d + 2];
                 z[0] = PATH_SENTINEL;
@@ -808,7 +820,7 @@ impl StereoMatcher {
                         &params,
                         Runtime(d),
                         &fwd.total,
-                        &fwd.best,
+                        (&fwd.best, &fwd.neighbour_mask),
                         &mut fwd.right,
                         out,
                     );
@@ -825,7 +837,7 @@ impl StereoMatcher {
                         &params,
                         Runtime(d),
                         &bwd.total,
-                        &bwd.best,
+                        (&bwd.best, &bwd.neighbour_mask),
                         &mut bwd.right,
                         out,
                     );
@@ -1051,7 +1063,14 @@ fn downward_strip(
             horizontal_rows(p, d, st, &cost);
             downward_row::<true>(p, d, st, &cost, y == start);
             let out = &mut out[(y - y0) * w..(y - y0 + 1) * w];
-            select_row(p, d, &st.total, &st.best, &mut st.right, out);
+            select_row(
+                p,
+                d,
+                &st.total,
+                (&st.best, &st.neighbour_mask),
+                &mut st.right,
+                out,
+            );
         }
     }
     st.cost = cost;
@@ -1521,7 +1540,14 @@ fn sweep_row(
             }
             *best = m;
         }
-        select_row(p, Runtime(p.d), &st.total, &st.best, &mut st.right, out);
+        select_row(
+            p,
+            Runtime(p.d),
+            &st.total,
+            (&st.best, &st.neighbour_mask),
+            &mut st.right,
+            out,
+        );
     }
 }
 
@@ -2128,14 +2154,15 @@ fn select_row(
     p: &SweepParams,
     d: impl DisparityCount,
     total: &[u16],
-    pixel_min: &[u16],
+    (pixel_min, neighbour_mask): (&[u16], &[u16]),
     right: &mut [i32],
     out: &mut [f32],
 ) {
     let d = d.get();
     right.fill(i32::MAX);
     for (x, o) in out.iter_mut().enumerate() {
-        *o = select_pixel(p, d, x, &total[x * d..(x + 1) * d], pixel_min[x], right);
+        let s = &total[x * d..(x + 1) * d];
+        *o = select_pixel(p, d, x, s, pixel_min[x], neighbour_mask, right);
     }
     check_row(p, right, out);
 }
@@ -2153,13 +2180,14 @@ fn select_pixel(
     x: usize,
     s: &[u16],
     pixel_min: u16,
+    neighbour_mask: &[u16],
     right: &mut [i32],
 ) -> f32 {
     let reach = d.min(x + 1);
     let m = if reach == d {
         pixel_min
     } else {
-        masked_min::<true>(s, NO_DISPARITY, reach)
+        masked_min(s, NO_DISPARITY, reach)
     };
     // The packed minimum gives the cost and the disparity's index within its chunk of 64;
     // the first chunk that holds it is the disparity (the first among equal costs).
@@ -2183,9 +2211,14 @@ fn select_pixel(
     // Second best away from the winner's neighbours; a winner whose cost saturated the
     // packed cost has no meaningful margin.
     let second = if reach == d {
-        masked_min::<false>(s, bd, d)
+        // Each cost or'ed with the mask's lane: all ones on the winner's neighbours, which
+        // then never win (a shifted constant row: cheaper than masking by index).
+        let mask = &neighbour_mask[d - bd..2 * d - bd];
+        s.iter()
+            .zip(mask)
+            .fold(u16::MAX, |m, (&c, &k)| m.min(c | k))
     } else {
-        masked_min::<true>(s, bd, reach)
+        masked_min(s, bd, reach)
     };
     let second = i32::from(second >> WTA_INDEX_BITS);
     let u = i32::from(p.uniqueness);
@@ -2244,11 +2277,11 @@ fn pack_cost(sum: i16, chunk_index: u16) -> u16 {
     ((sum as u16).min(WTA_MAX_COST) << WTA_INDEX_BITS) | chunk_index
 }
 
-/// Minimum of a pixel's packed costs `s` (D of them, a multiple of 16) away from disparity
-/// `skip` and its neighbours, and with `EDGE` among the first `reach` only (`u16::MAX` when
-/// nothing is left).
+/// Minimum of a pixel's packed costs `s` (D of them, a multiple of 16) among the first
+/// `reach` (the disparities in view near the left edge) away from disparity `skip` and
+/// its neighbours (`u16::MAX` when nothing is left).
 #[inline(always)]
-fn masked_min<const EDGE: bool>(s: &[u16], skip: usize, reach: usize) -> u16 {
+fn masked_min(s: &[u16], skip: usize, reach: usize) -> u16 {
     // Disparities skip − 1 ..= skip + 1 are left out: `k − lo ≤ span` (wrapping) marks
     // them; an all-ones mask turns a cost into u16::MAX, which never wins.
     let (lo, span) = if skip == NO_DISPARITY {
@@ -2263,10 +2296,7 @@ fn masked_min<const EDGE: bool>(s: &[u16], skip: usize, reach: usize) -> u16 {
     let mut k: [u16; LANES] = std::array::from_fn(|j| j as u16);
     for lanes in s.chunks_exact(LANES) {
         for j in 0..LANES {
-            let mut out = u16::from(k[j].wrapping_sub(lo) <= span);
-            if EDGE {
-                out |= u16::from(k[j] >= reach);
-            }
+            let out = u16::from(k[j].wrapping_sub(lo) <= span) | u16::from(k[j] >= reach);
             m[j] = m[j].min(lanes[j] | out.wrapping_neg());
             k[j] += LANES as u16;
         }
