@@ -20,9 +20,12 @@
 //! itself. The kernels are compiled for the common disparity ranges as constants
 //! (`DisparityCount`). The winner-take-all packs each aggregated cost with its
 //! disparity's index into one `u16` (`pack_cost`), so one unsigned minimum finds both.
-//! On a CPU with AVX-512 VPOPCNTDQ the matching costs run in code compiled for it
-//! (`CostKernel`, chosen at run time: eight Hamming distances an instruction instead of
-//! one); the output is the same bit for bit.
+//! On a CPU with AVX-512 VPOPCNTDQ the census and the matching costs run in code compiled
+//! for it (`CostKernel`, chosen at run time: eight Hamming distances an instruction instead
+//! of one). On x86-64 the horizontal paths and the three-path scheme's downward path with
+//! its sums are written with SSSE3/SSE4.1 intrinsics (`sse_paths`: path costs kept in
+//! registers, neighbours by byte shifts). The output is the same bit for bit either way
+//! (the tests compare each kernel with the portable code).
 //!
 //! Speed, two-pass schemes (four and eight paths): the forward paths (top-left to
 //! bottom-right) and the backward paths run on two threads over a stored cost volume.
@@ -529,10 +532,11 @@ impl StereoMatcher {
                 }
             }
             let out = [&mut self.census_left, &mut self.census_right];
-            census_pair([l8, r8], w, h, &mut self.census_words8, out);
+            census_pair(self.kernel, [l8, r8], w, h, &mut self.census_words8, out);
         } else {
             let out = [&mut self.census_left, &mut self.census_right];
             census_pair(
+                self.kernel,
                 [left.pixels(), right.pixels()],
                 w,
                 h,
@@ -1083,9 +1087,9 @@ const STRIP_ROWS: usize = 256;
 /// tenth of a stripe and the window).
 const STRIP_WARM_UP_ROWS: usize = 32;
 
-/// How the matching costs are computed: the Hamming distances are a third of the one-pass
-/// aggregation's time with one scalar `popcnt` per cost; AVX-512's `vpopcntq` counts eight
-/// at once.
+/// How the census and the matching costs are computed: the Hamming distances are a third
+/// of the one-pass aggregation's time with one scalar `popcnt` per cost; AVX-512's
+/// `vpopcntq` counts eight at once, and the census's row loops run 64 pixels wide.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum CostKernel {
     /// Portable code (x86-64-v2: one `popcnt` per cost).
@@ -1099,7 +1103,7 @@ impl CostKernel {
     /// The fastest kernel this CPU runs.
     fn detect() -> Self {
         #[cfg(target_arch = "x86_64")]
-        if avx512_popcount::available() {
+        if avx512::available() {
             return Self::Avx512;
         }
         Self::Portable
@@ -1113,24 +1117,42 @@ impl CostKernel {
         }
     }
 
+    /// One row of the census transform (see [`census_row`]).
+    #[inline(always)]
+    fn census_row<P: CensusPixel>(
+        self,
+        img: &[P],
+        w: usize,
+        h: usize,
+        y: usize,
+        words: &mut [P::Word],
+        row: &mut [u64],
+    ) {
+        match self {
+            Self::Portable => census_row(img, w, h, y, words, row),
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx512 => avx512::census_row(img, w, h, y, words, row),
+        }
+    }
+
     /// The matching costs of one row (see [`costs_of_row`]).
     #[inline(always)]
     fn costs_of_row(self, left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
         match self {
             Self::Portable => costs_of_row(left, right, d, out),
             #[cfg(target_arch = "x86_64")]
-            Self::Avx512 => avx512_popcount::costs_of_row(left, right, d, out),
+            Self::Avx512 => avx512::costs_of_row(left, right, d, out),
         }
     }
 }
 
-/// The cost kernel compiled for AVX-512 with VPOPCNTDQ (Ice Lake, Sapphire Rapids, Zen 4
-/// and later): the plain loop of [`costs_of_row`], which the compiler then vectorises with
-/// `vpopcntq`, eight costs an instruction.
+/// The census and cost kernels compiled for AVX-512 with VPOPCNTDQ (Ice Lake, Sapphire
+/// Rapids, Zen 4 and later): the plain loops of [`census_row`] and [`costs_of_row`], which
+/// the compiler then vectorises 512 bits wide, the costs with `vpopcntq`.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
-mod avx512_popcount {
-    use super::DisparityCount;
+mod avx512 {
+    use super::{CensusPixel, DisparityCount};
 
     /// Whether this CPU has the features [`costs_of_row`] is compiled for.
     pub(super) fn available() -> bool {
@@ -1152,6 +1174,32 @@ mod avx512_popcount {
         // SAFETY: the one precondition of a `target_feature` function is that the CPU has
         // the features; `CostKernel::Avx512` exists only after `available()` said so.
         unsafe { costs_of_row_avx512(left, right, d, out) }
+    }
+
+    /// [`super::census_row`] on a CPU with the features of [`available`].
+    #[inline(always)]
+    pub(super) fn census_row<P: CensusPixel>(
+        img: &[P],
+        w: usize,
+        h: usize,
+        y: usize,
+        words: &mut [P::Word],
+        row: &mut [u64],
+    ) {
+        // SAFETY: as in `costs_of_row`.
+        unsafe { census_row_avx512(img, w, h, y, words, row) }
+    }
+
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq")]
+    fn census_row_avx512<P: CensusPixel>(
+        img: &[P],
+        w: usize,
+        h: usize,
+        y: usize,
+        words: &mut [P::Word],
+        row: &mut [u64],
+    ) {
+        super::census_row(img, w, h, y, words, row);
     }
 
     #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq")]
@@ -1212,6 +1260,7 @@ trait CensusPixel: Copy + PartialOrd + Send + Sync {
 impl CensusPixel for u16 {
     type Word = u16;
     const WORD_BITS: usize = 16;
+    #[inline(always)]
     fn combine(planes: &[u16], stride: usize, out: &mut [u64]) {
         // Four planes zipped into one: the compiler widens and merges them in vector
         // registers (indexing four planes per pixel stays scalar).
@@ -1226,6 +1275,7 @@ impl CensusPixel for u16 {
 impl CensusPixel for u8 {
     type Word = u8;
     const WORD_BITS: usize = 8;
+    #[inline(always)]
     fn combine(planes: &[u8], stride: usize, out: &mut [u64]) {
         let n = out.len();
         let p = |g: usize| &planes[g * stride..g * stride + n];
@@ -1241,6 +1291,7 @@ impl CensusPixel for u8 {
 /// comparison words of one row per band of [`CENSUS_BAND_ROWS`] rows. With `mirror`, each
 /// output row is stored right to left.
 fn census_transform<P: CensusPixel>(
+    kernel: CostKernel,
     img: &[P],
     w: usize,
     h: usize,
@@ -1255,7 +1306,7 @@ fn census_transform<P: CensusPixel>(
         .enumerate()
         .for_each(|(band, (rows_out, words))| {
             for (k, row) in rows_out.chunks_exact_mut(w).enumerate() {
-                census_row(img, w, h, band * CENSUS_BAND_ROWS + k, words, row);
+                kernel.census_row(img, w, h, band * CENSUS_BAND_ROWS + k, words, row);
                 if mirror {
                     row.reverse();
                 }
@@ -1265,6 +1316,7 @@ fn census_transform<P: CensusPixel>(
 
 /// The census of both images at once, the right one mirrored (see [`costs_of_row`]).
 fn census_pair<P: CensusPixel>(
+    kernel: CostKernel,
     [left, right]: [&[P]; 2],
     w: usize,
     h: usize,
@@ -1272,12 +1324,13 @@ fn census_pair<P: CensusPixel>(
     [out_left, out_right]: [&mut Vec<u64>; 2],
 ) {
     rayon::join(
-        || census_transform(left, w, h, false, words_left, out_left),
-        || census_transform(right, w, h, true, words_right, out_right),
+        || census_transform(kernel, left, w, h, false, words_left, out_left),
+        || census_transform(kernel, right, w, h, true, words_right, out_right),
     );
 }
 
 /// One row of [`census_transform`].
+#[inline(always)]
 fn census_row<P: CensusPixel>(
     img: &[P],
     w: usize,
@@ -2768,8 +2821,14 @@ mod tests {
         let bands = h.div_ceil(CENSUS_BAND_ROWS);
         let mut words8 = vec![0u8; bands * <u8 as CensusPixel>::GROUPS * w];
         let mut words16 = vec![0u16; bands * <u16 as CensusPixel>::GROUPS * w];
-        census_transform(&img8, w, h, false, &mut words8, &mut sig8);
-        census_transform(&img16, w, h, false, &mut words16, &mut sig16);
+        // The 8-bit census in the kernel this CPU runs, the 16-bit one in both.
+        let kernel = CostKernel::detect();
+        census_transform(kernel, &img8, w, h, false, &mut words8, &mut sig8);
+        census_transform(kernel, &img16, w, h, false, &mut words16, &mut sig16);
+        let mut portable16 = vec![0u64; w * h];
+        let portable = CostKernel::Portable;
+        census_transform(portable, &img16, w, h, false, &mut words16, &mut portable16);
+        assert_eq!(sig16, portable16);
         let mut differing = 0;
         for i in 0..w * h {
             assert_eq!(sig8[i].count_ones(), sig16[i].count_ones(), "pixel {i}");
