@@ -138,7 +138,7 @@ pub fn encode_odometry(stamp_s: f64, x: f64, y: f64, yaw: f64, v: f64, w: f64) -
     let mut b = CDR_LE.to_vec();
     // Alignment counts from the end of the encapsulation header.
     let pad = |b: &mut Vec<u8>, n: usize| {
-        while (b.len() - CDR_LE.len()) % n != 0 {
+        while !(b.len() - CDR_LE.len()).is_multiple_of(n) {
             b.push(0);
         }
     };

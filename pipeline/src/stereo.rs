@@ -377,7 +377,7 @@ impl StereoMatcher {
             });
         }
         if config.max_disparity == 0
-            || config.max_disparity % 16 != 0
+            || !config.max_disparity.is_multiple_of(16)
             || config.max_disparity >= width
             || config.max_disparity > 1 << DISPARITY_BITS
         {
@@ -1153,6 +1153,10 @@ impl CostKernel {
 #[allow(unsafe_code)]
 mod avx512 {
     use super::{CensusPixel, DisparityCount};
+    use core::arch::x86_64::{
+        __m512i, _mm512_or_si512, _mm512_permutexvar_epi8, _mm512_popcnt_epi64, _mm512_set1_epi64,
+        _mm512_slli_epi64, _mm512_xor_si512,
+    };
 
     /// Whether this CPU has the features [`costs_of_row`] is compiled for.
     pub(super) fn available() -> bool {
@@ -1160,6 +1164,7 @@ mod avx512 {
             && std::arch::is_x86_feature_detected!("avx512bw")
             && std::arch::is_x86_feature_detected!("avx512vl")
             && std::arch::is_x86_feature_detected!("avx512vpopcntdq")
+            && std::arch::is_x86_feature_detected!("avx512vbmi")
     }
 
     /// [`super::costs_of_row`] on a CPU with the features of [`available`]. Only
@@ -1190,7 +1195,7 @@ mod avx512 {
         unsafe { census_row_avx512(img, w, h, y, words, row) }
     }
 
-    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq")]
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx512vbmi")]
     fn census_row_avx512<P: CensusPixel>(
         img: &[P],
         w: usize,
@@ -1202,9 +1207,44 @@ mod avx512 {
         super::census_row(img, w, h, y, words, row);
     }
 
-    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq")]
+    /// Disparities per 512-bit register of costs.
+    const GROUP: usize = 64;
+
+    /// The costs of 64 disparities at a time: eight registers of eight Hamming distances
+    /// (`vpopcntq`) merged into one by shifts (disparity 8k + j lands in byte 8j + k), put
+    /// in order by one byte permutation and stored at once. Storing the eight registers'
+    /// low bytes one by one (`vpmovqb`, what the compiler makes of the plain loop) took
+    /// twice as long.
+    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx512vbmi")]
     fn costs_of_row_avx512(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
-        super::costs_of_row(left, right, d, out);
+        let (w, d) = (left.len(), d.get());
+        let groups = d / GROUP;
+        let order: [u8; GROUP] = std::array::from_fn(|q| (8 * (q % 8) + q / 8) as u8);
+        let order: __m512i = bytemuck::cast(order);
+        let load =
+            |s: &[u64]| -> __m512i { bytemuck::pod_read_unaligned(bytemuck::cast_slice(&s[..8])) };
+        for (x, px) in out.chunks_exact_mut(d).enumerate() {
+            let k0 = w - 1 - x;
+            if x + 1 < d {
+                super::costs_near_left_edge(left[x], &right[k0..k0 + x + 1], px);
+                continue;
+            }
+            let l = _mm512_set1_epi64(left[x] as i64);
+            let right = &right[k0..k0 + d];
+            for g in 0..groups {
+                let r = &right[g * GROUP..(g + 1) * GROUP];
+                let mut merged = _mm512_popcnt_epi64(_mm512_xor_si512(load(&r[56..]), l));
+                for k in (0..7).rev() {
+                    let v = _mm512_popcnt_epi64(_mm512_xor_si512(load(&r[8 * k..]), l));
+                    merged = _mm512_or_si512(_mm512_slli_epi64::<8>(merged), v);
+                }
+                let costs = _mm512_permutexvar_epi8(order, merged);
+                px[g * GROUP..(g + 1) * GROUP].copy_from_slice(bytemuck::bytes_of(&costs));
+            }
+            // The rest of a range that is not a multiple of 64 (16, 32 or 48).
+            let done = groups * GROUP;
+            super::hamming_distances(left[x], &right[done..], &mut px[done..]);
+        }
     }
 }
 
@@ -1216,21 +1256,31 @@ fn costs_of_row(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [
     // The right census row is stored mirrored: right pixel x − d sits at w − 1 − x + d, so
     // the disparity loop reads forwards and vectorises.
     for (x, px) in out.chunks_exact_mut(d).enumerate() {
-        let lx = left[x];
         let k0 = w - 1 - x;
         if x + 1 >= d {
             // Every disparity in view: a loop of the kernel's fixed length.
-            for (c, &rv) in px.iter_mut().zip(&right[k0..k0 + d]) {
-                *c = (lx ^ rv).count_ones() as u8;
-            }
-            continue;
+            hamming_distances(left[x], &right[k0..k0 + d], px);
+        } else {
+            costs_near_left_edge(left[x], &right[k0..k0 + x + 1], px);
         }
-        let reach = x + 1;
-        for (c, &rv) in px[..reach].iter_mut().zip(&right[k0..k0 + reach]) {
-            *c = (lx ^ rv).count_ones() as u8;
-        }
-        px[reach..].fill(COST_OUT_OF_VIEW);
     }
+}
+
+/// `out[k] = popcount(left ^ right[k])`, over `out.len()` signatures.
+#[inline(always)]
+fn hamming_distances(left: u64, right: &[u64], out: &mut [u8]) {
+    for (c, &r) in out.iter_mut().zip(right) {
+        *c = (left ^ r).count_ones() as u8;
+    }
+}
+
+/// The costs of a pixel that sees only `right.len()` disparities (the rest are beyond the
+/// right image's left edge: [`COST_OUT_OF_VIEW`]).
+#[inline(always)]
+fn costs_near_left_edge(left: u64, right: &[u64], out: &mut [u8]) {
+    let reach = right.len();
+    hamming_distances(left, right, &mut out[..reach]);
+    out[reach..].fill(COST_OUT_OF_VIEW);
 }
 
 /// Rows per band of the census transform (each band reuses one row of words).
@@ -2691,7 +2741,8 @@ mod tests {
         let right: Vec<u64> = (0..w).map(|_| next()).collect();
         let mirrored: Vec<u64> = right.iter().rev().copied().collect();
         for kernel in [CostKernel::Portable, CostKernel::detect()] {
-            for d in [64, 128, 48] {
+            // Whole registers of 64 (64, 128), a remainder (80), none whole (48).
+            for d in [64, 128, 80, 48] {
                 let mut out = vec![0u8; w * d];
                 match d {
                     64 => kernel.costs_of_row(&left, &mirrored, Fixed::<64>, &mut out),

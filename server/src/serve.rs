@@ -185,10 +185,10 @@ pub async fn run(
     let finish = async {
         let _ = grpc_task.await;
         let _ = http_task.await;
-        if let Some(t) = zenoh_task {
-            if let Ok(Err(e)) = t.await {
-                eprintln!("stereonav serve: zenoh: {e:#}");
-            }
+        if let Some(t) = zenoh_task
+            && let Ok(Err(e)) = t.await
+        {
+            eprintln!("stereonav serve: zenoh: {e:#}");
         }
     };
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
