@@ -2724,19 +2724,38 @@ mod tests {
         Ok(())
     }
 
+    /// A xorshift64 sequence from `seed` (test data without a dependency).
+    fn xorshift(mut state: u64) -> impl FnMut() -> u64 {
+        move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        }
+    }
+
+    /// Path parameters of a three-path row of `w` pixels, `d` disparities.
+    fn row_params(w: usize, d: usize, p1: u8, p2: u8) -> SweepParams {
+        SweepParams {
+            width: w,
+            d,
+            p1,
+            p2,
+            diagonals: false,
+            uniqueness: 10,
+            lr_max_diff: 1.0,
+            kernel: CostKernel::Portable,
+        }
+    }
+
     /// Both cost kernels give every pixel's Hamming distances against the right pixel
     /// x − d (stored mirrored) and the out-of-view cost beyond the image's left edge. On a
     /// CPU without AVX-512 VPOPCNTDQ both runs take the portable kernel.
     #[test]
     fn cost_kernels_match_the_definition() {
         let w = 300;
-        let mut state = 0x9e37_79b9_7f4a_7c15_u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state & ((1 << CENSUS_BITS) - 1)
-        };
+        let mut random = xorshift(0x9e37_79b9_7f4a_7c15);
+        let mut next = move || random() & ((1 << CENSUS_BITS) - 1);
         let left: Vec<u64> = (0..w).map(|_| next()).collect();
         let right: Vec<u64> = (0..w).map(|_| next()).collect();
         let mirrored: Vec<u64> = right.iter().rev().copied().collect();
@@ -2767,13 +2786,7 @@ mod tests {
     #[test]
     fn horizontal_path_kernels_agree() {
         let w = 97;
-        let mut state = 0x2545_f491_4f6c_dd1d_u64;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            state
-        };
+        let mut next = xorshift(0x2545_f491_4f6c_dd1d);
         for (d, p1, p2) in [
             (64, 7, 86),
             (128, 1, 2),
@@ -2781,16 +2794,7 @@ mod tests {
             (16, 5, 40),
         ] {
             let cost: Vec<u8> = (0..w * d).map(|_| (next() % 65) as u8).collect();
-            let p = SweepParams {
-                width: w,
-                d,
-                p1,
-                p2,
-                diagonals: false,
-                uniqueness: 10,
-                lr_max_diff: 1.0,
-                kernel: CostKernel::Portable,
-            };
+            let p = row_params(w, d, p1, p2);
             let mut portable = SweepState::new(w, d);
             horizontal_rows_portable(&p, Runtime(d), &mut portable, &cost);
             let mut chosen = SweepState::new(w, d);
@@ -2811,24 +2815,10 @@ mod tests {
     #[test]
     fn downward_path_kernels_agree() {
         let w = 61;
-        let mut state = 0x6a09_e667_f3bc_c909_u64;
-        let mut next = move |below: u64| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state % below) as u8
-        };
+        let mut random = xorshift(0x6a09_e667_f3bc_c909);
+        let mut next = move |below: u64| (random() % below) as u8;
         for (d, p1, p2) in [(64, 7, 86), (128, 1, 2), (48, 30, MAX_P2 as u8)] {
-            let p = SweepParams {
-                width: w,
-                d,
-                p1,
-                p2,
-                diagonals: false,
-                uniqueness: 10,
-                lr_max_diff: 1.0,
-                kernel: CostKernel::Portable,
-            };
+            let p = row_params(w, d, p1, p2);
             let (mut portable, mut chosen) = (SweepState::new(w, d), SweepState::new(w, d));
             for row in 0..4 {
                 let cost: Vec<u8> = (0..w * d).map(|_| next(65)).collect();
