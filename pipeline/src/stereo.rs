@@ -270,20 +270,53 @@ struct SweepState {
     cost: Vec<u8>,
 }
 
+/// Which of a [`SweepState`]'s buffers beyond the common ones a scheme uses (the others
+/// stay empty).
+#[derive(Debug, Clone, Copy)]
+struct SweepBuffers {
+    /// The two diagonal paths' row buffers (five and eight paths).
+    diagonals: bool,
+    /// The `i16` sums of a two-pass sweep.
+    sums: bool,
+    /// One row of matching costs (the one-pass schemes compute each row's costs).
+    row_costs: bool,
+}
+
 impl SweepState {
-    fn new(width: usize, d: usize) -> Self {
+    /// A state the configured scheme never runs: no row buffers.
+    fn unused() -> Self {
+        let none = SweepBuffers {
+            diagonals: false,
+            sums: false,
+            row_costs: false,
+        };
+        Self::new(0, 0, none)
+    }
+
+    fn new(width: usize, d: usize, buffers: SweepBuffers) -> Self {
         // Path-cost vectors are padded by one sentinel on each side (see `path_step`).
-        let padded = || vec![PATH_SENTINEL; width * (d + 2)];
-        let mins = || vec![0u8; width];
+        let padded = |used: bool| {
+            if used {
+                vec![PATH_SENTINEL; width * (d + 2)]
+            } else {
+                Vec::new()
+            }
+        };
+        let mins = |used: bool| if used { vec![0u8; width] } else { Vec::new() };
+        let (all, diagonals) = (true, buffers.diagonals);
         Self {
-            prev: [padded(), padded(), padded()],
-            cur: [padded(), padded(), padded()],
-            prev_min: [mins(), mins(), mins()],
-            cur_min: [mins(), mins(), mins()],
+            prev: [padded(all), padded(diagonals), padded(diagonals)],
+            cur: [padded(all), padded(diagonals), padded(diagonals)],
+            prev_min: [mins(all), mins(diagonals), mins(diagonals)],
+            cur_min: [mins(all), mins(diagonals), mins(diagonals)],
             horiz: vec![PATH_SENTINEL; d + 2],
             horiz_next: vec![PATH_SENTINEL; d + 2],
             total: vec![0; width * d],
-            sums: vec![0; width * d],
+            sums: if buffers.sums {
+                vec![0; width * d]
+            } else {
+                Vec::new()
+            },
             chunk_index: (0..d).map(|k| (k % WTA_CHUNK) as u16).collect(),
             left_to_right: vec![0; width * d],
             right_to_left: vec![0; width * d],
@@ -306,7 +339,11 @@ impl SweepState {
                 z[d + 1] = PATH_SENTINEL;
                 z
             },
-            cost: vec![0; width * d],
+            cost: if buffers.row_costs {
+                vec![0; width * d]
+            } else {
+                Vec::new()
+            },
         }
     }
 }
@@ -426,6 +463,18 @@ impl StereoMatcher {
             config.max_disparity as usize,
         );
         let one_pass = matches!(config.paths, SgmPaths::Three | SgmPaths::Five);
+        // The two sweeps of the two-pass schemes (with the one-pass ones, unused).
+        let two_pass = || {
+            if one_pass {
+                return SweepState::unused();
+            }
+            let buffers = SweepBuffers {
+                diagonals: config.paths == SgmPaths::Eight,
+                sums: true,
+                row_costs: false,
+            };
+            SweepState::new(w, d, buffers)
+        };
         Ok(Self {
             width: w,
             height: h,
@@ -457,11 +506,16 @@ impl StereoMatcher {
             } else {
                 Vec::new()
             },
-            forward: SweepState::new(w, d),
-            backward: SweepState::new(w, d),
+            forward: two_pass(),
+            backward: two_pass(),
             strips: if one_pass {
+                let buffers = SweepBuffers {
+                    diagonals: config.paths == SgmPaths::Five,
+                    sums: false,
+                    row_costs: true,
+                };
                 (0..h.div_ceil(STRIP_ROWS))
-                    .map(|_| SweepState::new(w, d))
+                    .map(|_| SweepState::new(w, d, buffers))
                     .collect()
             } else {
                 Vec::new()
@@ -2734,6 +2788,13 @@ mod tests {
         }
     }
 
+    /// A sweep state with every buffer the kernel comparisons touch.
+    const ROW_TEST_BUFFERS: SweepBuffers = SweepBuffers {
+        diagonals: false,
+        sums: false,
+        row_costs: true,
+    };
+
     /// Path parameters of a three-path row of `w` pixels, `d` disparities.
     fn row_params(w: usize, d: usize, p1: u8, p2: u8) -> SweepParams {
         SweepParams {
@@ -2795,9 +2856,9 @@ mod tests {
         ] {
             let cost: Vec<u8> = (0..w * d).map(|_| (next() % 65) as u8).collect();
             let p = row_params(w, d, p1, p2);
-            let mut portable = SweepState::new(w, d);
+            let mut portable = SweepState::new(w, d, ROW_TEST_BUFFERS);
             horizontal_rows_portable(&p, Runtime(d), &mut portable, &cost);
-            let mut chosen = SweepState::new(w, d);
+            let mut chosen = SweepState::new(w, d, ROW_TEST_BUFFERS);
             match d {
                 64 => horizontal_rows(&p, Fixed::<64>, &mut chosen, &cost),
                 128 => horizontal_rows(&p, Fixed::<128>, &mut chosen, &cost),
@@ -2819,7 +2880,10 @@ mod tests {
         let mut next = move |below: u64| (random() % below) as u8;
         for (d, p1, p2) in [(64, 7, 86), (128, 1, 2), (48, 30, MAX_P2 as u8)] {
             let p = row_params(w, d, p1, p2);
-            let (mut portable, mut chosen) = (SweepState::new(w, d), SweepState::new(w, d));
+            let (mut portable, mut chosen) = (
+                SweepState::new(w, d, ROW_TEST_BUFFERS),
+                SweepState::new(w, d, ROW_TEST_BUFFERS),
+            );
             for row in 0..4 {
                 let cost: Vec<u8> = (0..w * d).map(|_| next(65)).collect();
                 let path_max = 65 + u64::from(p2);
