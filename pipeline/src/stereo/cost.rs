@@ -10,7 +10,7 @@ use super::*;
 pub(super) enum CostKernel {
     /// Portable code (x86-64-v2: one `popcnt` per cost).
     Portable,
-    /// The same code compiled for AVX-512 with VPOPCNTDQ, chosen when the CPU has it.
+    /// AVX-512 code (with VPOPCNTDQ and VBMI), chosen when the CPU has it.
     #[cfg(target_arch = "x86_64")]
     Avx512,
 }
@@ -68,9 +68,9 @@ impl CostKernel {
     }
 }
 
-/// The census and cost kernels compiled for AVX-512 with VPOPCNTDQ (Ice Lake, Sapphire
-/// Rapids, Zen 4 and later): the plain loops of [`census_row`] and [`costs_of_row`], which
-/// the compiler then vectorises 512 bits wide, the costs with `vpopcntq`.
+/// The census and cost kernels for AVX-512 with VPOPCNTDQ and VBMI (Ice Lake, Sapphire
+/// Rapids, Zen 4 and later): the plain loop of [`census_row`] compiled for it (the
+/// compiler vectorises it 512 bits wide), and the costs written with intrinsics.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx512 {
@@ -134,9 +134,9 @@ mod avx512 {
 
     /// The costs of 64 disparities at a time: eight registers of eight Hamming distances
     /// (`vpopcntq`) merged into one by shifts (disparity 8k + j lands in byte 8j + k), put
-    /// in order by one byte permutation and stored at once. Storing the eight registers'
-    /// low bytes one by one (`vpmovqb`, what the compiler makes of the plain loop) took
-    /// twice as long.
+    /// in order by one byte permutation and stored at once. The compiler's code for the plain
+    /// loop stored the eight registers' low bytes one by one (`vpmovqb`): the kernel's share
+    /// of the matcher's profile was ~32 %, now ~12 %.
     #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx512vbmi")]
     fn costs_of_row_avx512(left: &[u64], right: &[u64], d: impl DisparityCount, out: &mut [u8]) {
         let (w, d) = (left.len(), d.get());
