@@ -392,6 +392,22 @@ mod sse_paths {
         (_mm_cvtsi128_si32(_mm_minpos_epu16(pairs)) & 0xff) as u8
     }
 
+    /// 16 lanes of `super::path_cost`: `C + min(L(d), L(d±1) + P1, cap) − min L` from the
+    /// previous path costs `[L(d − 1), L(d), L(d + 1)]`.
+    #[inline]
+    #[target_feature(enable = "sse2,ssse3,sse4.1")]
+    fn path_cost(
+        cost: __m128i,
+        [lo, here, hi]: [__m128i; 3],
+        p1: __m128i,
+        cap: __m128i,
+        prev_min: __m128i,
+    ) -> __m128i {
+        let jump = _mm_adds_epu8(_mm_min_epu8(lo, hi), p1);
+        let best = _mm_min_epu8(_mm_min_epu8(here, jump), cap);
+        _mm_add_epi8(cost, _mm_sub_epi8(best, prev_min))
+    }
+
     /// One path's state: its last pixel's path costs (`n` registers) and their minimum.
     struct Path {
         costs: [__m128i; MAX_VECTORS],
@@ -428,9 +444,8 @@ mod sse_paths {
                 // L(d − 1) and L(d + 1): the byte shifts across the registers.
                 let lo = _mm_alignr_epi8::<15>(here, below);
                 let hi = _mm_alignr_epi8::<1>(above, here);
-                let jump = _mm_adds_epu8(_mm_min_epu8(lo, hi), p1);
-                let best = _mm_min_epu8(_mm_min_epu8(here, jump), cap);
-                let v = _mm_add_epi8(load(&cost[k * LANES..]), _mm_sub_epi8(best, prev_min));
+                let c = load(&cost[k * LANES..]);
+                let v = path_cost(c, [lo, here, hi], p1, cap, prev_min);
                 store(&mut out[k * LANES..], v);
                 self.costs[k] = v;
                 mins = _mm_min_epu8(mins, v);
@@ -505,10 +520,8 @@ mod sse_paths {
             let mut sum_mins = _mm_set1_epi16(-1);
             for k in 0..n {
                 let o = k * LANES;
-                let (lo, here, hi) = (load(&pv[o..]), load(&pv[o + 1..]), load(&pv[o + 2..]));
-                let jump = _mm_adds_epu8(_mm_min_epu8(lo, hi), p1);
-                let best = _mm_min_epu8(_mm_min_epu8(here, jump), cap);
-                let v = _mm_add_epi8(load(&c[o..]), _mm_sub_epi8(best, prev_min));
+                let neighbours = [load(&pv[o..]), load(&pv[o + 1..]), load(&pv[o + 2..])];
+                let v = path_cost(load(&c[o..]), neighbours, p1, cap, prev_min);
                 store(&mut out[o..], v);
                 mins = _mm_min_epu8(mins, v);
                 if SUM {
