@@ -11,7 +11,11 @@
 //!
 //! Classes (Fig. 2): region III floor and flat things on it; region I above the robot
 //! (ignored); region II positive obstacles; region IV below the floor (negative obstacles:
-//! a stair going down, a hole). Texture gaps: connected regions without disparity where the
+//! a stair going down, a hole) — except in the columns at the left edge where the matcher
+//! could not search the whole disparity range (see
+//! [`crate::stereo::DisparityImage::full_range_from_u`]): there a surface nearer than the
+//! searched range is matched too far and reads as below the floor, so such pixels are
+//! ignored. Texture gaps: connected regions without disparity where the
 //! floor should be seen, whose floor area exceeds the robot's footprint (the paper's
 //! white-plane alarm).
 
@@ -226,6 +230,7 @@ impl FloorClassifier {
         } else {
             f64::INFINITY
         };
+        let full_range_from_u = disparity.full_range_from_u();
         let mut obstacles = 0;
         for v in 0..h {
             let learned = match floor {
@@ -256,6 +261,11 @@ impl FloorClassifier {
                         PixelClass::Ignored
                     } else if above > 0.0 {
                         PixelClass::Positive
+                    } else if u < full_range_from_u {
+                        // The match could not search the whole range here: the pixel may
+                        // be a nearer surface that the right camera does not see, matched
+                        // too far. Below the floor is then no evidence of a drop.
+                        PixelClass::Ignored
                     } else {
                         PixelClass::Negative
                     }

@@ -273,6 +273,47 @@ fn a_stair_going_down_is_a_negative_obstacle_at_its_edge() -> TestResult {
     Ok(())
 }
 
+/// A box near the left edge of the view, where the right camera does not see it: the
+/// matcher can only search part of the range there, and a match that passes its checks
+/// reads as floor far below the box. That is no drop (seen in the closed loop: such a
+/// "drop" behind the box blocked the goal for good).
+#[test]
+fn a_near_box_at_the_left_edge_of_the_view_is_no_drop() -> TestResult {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/corridor-box.toml");
+    let mut s = Scene::from_toml(&std::fs::read_to_string(path)?, "corridor-box.toml")?;
+    // Poses around the one where the closed loop saw it: passing the box on its right,
+    // turned right, the box's front face at the left edge of the view.
+    let mut drops = Vec::new();
+    for (x, y, yaw_deg) in [
+        (0.696, -0.165, -32.716),
+        (0.69, -0.15, -36.1),
+        (0.66, -0.14, -32.1),
+        (0.73, -0.19, -33.2),
+        (0.61, -0.11, -29.8),
+    ] {
+        (s.robot.x, s.robot.y, s.robot.yaw_deg) = (x, y, yaw_deg);
+        let report = run(&s, &PipelineConfig::default())?;
+        drops.extend(
+            report
+                .clusters
+                .iter()
+                .filter(|k| k.kind == ClusterKind::Negative)
+                .map(|k| ([x, y, yaw_deg], k.pixels, k.bbox_px)),
+        );
+        // The box itself is still an obstacle, its corner about 0.4 m left.
+        assert!(
+            report
+                .clusters
+                .iter()
+                .any(|k| k.kind == ClusterKind::Positive && k.centroid_m[1] > 0.25),
+            "pose {x}, {y}, {yaw_deg}: the box is not seen: {:?}",
+            report.clusters
+        );
+    }
+    assert!(drops.is_empty(), "drops (pose, pixels, box): {drops:?}");
+    Ok(())
+}
+
 #[test]
 fn a_hole_is_a_negative_obstacle() -> TestResult {
     let mut s = scenes::empty_floor();

@@ -182,6 +182,9 @@ pub struct DisparityImage {
     width: u32,
     height: u32,
     data: Vec<f32>,
+    /// The first column whose match searched the whole disparity range (see
+    /// [`Self::full_range_from_u`]).
+    full_range_from_u: u32,
 }
 
 impl DisparityImage {
@@ -191,16 +194,29 @@ impl DisparityImage {
             width,
             height,
             data: vec![INVALID_DISPARITY; width as usize * height as usize],
+            full_range_from_u: 0,
         }
     }
 
-    /// An image from raw values (negative = invalid).
+    /// An image from raw values (negative = invalid), every column searched over the whole
+    /// range (a ground-truth or externally computed image).
     pub fn from_vec(width: u32, height: u32, data: Vec<f32>) -> Option<Self> {
         (data.len() == width as usize * height as usize).then_some(Self {
             width,
             height,
             data,
+            full_range_from_u: 0,
         })
+    }
+
+    /// The first column whose match searched the whole disparity range. Left of it the
+    /// right image ends before the range does: at column u only disparities up to
+    /// u − 4 (the census window's half-width) have both census windows inside, so a surface nearer than
+    /// that (a box at the left edge of the view) cannot be found there, and a match that
+    /// passes the checks anyway is necessarily too far away. 0 for an image that comes
+    /// with no such limit.
+    pub fn full_range_from_u(&self) -> u32 {
+        self.full_range_from_u
     }
 
     pub fn width(&self) -> u32 {
@@ -538,7 +554,11 @@ impl StereoMatcher {
             } else {
                 Vec::new()
             },
-            disparity: DisparityImage::new_invalid(width, height),
+            disparity: DisparityImage {
+                // The largest disparity, D − 1, has both windows inside from this column on.
+                full_range_from_u: (config.max_disparity - 1 + CENSUS_HALF_W as u32).min(width),
+                ..DisparityImage::new_invalid(width, height)
+            },
             speckle_run: vec![0; w * h],
             speckle_parent: vec![0; w * h],
             speckle_count: vec![0; w * h],
