@@ -26,7 +26,7 @@ fn status(e: FrameError) -> Status {
     match e {
         FrameError::Invalid(m) => Status::invalid_argument(m),
         FrameError::Dropped { .. } => Status::aborted(e.to_string()),
-        FrameError::TooManySessions(_) => Status::resource_exhausted(e.to_string()),
+        FrameError::TooManySessions { .. } => Status::resource_exhausted(e.to_string()),
         FrameError::ShuttingDown => Status::unavailable(e.to_string()),
         FrameError::Pipeline(m) => Status::internal(m),
     }

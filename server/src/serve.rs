@@ -18,6 +18,11 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(5);
 /// HTTP/2 keepalive towards robots: a vanished robot is noticed within ~2 intervals.
 const KEEPALIVE: Duration = Duration::from_secs(10);
 
+/// A robot that sent no frame for this long may give its session to a new robot when the
+/// table is full, seconds: a running agent streams several frames a second, even stopped
+/// and without a goal, so a minute of silence means it is gone.
+const DEFAULT_SESSION_IDLE_S: f64 = 60.0;
+
 /// The service's configuration (`serve --config FILE`).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -27,6 +32,9 @@ pub struct ServeConfig {
     /// Pipeline worker threads; 0 = one per core.
     pub workers: usize,
     pub max_sessions: usize,
+    /// With `max_sessions` robots known, a new robot takes the place of one that sent no
+    /// frame for this long, seconds.
+    pub session_idle_s: f64,
     /// Largest gRPC message accepted, bytes.
     pub max_frame_bytes: usize,
     /// Largest image accepted, pixels.
@@ -43,6 +51,7 @@ impl Default for ServeConfig {
             http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
             workers: 0,
             max_sessions: 32,
+            session_idle_s: DEFAULT_SESSION_IDLE_S,
             max_frame_bytes: 16 << 20,
             max_image_pixels: 2048 * 2048,
             pipeline: PipelineConfig::default(),
@@ -102,6 +111,11 @@ impl ServeConfig {
         }
         anyhow::ensure!(c.max_sessions > 0, "max_sessions must be at least 1");
         anyhow::ensure!(
+            c.session_idle_s.is_finite() && c.session_idle_s >= 0.0,
+            "session_idle_s must be 0 or more seconds, not {}",
+            c.session_idle_s
+        );
+        anyhow::ensure!(
             c.max_frame_bytes >= 1024,
             "max_frame_bytes must be at least 1024"
         );
@@ -130,6 +144,7 @@ pub async fn run(
     let (engine, workers) = Engine::start(EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
+        session_idle: std::time::Duration::from_secs_f64(config.session_idle_s),
         max_image_pixels: config.max_image_pixels,
         pipeline: config.pipeline.clone(),
     });

@@ -5,11 +5,17 @@
 //! of worker threads, never on the async runtime. Per session at most one frame waits: a
 //! newer frame replaces a waiting one (latest wins, counted as dropped), so latency does not
 //! grow under overload; a session is queued for the workers at most once at a time.
+//!
+//! The table holds at most `max_sessions` robots. When it is full, a new robot takes the
+//! place of the session idle longest (no frame for `session_idle` or more, none waiting or
+//! in work); with every session busier than that, the new robot is refused. Robots come and
+//! go on a shared server (renamed, replaced, restarted with a new id): without this, the
+//! table would fill up once and refuse every new robot until a restart.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, mpsc};
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
 use stereonav_pipeline::{Pipeline, PipelineConfig};
@@ -34,8 +40,10 @@ pub enum FrameError {
     Invalid(String),
     #[error("frame {sequence} was replaced by a newer frame before it was processed")]
     Dropped { sequence: u64 },
-    #[error("too many robot sessions ({0}); raise max_sessions")]
-    TooManySessions(usize),
+    #[error(
+        "too many robot sessions ({count}), none idle for {idle_s} s to make room; raise max_sessions"
+    )]
+    TooManySessions { count: usize, idle_s: f64 },
     #[error("the service is shutting down")]
     ShuttingDown,
     #[error("pipeline: {0}")]
@@ -53,6 +61,8 @@ impl From<ProtoError> for FrameError {
 pub struct EngineConfig {
     pub workers: usize,
     pub max_sessions: usize,
+    /// A full table gives a new robot the place of a session without a frame for this long.
+    pub session_idle: Duration,
     /// Largest image accepted, pixels (width × height).
     pub max_image_pixels: u64,
     pub pipeline: PipelineConfig,
@@ -89,6 +99,8 @@ struct Job {
 struct Waiting {
     job: Option<Job>,
     queued: bool,
+    /// When the last frame arrived.
+    last_frame: Option<Instant>,
 }
 
 struct Work {
@@ -127,6 +139,8 @@ pub struct Metrics {
     pub frames: AtomicU64,
     pub errors: AtomicU64,
     pub dropped: AtomicU64,
+    /// Idle sessions removed to make room for a new robot.
+    pub evicted: AtomicU64,
     histograms: Mutex<HashMap<&'static str, Histogram>>,
 }
 
@@ -168,6 +182,11 @@ impl Metrics {
                 "stereonav_dropped_frames_total",
                 "Frames replaced by newer ones before processing.",
                 self.dropped.load(Ordering::Relaxed),
+            ),
+            (
+                "stereonav_sessions_evicted_total",
+                "Idle robot sessions removed to make room for a new robot.",
+                self.evicted.load(Ordering::Relaxed),
             ),
         ];
         for (name, help, v) in counters {
@@ -310,8 +329,13 @@ impl Engine {
             if let Some(s) = sessions.get(&frame.robot_id) {
                 s.clone()
             } else {
-                if sessions.len() >= self.inner.config.max_sessions {
-                    return Err(FrameError::TooManySessions(sessions.len()));
+                if sessions.len() >= self.inner.config.max_sessions
+                    && !self.evict_idle(&mut sessions)
+                {
+                    return Err(FrameError::TooManySessions {
+                        count: sessions.len(),
+                        idle_s: self.inner.config.session_idle.as_secs_f64(),
+                    });
                 }
                 let s = Arc::new(Session {
                     id: frame.robot_id.clone(),
@@ -330,6 +354,7 @@ impl Engine {
             .clone()
             .ok_or(FrameError::ShuttingDown)?;
         let mut w = lock(&session.waiting);
+        w.last_frame = Some(Instant::now());
         if let Some(old) = w.job.replace(Job { frame, reply }) {
             self.inner.metrics.dropped.fetch_add(1, Ordering::Relaxed);
             lock(&session.stats).dropped += 1;
@@ -345,6 +370,32 @@ impl Engine {
                 .map_err(|_| FrameError::ShuttingDown)?;
         }
         Ok(())
+    }
+
+    /// Removes the session idle longest if it has had no frame for `session_idle` and has
+    /// none waiting or in work; whether one was removed.
+    fn evict_idle(&self, sessions: &mut HashMap<String, Arc<Session>>) -> bool {
+        let idle = self.inner.config.session_idle;
+        let oldest = sessions
+            .iter()
+            .filter_map(|(id, s)| {
+                let w = lock(&s.waiting);
+                let last = w.last_frame?;
+                (!w.queued && w.job.is_none() && last.elapsed() >= idle).then_some((last, id))
+            })
+            .min()
+            .map(|(last, id)| (last, id.clone()));
+        let Some((last, id)) = oldest else {
+            return false;
+        };
+        sessions.remove(&id);
+        self.inner.metrics.evicted.fetch_add(1, Ordering::Relaxed);
+        tracing::info!(
+            robot = %id,
+            idle_s = last.elapsed().as_secs_f64(),
+            "session removed to make room for a new robot"
+        );
+        true
     }
 
     fn worker(&self, rx: &Mutex<mpsc::Receiver<Arc<Session>>>) {
@@ -539,5 +590,80 @@ fn info(s: &Session) -> SessionInfo {
             "none"
         },
         history: st.history.iter().cloned().collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+    fn engine(max_sessions: usize, session_idle: Duration) -> Engine {
+        Engine::start(EngineConfig {
+            workers: 1,
+            max_sessions,
+            session_idle,
+            max_image_pixels: 1 << 22,
+            pipeline: PipelineConfig::default(),
+        })
+        .0
+    }
+
+    /// Runs one frame of the sim's empty floor for `robot`, waiting for its answer.
+    fn run(engine: &Engine, robot: &str) -> Result<pb::FrameResult, Box<dyn std::error::Error>> {
+        let scene = stereonav_sim::scenes::empty_floor();
+        let r = stereonav_sim::render(&scene)?;
+        let frame = pb::StereoFrame {
+            robot_id: robot.into(),
+            sequence: 1,
+            camera: Some(pb::Camera::from(&scene.camera_model()?)),
+            left: Some(stereonav_proto::raw_mono8(&r.left)),
+            right: Some(stereonav_proto::raw_mono8(&r.right)),
+            ..Default::default()
+        };
+        Ok(engine.submit(frame).blocking_recv()??)
+    }
+
+    fn robots(engine: &Engine) -> Vec<String> {
+        engine.sessions().into_iter().map(|s| s.robot_id).collect()
+    }
+
+    #[test]
+    fn a_full_table_refuses_a_new_robot_while_every_session_is_recent() -> TestResult {
+        let e = engine(2, Duration::from_secs(3600));
+        run(&e, "a")?;
+        run(&e, "b")?;
+        match run(&e, "c") {
+            Err(err) => assert!(
+                err.to_string().contains("too many robot sessions (2)"),
+                "{err}"
+            ),
+            Ok(r) => return Err(format!("a third robot was served: {r:?}").into()),
+        }
+        assert_eq!(robots(&e), ["a", "b"]);
+        // The known robots keep being served.
+        assert_eq!(run(&e, "a")?.robot_id, "a");
+        assert_eq!(e.metrics().evicted.load(Ordering::Relaxed), 0);
+        Ok(())
+    }
+
+    #[test]
+    fn a_new_robot_takes_the_place_of_the_session_idle_longest() -> TestResult {
+        let e = engine(2, Duration::ZERO);
+        run(&e, "a")?;
+        run(&e, "b")?;
+        assert_eq!(run(&e, "c")?.robot_id, "c");
+        assert_eq!(robots(&e), ["b", "c"]);
+        // "a" comes back: "b" has been idle longest now.
+        assert_eq!(run(&e, "a")?.robot_id, "a");
+        assert_eq!(robots(&e), ["a", "c"]);
+        assert_eq!(e.metrics().evicted.load(Ordering::Relaxed), 2);
+        assert!(
+            e.metrics()
+                .render(e.session_count())
+                .contains("stereonav_sessions_evicted_total 2")
+        );
+        Ok(())
     }
 }
