@@ -274,43 +274,63 @@ fn a_stair_going_down_is_a_negative_obstacle_at_its_edge() -> TestResult {
 }
 
 /// A box near the left edge of the view, where the right camera does not see it: the
-/// matcher can only search part of the range there, and a match that passes its checks
-/// reads as floor far below the box. That is no drop (seen in the closed loop: such a
-/// "drop" behind the box blocked the goal for good).
+/// matcher can only search part of the range there, and the matches that pass its checks
+/// lie too far, as a drop or as an obstacle behind the box (seen in the closed loop: such a
+/// false obstacle behind the box, out of sight from then on, blocked the goal for good).
+/// Every cluster must be the box.
 #[test]
-fn a_near_box_at_the_left_edge_of_the_view_is_no_drop() -> TestResult {
+fn a_near_box_at_the_left_edge_of_the_view_makes_nothing_behind_it() -> TestResult {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/corridor-box.toml");
     let mut s = Scene::from_toml(&std::fs::read_to_string(path)?, "corridor-box.toml")?;
-    // Poses around the one where the closed loop saw it: passing the box on its right,
-    // turned right, the box's front face at the left edge of the view.
-    let mut drops = Vec::new();
-    for (x, y, yaw_deg) in [
-        (0.696, -0.165, -32.716),
-        (0.69, -0.15, -36.1),
-        (0.66, -0.14, -32.1),
-        (0.73, -0.19, -33.2),
-        (0.61, -0.11, -29.8),
+    // Poses around those where the closed loop saw it: passing the box on its right,
+    // turned right, the box's front face at the left edge of the view (two noise seeds).
+    let mut wrong = Vec::new();
+    for (seed, x, y, yaw_deg) in [
+        (3, 0.696, -0.165, -32.716),
+        (3, 0.69, -0.15, -36.1),
+        (3, 0.66, -0.14, -32.1),
+        (3, 0.73, -0.19, -33.2),
+        (3, 0.61, -0.11, -29.8),
+        (131, 0.7113, -0.3212, -23.562),
+        (131, 0.7662, -0.3453, -23.701),
+        (3, 0.5, 0.0, 0.0),
     ] {
-        (s.robot.x, s.robot.y, s.robot.yaw_deg) = (x, y, yaw_deg);
+        (s.seed, s.robot.x, s.robot.y, s.robot.yaw_deg) = (seed, x, y, yaw_deg);
         let report = run(&s, &PipelineConfig::default())?;
-        drops.extend(
+        let truth = s.obstacles_in_ground_frame();
+        let b = truth.first().ok_or("no box")?;
+        let near_the_box = |k: &stereonav_pipeline::pipeline::ClusterReport| {
+            const SLACK_M: f64 = 0.1;
+            k.kind == ClusterKind::Positive
+                && (0..2)
+                    .all(|a| k.min_m[a] < b.max[a] + SLACK_M && k.max_m[a] > b.min[a] - SLACK_M)
+        };
+        wrong.extend(
             report
                 .clusters
                 .iter()
-                .filter(|k| k.kind == ClusterKind::Negative)
-                .map(|k| ([x, y, yaw_deg], k.pixels, k.bbox_px)),
+                .filter(|k| !near_the_box(k))
+                .map(|k| {
+                    (
+                        seed,
+                        [x, y, yaw_deg],
+                        k.kind,
+                        k.centroid_m,
+                        k.pixels,
+                        k.bbox_px,
+                    )
+                }),
         );
-        // The box itself is still an obstacle, its corner about 0.4 m left.
-        assert!(
-            report
-                .clusters
-                .iter()
-                .any(|k| k.kind == ClusterKind::Positive && k.centroid_m[1] > 0.25),
-            "pose {x}, {y}, {yaw_deg}: the box is not seen: {:?}",
-            report.clusters
-        );
+        // The last pose faces the box: it must be found.
+        if yaw_deg == 0.0 {
+            assert!(
+                report.clusters.iter().any(near_the_box),
+                "the box is not seen: {:?}",
+                report.clusters
+            );
+        }
     }
-    assert!(drops.is_empty(), "drops (pose, pixels, box): {drops:?}");
+    assert!(wrong.is_empty(), "clusters that are not the box: {wrong:?}");
     Ok(())
 }
 

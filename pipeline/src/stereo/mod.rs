@@ -293,6 +293,8 @@ struct SweepState {
     horiz_back_next: Vec<u8>,
     /// Right-image packed best cost and disparity of the row.
     right: Vec<i32>,
+    /// Right-image largest winning disparity of the row (the occlusion rule, `check_row`).
+    nearest: Vec<i32>,
     /// Each pixel's minimum packed total cost, found by the aggregation.
     best: Vec<u16>,
     /// 3 × D lanes, all zero but D − 1, D, D + 1 (all ones): the slice from D − d masks the
@@ -357,6 +359,7 @@ impl SweepState {
             horiz_back: vec![PATH_SENTINEL; d + 2],
             horiz_back_next: vec![PATH_SENTINEL; d + 2],
             right: vec![0; width],
+            nearest: vec![0; width],
             best: vec![0; width],
             neighbour_mask: (0..3 * d)
                 .map(|k| {
@@ -917,7 +920,7 @@ impl StereoMatcher {
                         Runtime(d),
                         &fwd.total,
                         (&fwd.best, &fwd.neighbour_mask),
-                        &mut fwd.right,
+                        (&mut fwd.right, &mut fwd.nearest),
                         out,
                     );
                 }
@@ -934,7 +937,7 @@ impl StereoMatcher {
                         Runtime(d),
                         &bwd.total,
                         (&bwd.best, &bwd.neighbour_mask),
-                        &mut bwd.right,
+                        (&mut bwd.right, &mut bwd.nearest),
                         out,
                     );
                 }

@@ -1,5 +1,5 @@
 //! Winner-take-all: packed costs, the uniqueness test, the sub-pixel parabola, the
-//! left-right check and the border rule.
+//! left-right check, the border rule and the left edge's occlusion rule.
 
 use super::*;
 
@@ -7,13 +7,13 @@ use super::*;
 /// [`select_pixel`] for each pixel, then [`check_row`]. `total` holds the row's packed
 /// aggregated costs ([`pack_cost`]), `pixel_min` each pixel's minimum of them (over all D;
 /// near the left edge, where only the first x + 1 disparities are in view, it is found
-/// again here).
+/// again here). `right` and `nearest` are the row's scratch for [`check_row`].
 pub(super) fn select_row(
     p: &SweepParams,
     d: impl DisparityCount,
     total: &[u16],
     (pixel_min, neighbour_mask): (&[u16], &[u16]),
-    right: &mut [i32],
+    (right, nearest): (&mut [i32], &mut [i32]),
     out: &mut [f32],
 ) {
     let d = d.get();
@@ -22,7 +22,7 @@ pub(super) fn select_row(
         let s = &total[x * d..(x + 1) * d];
         *o = select_pixel(p, d, x, s, pixel_min[x], neighbour_mask, right);
     }
-    check_row(p, right, out);
+    check_row(p, right, nearest, out);
 }
 
 /// Winner-take-all of pixel `x` from its packed aggregated costs `s`: the sub-pixel
@@ -87,10 +87,33 @@ pub(super) fn select_pixel(
     }
 }
 
-/// The left-right check and the border rule over a row of [`select_pixel`] results.
+/// The left-right check, the border rule and the left edge's occlusion rule over a row of
+/// [`select_pixel`] results.
+///
+/// The occlusion rule: at column x only disparities up to x − [`CENSUS_HALF_W`] are searched
+/// (the right image ends there), so near the left edge a surface nearer than that (a box at
+/// the edge of the view) cannot be matched; its pixels then pair with right pixels that
+/// show the floor behind it, which the box hides from the left camera, and both sides of
+/// the left-right check agree on the wrong match. Such a right pixel is also chosen by a
+/// pixel of the box where it can be matched, with the box's disparity. A winner is dropped
+/// when its right pixel is chosen by another left pixel with a disparity larger than the
+/// winner's column could search (and than the winner's, beyond the left-right tolerance):
+/// the right pixel shows that nearer surface, so the winner is that surface matched too far.
+/// Only winners left of D − 1 + [`CENSUS_HALF_W`] can meet it. Applied everywhere (to
+/// the nearest of any two winners sharing a right pixel) it removed more good matches at
+/// depth edges than bad ones: the motorcycle's bad-2 rose from 16.4 % to 17.7 %.
 #[inline(always)]
-pub(super) fn check_row(p: &SweepParams, right: &[i32], out: &mut [f32]) {
+pub(super) fn check_row(p: &SweepParams, right: &[i32], nearest: &mut [i32], out: &mut [f32]) {
     let width = out.len();
+    // The largest winning disparity that chose each right pixel.
+    nearest.fill(-1);
+    for (x, &o) in out.iter().enumerate() {
+        if o != INVALID_DISPARITY {
+            let d = o.round() as usize;
+            let xr = x - d.min(x);
+            nearest[xr] = nearest[xr].max(d as i32);
+        }
+    }
     for (x, o) in out.iter_mut().enumerate() {
         let disp = *o;
         if disp == INVALID_DISPARITY {
@@ -105,7 +128,11 @@ pub(super) fn check_row(p: &SweepParams, right: &[i32], out: &mut [f32]) {
             |x: isize| x >= CENSUS_HALF_W as isize && x + (CENSUS_HALF_W as isize) < width as isize;
         let consistent = inside(x as isize) && inside(xr) && {
             let r = right[xr as usize];
-            r != i32::MAX && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
+            let n = nearest[xr as usize];
+            let searchable = x as i32 - CENSUS_HALF_W as i32;
+            r != i32::MAX
+                && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
+                && (n <= searchable || n as f32 - disp <= p.lr_max_diff + 0.5)
         };
         if !consistent {
             *o = INVALID_DISPARITY;

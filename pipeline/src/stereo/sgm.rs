@@ -32,7 +32,7 @@ pub(super) fn downward_strip(
                 d,
                 &st.total,
                 (&st.best, &st.neighbour_mask),
-                &mut st.right,
+                (&mut st.right, &mut st.nearest),
                 out,
             );
         }
@@ -241,7 +241,7 @@ pub(super) fn sweep_row(
             Runtime(p.d),
             &st.total,
             (&st.best, &st.neighbour_mask),
-            &mut st.right,
+            (&mut st.right, &mut st.nearest),
             out,
         );
     }

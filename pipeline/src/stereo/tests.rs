@@ -569,3 +569,44 @@ fn speckle_bands_match_a_flood_fill() -> Result<(), StereoError> {
     }
     Ok(())
 }
+
+/// The left edge's occlusion rule: a winner whose right pixel is also chosen with a
+/// disparity its column could not search is dropped; the same pair of winners away from
+/// the edge (both searchable there) is left to the left-right check, which both pass.
+#[test]
+fn a_right_pixel_claimed_by_an_unsearchable_nearer_surface_drops_the_far_winner() {
+    let w = 200;
+    let p = row_params(w, 32, 7, 86);
+    // (x, d) pairs sharing one right pixel: a far winner and a nearer one 18 px to its right.
+    for (far, near, far_kept) in [
+        ((20, 7.0), (38, 25.0), false),
+        ((100, 7.0), (118, 25.0), true),
+    ] {
+        let mut out = vec![INVALID_DISPARITY; w];
+        let mut right = vec![i32::MAX; w];
+        for (x, d) in [far, near] {
+            out[x] = d;
+            // Both agree with the right image's winner at their right pixel (as when the
+            // right pixel's cheapest winner has the same disparity).
+            right[x - d as usize] = d as i32;
+        }
+        let xr = far.0 - far.1 as usize;
+        assert_eq!(xr, near.0 - near.1 as usize);
+        // The right pixel's winner is the far one: the near winner fails the left-right
+        // check either way, the rule decides the far one.
+        right[xr] = far.1 as i32;
+        let mut nearest = vec![0; w];
+        check_row(&p, &right, &mut nearest, &mut out);
+        assert_eq!(
+            out[far.0] != INVALID_DISPARITY,
+            far_kept,
+            "far winner at x {}: {}",
+            far.0,
+            out[far.0]
+        );
+        assert_eq!(
+            out[near.0], INVALID_DISPARITY,
+            "near winner: left-right check"
+        );
+    }
+}
