@@ -11,7 +11,11 @@
 //! obstacle, and a cell seen occupied `n` times needs `n · occupied_gain / free_gain` free
 //! sightings to clear (a false obstacle from stereo noise fades in a few frames, a real one
 //! hidden at the robot's feet is kept). Cells the current frame does not see keep their
-//! evidence.
+//! evidence, and out of the current frame's view an obstacle counts only once it has been
+//! seen in `confirm_sightings` frames (net of free sightings): a stereo mismatch of a single
+//! frame that lands behind a box, out of sight from then on, would otherwise never be seen
+//! free again and could block the way for good (seen in the closed loop: a false obstacle at
+//! the goal). Within the current frame's view one sighting is enough.
 
 use crate::geometry::Pose2;
 use crate::map::{FREE, MapConfig, MapError, OCCUPIED, OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
@@ -34,6 +38,9 @@ pub struct LocalMapConfig {
     pub free_gain: i8,
     /// Upper bound of the evidence.
     pub max_evidence: i8,
+    /// Frames an obstacle must be seen in (net of free sightings, in units of
+    /// `occupied_gain`) to be kept once out of the current frame's view; 1: every sighting.
+    pub confirm_sightings: i8,
     /// A pose this far (metres) from the previous frame's clears the memory: the odometry
     /// was reset or the robot was carried.
     pub max_jump_m: f64,
@@ -65,6 +72,7 @@ impl Default for LocalMapConfig {
             occupied_gain: 2,
             free_gain: 1,
             max_evidence: 6,
+            confirm_sightings: 2,
             max_jump_m: 1.5,
             obstacle_range_m: None,
             depth_tolerance_m: 0.25,
@@ -83,6 +91,10 @@ pub struct LocalMap {
     origin: [f64; 2],
     evidence: Vec<i8>,
     scratch: Vec<i8>,
+    /// The number of the frame that last observed each cell (0: none since the last
+    /// recentring); `frame` is the latest frame's.
+    seen_in: Vec<u32>,
+    frame: u32,
     last_pose: Option<Pose2>,
     /// Obstacles further than this from the robot are not remembered, metres.
     obstacle_range_m: f64,
@@ -121,6 +133,7 @@ impl LocalMap {
             ("local_map.occupied_gain", config.occupied_gain),
             ("local_map.free_gain", config.free_gain),
             ("local_map.max_evidence", config.max_evidence),
+            ("local_map.confirm_sightings", config.confirm_sightings),
         ] {
             if v <= 0 {
                 return Err(MapError::Invalid {
@@ -129,6 +142,14 @@ impl LocalMap {
                     expected: "a positive count",
                 });
             }
+        }
+        let unconfirmed = i32::from(config.confirm_sightings - 1) * i32::from(config.occupied_gain);
+        if unconfirmed >= i32::from(config.max_evidence) {
+            return Err(MapError::Invalid {
+                field: "local_map.confirm_sightings",
+                value: f64::from(config.confirm_sightings),
+                expected: "a count that max_evidence / occupied_gain sightings can reach",
+            });
         }
         if !(config.max_jump_m.is_finite() && config.max_jump_m > 0.0) {
             return Err(MapError::Invalid {
@@ -162,6 +183,8 @@ impl LocalMap {
             origin: [-half, -half],
             evidence: vec![UNSEEN; side * side],
             scratch: vec![UNSEEN; side * side],
+            seen_in: vec![0; side * side],
+            frame: 0,
             last_pose: None,
             view: {
                 // Room for the largest view (the whole memory) up front.
@@ -186,6 +209,7 @@ impl LocalMap {
     /// Forgets everything.
     pub fn clear(&mut self) {
         self.evidence.fill(UNSEEN);
+        self.seen_in.fill(0);
         self.last_pose = None;
     }
 
@@ -227,6 +251,8 @@ impl LocalMap {
             }
         }
         std::mem::swap(&mut self.evidence, &mut self.scratch);
+        // Only the current frame's observations are told apart, and it has none yet.
+        self.seen_in.fill(0);
         self.origin[0] += shift[0] as f64 * res;
         self.origin[1] += shift[1] as f64 * res;
     }
@@ -243,6 +269,10 @@ impl LocalMap {
         }
         self.last_pose = Some(pose);
         self.recentre([pose.x, pose.y]);
+        self.frame = self.frame.checked_add(1).unwrap_or_else(|| {
+            self.seen_in.fill(0);
+            1
+        });
         // The frame grid's footprint in the odometry frame, as a box of memory cells.
         let (w, h) = (
             f64::from(frame.width) * frame.resolution_m,
@@ -286,6 +316,7 @@ impl LocalMap {
                 {
                     continue;
                 }
+                self.seen_in[r * self.side + c] = self.frame;
                 let e = &mut self.evidence[r * self.side + c];
                 let prior = (*e).max(0);
                 *e = if v >= OCCUPIED_THRESHOLD {
@@ -300,7 +331,8 @@ impl LocalMap {
     }
 
     /// The memory resampled into the ground frame of a frame taken at `pose`, on the frame
-    /// grid's geometry: obstacles occupied, seen cells free, the rest unknown.
+    /// grid's geometry: obstacles occupied (out of the latest frame's view only confirmed
+    /// ones), seen cells free, the rest unknown.
     pub fn view(&mut self, pose: Pose2) -> &OccupancyGrid {
         self.view_around(pose, None)
     }
@@ -344,12 +376,21 @@ impl LocalMap {
             self.view.width as usize * self.view.height as usize,
             UNKNOWN,
         );
+        let unconfirmed =
+            (self.config.confirm_sightings - 1).saturating_mul(self.config.occupied_gain);
         for r in 0..self.view.height {
             for c in 0..self.view.width {
                 let p = pose.apply(self.view.centre_of(c, r));
-                let v = match self.cell(p).map(|i| self.evidence[i]) {
-                    None | Some(UNSEEN) => UNKNOWN,
-                    Some(e) if e > 0 => OCCUPIED,
+                let v = match self.cell(p).map(|i| (self.evidence[i], self.seen_in[i])) {
+                    None | Some((UNSEEN, _)) => UNKNOWN,
+                    Some((e, seen)) if e > 0 => {
+                        if seen == self.frame || e > unconfirmed {
+                            OCCUPIED
+                        } else {
+                            // Seen as an obstacle too few times to be trusted unseen.
+                            UNKNOWN
+                        }
+                    }
                     Some(_) => FREE,
                 };
                 self.view.set(c, r, v);
@@ -413,12 +454,14 @@ mod tests {
     #[test]
     fn remembers_an_obstacle_out_of_view_and_clears_a_false_one() -> Result<(), MapError> {
         let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default(), &camera())?;
-        // Frame 1 at the origin: an obstacle 1 m ahead, free floor 2 m ahead (points at
-        // cell centres).
+        // Frames 1 and 2 at the origin: an obstacle 1 m ahead, free floor 2 m ahead (points
+        // at cell centres).
         let start = Pose2::default();
         let (obstacle, floor) = ([1.025, 0.025], [2.025, 0.325]);
-        m.integrate(start, &frame_with(&[(obstacle, OCCUPIED), (floor, FREE)])?);
-        // Frame 2, 0.8 m further and turned 90° left: sees nothing (all unknown).
+        for _ in 0..2 {
+            m.integrate(start, &frame_with(&[(obstacle, OCCUPIED), (floor, FREE)])?);
+        }
+        // Frame 3, 0.8 m further and turned 90° left: sees nothing (all unknown).
         let moved = Pose2 {
             x: 0.8,
             y: 0.0,
@@ -431,11 +474,44 @@ mod tests {
         assert_eq!(at(v, [0.325, -1.225]), Some(FREE));
         // Never seen: unknown.
         assert_eq!(at(v, [2.0, 2.0]), Some(UNKNOWN));
-        // Seen free twice from the origin, the one-time obstacle clears.
-        for _ in 0..2 {
+        // Seen free four times from the origin (2 × occupied gain 2, free gain 1), the
+        // obstacle clears.
+        for k in 0..4 {
+            assert_eq!(at(m.view(start), obstacle), Some(OCCUPIED), "after {k}");
             m.integrate(start, &frame_with(&[(obstacle, FREE)])?);
         }
         assert_eq!(at(m.view(start), obstacle), Some(FREE));
+        Ok(())
+    }
+
+    /// One frame's obstacle counts while that frame is the latest; once out of view it is
+    /// kept only after a second sighting (`confirm_sightings` 2), and with 1 after the first.
+    #[test]
+    fn an_obstacle_seen_once_is_not_kept_out_of_view() -> Result<(), MapError> {
+        let (start, obstacle) = (Pose2::default(), [1.025, 0.025]);
+        let away = Pose2 {
+            theta: std::f64::consts::PI,
+            ..start
+        };
+        for (confirm, sightings, kept) in [(2, 1, false), (2, 2, true), (1, 1, true)] {
+            let cfg = LocalMapConfig {
+                confirm_sightings: confirm,
+                ..Default::default()
+            };
+            let mut m = LocalMap::new(cfg, &MapConfig::default(), &camera())?;
+            for _ in 0..sightings {
+                m.integrate(start, &frame_with(&[(obstacle, OCCUPIED)])?);
+            }
+            assert_eq!(at(m.view(start), obstacle), Some(OCCUPIED));
+            // Turned round: the frame sees nothing of it.
+            m.integrate(away, &frame_with(&[])?);
+            let want = if kept { OCCUPIED } else { UNKNOWN };
+            assert_eq!(
+                at(m.view(start), obstacle),
+                Some(want),
+                "confirm {confirm}, {sightings} sightings"
+            );
+        }
         Ok(())
     }
 
@@ -448,7 +524,9 @@ mod tests {
         let mut m = LocalMap::new(cfg, &MapConfig::default(), &camera())?;
         let mut pose = Pose2::default();
         let obstacle = [1.025, 0.525];
-        m.integrate(pose, &frame_with(&[(obstacle, OCCUPIED)])?);
+        for _ in 0..2 {
+            m.integrate(pose, &frame_with(&[(obstacle, OCCUPIED)])?);
+        }
         // Walk 1.4 m in small steps (a recentre after 1 m), seeing nothing.
         for _ in 0..14 {
             pose.x += 0.1;
@@ -521,5 +599,12 @@ mod tests {
         };
         let err = LocalMap::new(bad, &MapConfig::default(), &camera()).expect_err("free_gain 0");
         assert!(err.to_string().contains("free_gain"), "{err}");
+        // Evidence 6 at 2 per sighting: a fourth sighting cannot be reached.
+        let bad = LocalMapConfig {
+            confirm_sightings: 4,
+            ..Default::default()
+        };
+        let err = LocalMap::new(bad, &MapConfig::default(), &camera()).expect_err("confirm 4");
+        assert!(err.to_string().contains("confirm_sightings"), "{err}");
     }
 }
