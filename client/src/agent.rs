@@ -313,6 +313,14 @@ pub async fn run(
         };
         let now_t = t(Instant::now());
         let blocked_ahead = stop_reason == Some("obstacle inside the stopping distance");
+        // How long the robot has been without a path: other stops in between (a late
+        // result, an obstacle ahead) do not restart it.
+        if plan.is_empty() {
+            no_path_since.get_or_insert_with(Instant::now);
+        } else {
+            no_path_since = None;
+        }
+        let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
         match stop_reason {
             Some(why) => {
                 if why != last_stop_reason {
@@ -323,10 +331,6 @@ pub async fn run(
                 // place towards its path (the corridor ahead then clears); any other reason
                 // stops it completely.
                 let target = opts.follower.target(odom, &plan);
-                if why != "no path" {
-                    no_path_since = None;
-                }
-                let no_path_for = no_path_since.get_or_insert_with(Instant::now).elapsed();
                 match (blocked_ahead, target) {
                     // Recovery: a robot without a path for a while turns in place (a round
                     // base sweeps nothing) to see its surroundings anew; fresh sightings
@@ -366,7 +370,6 @@ pub async fn run(
             }
             None => {
                 last_stop_reason.clear();
-                no_path_since = None;
                 // A path exists only with a goal.
                 let goal = opts.goal.unwrap_or([odom.x, odom.y]);
                 let target = opts.follower.target(odom, &plan).unwrap_or(goal);
@@ -395,4 +398,122 @@ pub async fn run(
     };
     traj.outcome = Some(outcome);
     traj
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::base::{ScoutLimits, SimScout};
+    use std::future::Future;
+    use std::pin::Pin;
+    use stereonav_pipeline::camera::CameraModel;
+    use tokio::sync::mpsc;
+
+    /// A service that answers every frame "goal blocked", the even ones `late`.
+    struct GoalBlocked {
+        late: Duration,
+    }
+
+    impl Transport for GoalBlocked {
+        fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
+            let late = self.late;
+            Box::pin(async move {
+                let (frames, mut incoming) = mpsc::channel::<pb::StereoFrame>(1);
+                let (answers, results) = mpsc::channel(4);
+                tokio::spawn(async move {
+                    while let Some(f) = incoming.recv().await {
+                        if f.sequence.is_multiple_of(2) {
+                            tokio::time::sleep(late).await;
+                        }
+                        let r = pb::FrameResult {
+                            sequence: f.sequence,
+                            path: Some(pb::Path {
+                                status: pb::PathStatus::GoalBlocked as i32,
+                                ..Default::default()
+                            }),
+                            ..Default::default()
+                        };
+                        if answers.send(Ok(r)).await.is_err() {
+                            break;
+                        }
+                    }
+                });
+                Ok(Link { frames, results })
+            })
+        }
+    }
+
+    /// Blank 32 × 24 pairs (the fake service looks at none of them).
+    struct Blank(CameraModel);
+
+    impl FrameSource for Blank {
+        fn camera(&self) -> &CameraModel {
+            &self.0
+        }
+
+        fn capture(
+            &mut self,
+            _truth: Option<Pose2>,
+        ) -> anyhow::Result<Option<(pb::Image, pb::Image)>> {
+            let img = stereonav_pipeline::image::GrayImage::from_vec(32, 24, vec![0; 32 * 24])?;
+            let wire = stereonav_proto::raw_mono8(&img);
+            Ok(Some((wire.clone(), wire)))
+        }
+    }
+
+    /// Without a path the robot turns in place after [`NO_PATH_RECOVERY`], even when late
+    /// results stop it in between ("no fresh result" must not restart the wait).
+    #[tokio::test]
+    async fn without_a_path_it_turns_to_look_even_with_late_results() -> anyhow::Result<()> {
+        let scene = stereonav_sim::scenes::empty_floor();
+        let mut base = SimScout::new(&scene, ScoutLimits::default());
+        let mut source = Blank(CameraModel {
+            width: 32,
+            height: 24,
+            fx: 30.0,
+            fy: 30.0,
+            cx: 15.5,
+            cy: 11.5,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: None,
+            mount: None,
+        });
+        let opts = AgentOptions {
+            goal: Some([3.0, 1.0]),
+            capture_hz: 5.0,
+            result_timeout: Duration::from_millis(150),
+            max_duration: NO_PATH_RECOVERY + Duration::from_secs(2),
+            ..Default::default()
+        };
+        let service = GoalBlocked {
+            late: Duration::from_millis(400),
+        };
+        let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+        let traj = run(&opts, &mut base, &mut source, &service, stop_rx).await;
+        let reasons = |why: &str| traj.stops.iter().filter(|s| s.1 == why).count();
+        // The late results did interleave stops for stale results with the no-path stops.
+        assert!(
+            reasons("no fresh result") > 2 && reasons("no path") > 2,
+            "{:?}",
+            traj.stops
+        );
+        // Turning left (the goal is to the left), in place.
+        let turning = traj
+            .commands
+            .iter()
+            .filter(|c| c[1] == 0.0 && c[2] == RECOVERY_TURN_RAD_S)
+            .count();
+        assert!(turning > 0, "never turned: {:?}", traj.stops);
+        let first = traj
+            .commands
+            .iter()
+            .find(|c| c[2] == RECOVERY_TURN_RAD_S)
+            .map_or(f64::NAN, |c| c[0]);
+        assert!(
+            first > NO_PATH_RECOVERY.as_secs_f64(),
+            "turned at {first} s"
+        );
+        Ok(())
+    }
 }
