@@ -99,19 +99,24 @@ pub(super) fn select_pixel(
 /// when its right pixel is chosen by another left pixel with a disparity larger than the
 /// winner's column could search (and than the winner's, beyond the left-right tolerance):
 /// the right pixel shows that nearer surface, so the winner is that surface matched too far.
-/// Only winners left of D − 1 + [`CENSUS_HALF_W`] can meet it. Applied everywhere (to
+/// Only winners left of D − 1 + [`CENSUS_HALF_W`] can meet it, and only right pixels there
+/// and left pixels up to D further are looked at. Applied everywhere (to
 /// the nearest of any two winners sharing a right pixel) it removed more good matches at
 /// depth edges than bad ones: the motorcycle's bad-2 rose from 16.4 % to 17.7 %.
 #[inline(always)]
 pub(super) fn check_row(p: &SweepParams, right: &[i32], nearest: &mut [i32], out: &mut [f32]) {
     let width = out.len();
-    // The largest winning disparity that chose each right pixel.
-    nearest.fill(-1);
-    for (x, &o) in out.iter().enumerate() {
+    // Columns that could not search the whole range, and the largest winning disparity that
+    // chose each right pixel there (from left pixels at most D further).
+    let band = (p.d - 1 + CENSUS_HALF_W).min(width);
+    nearest[..band].fill(-1);
+    for (x, &o) in out.iter().enumerate().take((band + p.d).min(width)) {
         if o != INVALID_DISPARITY {
             let d = o.round() as usize;
             let xr = x - d.min(x);
-            nearest[xr] = nearest[xr].max(d as i32);
+            if xr < band {
+                nearest[xr] = nearest[xr].max(d as i32);
+            }
         }
     }
     for (x, o) in out.iter_mut().enumerate() {
@@ -128,11 +133,12 @@ pub(super) fn check_row(p: &SweepParams, right: &[i32], nearest: &mut [i32], out
             |x: isize| x >= CENSUS_HALF_W as isize && x + (CENSUS_HALF_W as isize) < width as isize;
         let consistent = inside(x as isize) && inside(xr) && {
             let r = right[xr as usize];
-            let n = nearest[xr as usize];
-            let searchable = x as i32 - CENSUS_HALF_W as i32;
             r != i32::MAX
                 && ((r & DISPARITY_MASK) as f32 - disp).abs() <= p.lr_max_diff + 0.5
-                && (n <= searchable || n as f32 - disp <= p.lr_max_diff + 0.5)
+                && (x >= band || {
+                    let n = nearest[xr as usize];
+                    n <= x as i32 - CENSUS_HALF_W as i32 || n as f32 - disp <= p.lr_max_diff + 0.5
+                })
         };
         if !consistent {
             *o = INVALID_DISPARITY;
