@@ -11,11 +11,12 @@
 //!
 //! Classes (Fig. 2): region III floor and flat things on it; region I above the robot
 //! (ignored); region II positive obstacles; region IV below the floor (negative obstacles:
-//! a stair going down, a hole). Pixels in the columns at the left edge where the matcher
-//! could not search the whole disparity range (see
-//! [`crate::stereo::DisparityImage::full_range_from_u`]) are ignored: there a surface nearer
-//! than the searched range is matched too far, and reads as a drop, as an obstacle far
-//! behind the near one, or as floor. Texture gaps: connected regions without disparity where the
+//! a stair going down, a hole). In the columns at the left edge where the matcher could
+//! not search the whole disparity range (see
+//! [`crate::stereo::DisparityImage::full_range_from_u`]) a surface nearer than the searched
+//! range is matched too far and reads as below the floor; the matcher's occlusion rule
+//! drops most such matches, and below-floor pixels left there are ignored, not drops.
+//! Texture gaps: connected regions without disparity where the
 //! floor should be seen, whose floor area exceeds the robot's footprint (the paper's
 //! white-plane alarm).
 
