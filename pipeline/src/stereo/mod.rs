@@ -176,6 +176,12 @@ impl Default for StereoConfig {
     }
 }
 
+/// The first column of a `width`-pixel row that searches all `d` disparities: the largest,
+/// d − 1, has both census windows inside from this column on.
+fn full_range_column(d: usize, width: usize) -> usize {
+    (d - 1 + CENSUS_HALF_W).min(width)
+}
+
 /// A disparity image: `f32` pixels, [`INVALID_DISPARITY`] where there is none.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DisparityImage {
@@ -558,8 +564,7 @@ impl StereoMatcher {
                 Vec::new()
             },
             disparity: DisparityImage {
-                // The largest disparity, D − 1, has both windows inside from this column on.
-                full_range_from_u: (config.max_disparity - 1 + CENSUS_HALF_W as u32).min(width),
+                full_range_from_u: full_range_column(d, w) as u32,
                 ..DisparityImage::new_invalid(width, height)
             },
             speckle_run: vec![0; w * h],

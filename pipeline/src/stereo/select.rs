@@ -108,7 +108,7 @@ pub(super) fn check_row(p: &SweepParams, right: &[i32], nearest: &mut [i32], out
     let width = out.len();
     // Columns that could not search the whole range, and the largest winning disparity that
     // chose each right pixel there (from left pixels at most D further).
-    let band = (p.d - 1 + CENSUS_HALF_W).min(width);
+    let band = full_range_column(p.d, width);
     nearest[..band].fill(-1);
     for (x, &o) in out.iter().enumerate().take((band + p.d).min(width)) {
         if o != INVALID_DISPARITY {
