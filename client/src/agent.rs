@@ -80,6 +80,9 @@ pub struct Trajectory {
     pub outcome: Option<Outcome>,
 }
 
+/// The stop reason for a path planned on a frame the service does not trust.
+const UNTRUSTED_PATH: &str = "path untrusted (perception warnings)";
+
 /// Without a path for this long, the robot turns in place to look around.
 const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
@@ -150,6 +153,7 @@ pub async fn run(
     let mut last_result: Option<Instant> = None;
     let mut last_stop_reason = String::new();
     let mut no_path_since: Option<Instant> = None;
+    let mut untrusted_path = false;
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
@@ -205,9 +209,13 @@ pub async fn run(
                         });
                         last_result = Some(arrived);
                         latest_map = r.map.take().map(|m| (m, pose));
+                        // A path planned on a frame whose perception the service does not
+                        // trust (weak calibration, swapped images, ...) is not driven on.
+                        untrusted_path = r.path.as_ref().is_some_and(|p| !p.trusted);
                         if let Some(p) = r.path.as_ref().filter(|p| {
-                            p.status == pb::PathStatus::Found as i32
-                                || p.status == pb::PathStatus::TowardGoal as i32
+                            p.trusted
+                                && (p.status == pb::PathStatus::Found as i32
+                                    || p.status == pb::PathStatus::TowardGoal as i32)
                         }) {
                             plan = p
                                 .waypoints_m
@@ -306,6 +314,8 @@ pub async fn run(
             Some("obstacle inside the stopping distance")
         } else if opts.goal.is_none() {
             Some("no goal")
+        } else if plan.is_empty() && untrusted_path {
+            Some(UNTRUSTED_PATH)
         } else if plan.is_empty() {
             Some("no path")
         } else {
@@ -335,7 +345,12 @@ pub async fn run(
                     // Recovery: a robot without a path for a while turns in place (a round
                     // base sweeps nothing) to see its surroundings anew; fresh sightings
                     // clear remembered obstacles that were not there and show the way.
-                    (false, _) if why == "no path" && no_path_for > NO_PATH_RECOVERY => {
+                    // A path the service does not trust is no path: new views may give it
+                    // back its floor.
+                    (false, _)
+                        if (why == "no path" || why == UNTRUSTED_PATH)
+                            && no_path_for > NO_PATH_RECOVERY =>
+                    {
                         let side = opts.goal.map_or(1.0, |g| {
                             if odom.inverse_apply(g)[1] < 0.0 {
                                 -1.0
@@ -429,6 +444,7 @@ mod tests {
                             sequence: f.sequence,
                             path: Some(pb::Path {
                                 status: pb::PathStatus::GoalBlocked as i32,
+                                trusted: true,
                                 ..Default::default()
                             }),
                             ..Default::default()

@@ -14,6 +14,16 @@ use serde::{Deserialize, Serialize};
 pub const MAX_IMAGE_SIDE_PX: u32 = 8192;
 /// Largest disparity search range accepted, in pixels.
 pub const MAX_DISPARITY_LIMIT: u32 = 512;
+/// The search must step in these units: the SGM kernels are unrolled by 16.
+pub const DISPARITY_STEP: u32 = 16;
+
+/// The largest disparity search range for an image `width` pixels wide: min(512, width/2),
+/// down to a multiple of 16 (at least 16). A range over half the width leaves most columns
+/// unable to search it.
+pub fn disparity_limit(width: u32) -> u32 {
+    let limit = MAX_DISPARITY_LIMIT.min(width / 2);
+    (limit - limit % DISPARITY_STEP).max(DISPARITY_STEP)
+}
 
 /// Errors of the camera model.
 #[derive(Debug, thiserror::Error)]
@@ -254,8 +264,8 @@ impl CameraModel {
             check(
                 "max_disparity",
                 f64::from(d),
-                (1.0, f64::from(MAX_DISPARITY_LIMIT.min(self.width))),
-                "1 to min(512, width) pixels",
+                (1.0, f64::from(disparity_limit(self.width))),
+                "1 to min(512, width/2) pixels, rounded down to a multiple of 16",
             )?;
         }
         if let Some(m) = &self.mount {
@@ -286,12 +296,11 @@ impl CameraModel {
     /// The disparity search range: `max_disparity` when given, else derived from the mount
     /// (disparity of the nearest floor point in view, the bottom image row), rounded up to a
     /// multiple of 16. Without either, a default of 64 (a 0.075 m-baseline camera sees from
-    /// about 0.5 m).
+    /// about 0.5 m). At most [`disparity_limit`] (validation refuses a larger `max_disparity`;
+    /// a derived range is capped).
     pub fn disparity_range(&self) -> u32 {
         /// Used when neither `max_disparity` nor a mount is known.
         const FALLBACK_DISPARITIES: u32 = 64;
-        /// The search must step in these units: the SGM kernels are unrolled by 16.
-        const DISPARITY_STEP: u32 = 16;
         let raw = match (self.max_disparity, &self.mount) {
             (Some(d), _) => d,
             (None, Some(m)) => {
@@ -311,10 +320,9 @@ impl CameraModel {
             }
             (None, None) => FALLBACK_DISPARITIES,
         };
-        let limit = MAX_DISPARITY_LIMIT.min(self.width / 2).max(DISPARITY_STEP);
         raw.div_ceil(DISPARITY_STEP)
             .saturating_mul(DISPARITY_STEP)
-            .clamp(DISPARITY_STEP, limit - limit % DISPARITY_STEP)
+            .clamp(DISPARITY_STEP, disparity_limit(self.width))
     }
 }
 

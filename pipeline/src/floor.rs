@@ -53,8 +53,14 @@ pub struct FloorConfig {
     /// Disparity noise of the matcher, pixels: the band is never narrower.
     pub disparity_noise_px: f64,
     /// Robot height, metres: anything higher is region I and ignored.
+    /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
+    /// there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub robot_height_m: f64,
     /// Robot diameter, metres (default: the Nomad Scout).
+    /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
+    /// there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub robot_diameter_m: f64,
     /// Farthest obstacle considered, metres along the floor.
     pub max_range_m: f64,
@@ -219,7 +225,7 @@ impl FloorClassifier {
         let c = &self.config;
         /// Measured σ × this covers ~99 % of floor pixels (2.5σ): floor speckle left as
         /// obstacle would join real obstacles into one cluster.
-        const NOISE_SIGMAS: f64 = 2.5;
+        const NOISE_SIGMAS: f64 = 3.0;
         let noise_px = c
             .disparity_noise_px
             .max(floor_noise_px.unwrap_or(0.0) * NOISE_SIGMAS);

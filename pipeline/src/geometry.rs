@@ -15,14 +15,15 @@
 //! measured upwards: rows below the centre see nearer floor and larger disparity).
 
 use crate::camera::{CameraModel, Mount};
+use nalgebra::{Matrix3, Rotation3, Vector3};
 
 /// Geometry of one camera mount: the rotation to the ground frame and the floor plane.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GroundFrame {
-    /// Rotation camera → ground, row-major.
-    rotation: [[f64; 3]; 3],
+    /// Rotation camera → ground.
+    rotation: Matrix3<f64>,
     /// Floor normal (up) in the camera frame.
-    normal: [f64; 3],
+    normal: Vector3<f64>,
     height_m: f64,
     fx: f64,
     fy: f64,
@@ -46,19 +47,39 @@ impl FloorDisparityPlane {
     pub fn at(&self, u: f64, v: f64) -> f64 {
         self.du * u + self.dv * v + self.d0
     }
+
+    /// The mount whose floor has this disparity plane, `None` for a plane no floor makes
+    /// (its normal would not point up, or no height).
+    ///
+    /// Inverts [`GroundFrame::floor_plane`]: `m = (du·fx, dv·fy, d0 + doffs + du·cx + dv·cy)
+    /// = −(fx·B/H)·n`, so `H = fx·B/|m|` and `n = −m/|m|`.
+    pub fn to_mount(&self, camera: &CameraModel) -> Option<Mount> {
+        let m = Vector3::new(
+            self.du * camera.fx,
+            self.dv * camera.fy,
+            self.d0 + camera.doffs_px + self.du * camera.cx + self.dv * camera.cy,
+        );
+        let norm = m.norm();
+        if !(norm.is_finite() && norm > 1e-9) {
+            return None;
+        }
+        let normal = -m / norm;
+        // Up is −y in the camera frame: a floor seen from above has n_y < 0.
+        (normal.y < 0.0)
+            .then(|| mount_from_plane(normal.into(), camera.fx * camera.baseline_m / norm))
+    }
 }
 
 impl GroundFrame {
     /// The ground frame of `camera` mounted as `mount`.
     pub fn new(camera: &CameraModel, mount: &Mount) -> Self {
-        let (sp, cp) = mount.pitch_rad.sin_cos();
-        let (sr, cr) = mount.roll_rad.sin_cos();
-        // Ry(p) * Rx(r) * R0, written out. Columns are the camera axes in the ground frame.
-        let ry = [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]];
-        let rx = [[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]];
-        let r0 = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]];
-        let rotation = mat_mul(&mat_mul(&ry, &rx), &r0);
-        let normal = [rotation[2][0], rotation[2][1], rotation[2][2]];
+        // Ry(p) · Rx(r) · R0; the columns are the camera axes in the ground frame.
+        let axis_swap = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let rotation = Rotation3::from_axis_angle(&Vector3::y_axis(), mount.pitch_rad)
+            * Rotation3::from_axis_angle(&Vector3::x_axis(), mount.roll_rad);
+        let rotation = rotation.matrix() * axis_swap;
+        // Rᵀ e_z: the ground's up axis seen from the camera.
+        let normal = rotation.row(2).transpose();
         Self {
             rotation,
             normal,
@@ -74,7 +95,7 @@ impl GroundFrame {
 
     /// The floor normal (pointing up) in the camera frame.
     pub fn normal(&self) -> [f64; 3] {
-        self.normal
+        self.normal.into()
     }
 
     /// Camera height above the floor, metres.
@@ -85,44 +106,35 @@ impl GroundFrame {
     /// A camera-frame point in the ground frame.
     #[inline]
     pub fn camera_to_ground(&self, p: [f64; 3]) -> [f64; 3] {
-        let r = &self.rotation;
-        [
-            r[0][0] * p[0] + r[0][1] * p[1] + r[0][2] * p[2],
-            r[1][0] * p[0] + r[1][1] * p[1] + r[1][2] * p[2],
-            r[2][0] * p[0] + r[2][1] * p[1] + r[2][2] * p[2] + self.height_m,
-        ]
+        let g = self.rotation * Vector3::from(p);
+        [g.x, g.y, g.z + self.height_m]
     }
 
     /// A ground-frame point in the camera frame.
     #[inline]
     pub fn ground_to_camera(&self, g: [f64; 3]) -> [f64; 3] {
-        let r = &self.rotation;
-        let p = [g[0], g[1], g[2] - self.height_m];
-        [
-            r[0][0] * p[0] + r[1][0] * p[1] + r[2][0] * p[2],
-            r[0][1] * p[0] + r[1][1] * p[1] + r[2][1] * p[2],
-            r[0][2] * p[0] + r[1][2] * p[1] + r[2][2] * p[2],
-        ]
+        let p = Vector3::new(g[0], g[1], g[2] - self.height_m);
+        (self.rotation.transpose() * p).into()
     }
 
     /// `n · r(u, v)`: negative for rays that go down towards the floor.
     #[inline]
     pub fn ray_dot_normal(&self, u: f64, v: f64) -> f64 {
-        self.normal[0] * (u - self.cx) / self.fx
-            + self.normal[1] * (v - self.cy) / self.fy
-            + self.normal[2]
+        self.normal.x * (u - self.cx) / self.fx
+            + self.normal.y * (v - self.cy) / self.fy
+            + self.normal.z
     }
 
     /// The floor's disparity plane in (u, v).
     pub fn floor_plane(&self) -> FloorDisparityPlane {
         let k = -self.fb / self.height_m;
         FloorDisparityPlane {
-            du: k * self.normal[0] / self.fx,
-            dv: k * self.normal[1] / self.fy,
+            du: k * self.normal.x / self.fx,
+            dv: k * self.normal.y / self.fy,
             d0: k
-                * (self.normal[2]
-                    - self.normal[0] * self.cx / self.fx
-                    - self.normal[1] * self.cy / self.fy)
+                * (self.normal.z
+                    - self.normal.x * self.cx / self.fx
+                    - self.normal.y * self.cy / self.fy)
                 - self.doffs,
         }
     }
@@ -158,16 +170,6 @@ impl GroundFrame {
         let g = self.ray_dot_normal(u, v);
         (g < -1e-9).then(|| -self.height_m / g)
     }
-}
-
-fn mat_mul(a: &[[f64; 3]; 3], b: &[[f64; 3]; 3]) -> [[f64; 3]; 3] {
-    let mut out = [[0.0; 3]; 3];
-    for (i, row) in out.iter_mut().enumerate() {
-        for (j, cell) in row.iter_mut().enumerate() {
-            *cell = (0..3).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    out
 }
 
 /// The mount whose floor is the camera-frame plane `n · P + h = 0` (n unit, pointing up).

@@ -10,6 +10,7 @@
 //! planner, paper 2.5.2). [`pipeline`] runs them in order.
 
 pub mod camera;
+pub mod checks;
 pub mod floor;
 pub mod geometry;
 pub mod ground;

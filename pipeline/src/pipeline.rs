@@ -1,9 +1,18 @@
 //! The whole perception pipeline for one camera: stereo → ground re-calibration → floor
-//! suppression → segmentation, with per-stage timing and the JSON report of the CLI contract.
+//! suppression → segmentation → map → plan, with the self-checks of [`crate::checks`],
+//! per-stage timing and the JSON report of the CLI contract.
+//!
+//! The disparity range has one rule: the top-level `max_disparity` of the config, else
+//! camera.json's `max_disparity`, else derived from the nominal mount
+//! ([`CameraModel::disparity_range`]); rounded up to a multiple of 16, and at most
+//! min(512, width / 2): a value given beyond that is an error, a derived one is capped.
 
 use crate::camera::{CameraModel, MountJson};
+use crate::checks::{ChecksConfig, ChecksError, SwapCheck, Warning, WarningKind};
 use crate::floor::{FloorClassifier, FloorConfig, FloorError, PixelClass, TextureGap};
-use crate::ground::{GroundCalibrator, GroundConfig, GroundError, GroundEstimate};
+use crate::ground::{
+    CalibrationNotice, GroundCalibrator, GroundConfig, GroundError, GroundEstimate, Verdict,
+};
 use crate::image::GrayImage;
 use crate::segment::{Cluster, ClusterKind, SegmentConfig, SegmentError, Segmenter};
 use crate::stereo::{DisparityImage, StereoConfig, StereoError, StereoMatcher, StereoTiming};
@@ -37,6 +46,21 @@ pub enum PipelineError {
     Map(#[from] crate::map::MapError),
     #[error("planner: {0}")]
     Plan(#[from] crate::plan::PlanError),
+    #[error("checks: {0}")]
+    Checks(#[from] ChecksError),
+    #[error(
+        "no disparity in the search range 0..{max_disparity} px gives a positive depth with doffs_px = {doffs_px} (d + doffs must be > 0): camera.json's doffs_px is wrong"
+    )]
+    ImpossibleDepth { max_disparity: u32, doffs_px: f64 },
+    #[error(
+        "max_disparity {value} px from {source_name} is beyond the limit {limit} px (min(512, width/2) for a {width} px wide image)"
+    )]
+    DisparityRange {
+        value: u32,
+        source_name: &'static str,
+        limit: u32,
+        width: u32,
+    },
 }
 
 /// The robot the pipeline plans for; it overrides the robot fields of the stage configs.
@@ -81,6 +105,16 @@ pub struct PipelineConfig {
     /// Obstacle memory across frames that come with an odometry pose.
     pub local_map: crate::local_map::LocalMapConfig,
     pub planner: crate::plan::PlannerConfig,
+    /// Self-checks: when not to trust a frame.
+    pub checks: ChecksConfig,
+}
+
+/// A stage config field that the pipeline derives from `[robot]` or the top-level
+/// `max_disparity`: rejected when a config file sets it, since it would be overwritten.
+pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result<T, D::Error> {
+    Err(serde::de::Error::custom(
+        "this field is derived by the pipeline: set [robot] diameter_m / height_m / clearance_m / min_clearance_m, or the top-level max_disparity, instead",
+    ))
 }
 
 impl PipelineConfig {
@@ -104,6 +138,8 @@ pub struct StageTiming {
     pub segment_ms: f64,
     pub map_ms: f64,
     pub plan_ms: f64,
+    /// The half-resolution swap check (only on frames with a low match rate).
+    pub checks_ms: f64,
     pub total_ms: f64,
 }
 
@@ -120,6 +156,9 @@ pub struct Pipeline {
     planner: crate::plan::Planner,
     negative: Vec<bool>,
     no_mount_labels: Vec<u16>,
+    checks: ChecksConfig,
+    swap_check: Option<SwapCheck>,
+    warnings: Vec<Warning>,
 }
 
 /// One frame's results, borrowed from the pipeline's buffers.
@@ -132,6 +171,8 @@ pub struct FrameOutput<'a> {
     /// Per-pixel labels (see [`crate::segment::label`]).
     pub labels: &'a [u16],
     pub gaps: &'a [TextureGap],
+    /// The frame's warnings (texture gaps and the self-checks).
+    pub warnings: &'a [Warning],
     /// Fraction of the image's pixels left as obstacle after floor suppression.
     pub floor_residual_fraction: f64,
     /// The navigation map (when the floor is known).
@@ -147,10 +188,16 @@ pub struct FrameOutput<'a> {
 impl Pipeline {
     pub fn new(camera: &CameraModel, config: &PipelineConfig) -> Result<Self, PipelineError> {
         camera.validate()?;
+        config.checks.validate()?;
         let mut stereo_cfg = config.stereo.clone();
-        stereo_cfg.max_disparity = config
-            .max_disparity
-            .unwrap_or_else(|| camera.disparity_range());
+        stereo_cfg.max_disparity = disparity_range(camera, config)?;
+        // d + doffs > 0 for a point in front of the camera: some disparity must give one.
+        if f64::from(stereo_cfg.max_disparity - 1) + camera.doffs_px <= 0.0 {
+            return Err(PipelineError::ImpossibleDepth {
+                max_disparity: stereo_cfg.max_disparity,
+                doffs_px: camera.doffs_px,
+            });
+        }
         let mut floor_cfg = config.floor.clone();
         floor_cfg.robot_diameter_m = config.robot.diameter_m;
         floor_cfg.robot_height_m = config.robot.height_m;
@@ -163,6 +210,14 @@ impl Pipeline {
                 + config.robot.min_clearance_m.min(config.robot.clearance_m),
         );
         Ok(Self {
+            swap_check: SwapCheck::new(
+                camera.width,
+                camera.height,
+                stereo_cfg.max_disparity,
+                &stereo_cfg,
+            )?,
+            checks: config.checks.clone(),
+            warnings: Vec::new(),
             stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
             ground: GroundCalibrator::new(config.ground.clone(), camera)?,
             floor: FloorClassifier::new(floor_cfg, camera)?,
@@ -263,8 +318,14 @@ impl Pipeline {
         let t0 = Instant::now();
         self.stereo.disparity_from_stereo(left, right)?;
         let st: StereoTiming = self.stereo.timing();
-        let disparity = self.stereo.disparity_image();
         let t1 = Instant::now();
+        self.warnings.clear();
+        let match_rate = self.stereo.disparity_image().valid_fraction();
+        if match_rate < self.checks.min_match_rate {
+            self.check_match_rate(left, right, match_rate)?;
+        }
+        let t_checks = Instant::now();
+        let disparity = self.stereo.disparity_image();
         let calibration = self.ground.estimate(disparity)?;
         let t2 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
@@ -275,9 +336,11 @@ impl Pipeline {
             aggregate_ms: st.aggregate_ms,
             texture_ms: st.texture_ms,
             speckle_ms: st.speckle_ms,
-            ground_ms: ms(t1, t2),
+            ground_ms: ms(t_checks, t2),
             ..Default::default()
         };
+        timing.checks_ms = ms(t1, t_checks);
+        calibration_warnings(&calibration, &mut self.warnings);
         let Some(mount) = calibration.mount else {
             // No floor found and no nominal mount: nothing can be told from the floor.
             for (l, &d) in self.no_mount_labels.iter_mut().zip(disparity.values()) {
@@ -295,6 +358,7 @@ impl Pipeline {
                 clusters: &[],
                 labels: &self.no_mount_labels,
                 gaps: &[],
+                warnings: &self.warnings,
                 floor_residual_fraction: 0.0,
                 map: None,
                 path: None,
@@ -303,15 +367,27 @@ impl Pipeline {
             });
         };
         let model = self.ground.floor_model(&mount);
+        // The noise measured about this frame's own plane, when that plane is the one in use.
         let noise = calibration
-            .dense
-            .filter(|_| calibration.accepted())
+            .support
+            .filter(|_| calibration.accepted() || calibration.weak_in_use)
             .map(|f| f.noise_px);
         self.floor.classify(disparity, &model, noise)?;
         let t3 = Instant::now();
         self.segment
             .segment(disparity, self.floor.classes(), &model)?;
         let t4 = Instant::now();
+        texture_gap_warnings(self.floor.gaps(), &mut self.warnings);
+        let shares = crate::checks::floor_view_shares(
+            self.floor.classes(),
+            self.camera.width,
+            &model.frame().floor_plane(),
+        );
+        // Only a mount that this frame's floor did not confirm can be wrong this way.
+        if !calibration.accepted() || calibration.weak_in_use {
+            let strong_disagrees = calibration.verdict == Some(Verdict::Strong);
+            geometry_warnings(&shares, &self.checks, strong_disagrees, &mut self.warnings);
+        }
         self.negative.clear();
         self.negative.extend(
             self.segment
@@ -340,8 +416,13 @@ impl Pipeline {
             _ => (map, None),
         };
         let t5 = Instant::now();
+        let trusted = !self.warnings.iter().any(|w| w.distrusts);
         let path = match goal {
-            Some(g) => Some(self.planner.plan_within(map, [0.0, 0.0], g, horizon)?),
+            Some(g) => {
+                let mut plan = self.planner.plan_within(map, [0.0, 0.0], g, horizon)?;
+                plan.trusted = trusted;
+                Some(plan)
+            }
             None => None,
         };
         let t6 = Instant::now();
@@ -357,12 +438,186 @@ impl Pipeline {
             clusters: self.segment.clusters(),
             labels: self.segment.labels(),
             gaps: self.floor.gaps(),
+            warnings: &self.warnings,
             floor_residual_fraction: self.floor.obstacle_fraction(),
             planner: path.as_ref().map(|_| &self.planner),
             map: Some(map),
             path,
             timing,
         })
+    }
+
+    /// The low match rate warning, and the swap hint when the swapped order matches far
+    /// better (both orders at half resolution: about a quarter of a frame's matching).
+    fn check_match_rate(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+        match_rate: f64,
+    ) -> Result<(), PipelineError> {
+        self.warnings.push(Warning::new(
+            WarningKind::LowMatchRate,
+            format!(
+                "only {:.1} % of the pixels matched (at least {:.1} % expected): a blank view, a covered lens, or images that are not a rectified pair",
+                100.0 * match_rate,
+                100.0 * self.checks.min_match_rate
+            ),
+        ));
+        let Some(check) = self.swap_check.as_mut() else {
+            return Ok(());
+        };
+        let (given, swapped) = check.match_rates(left, right)?;
+        if swapped >= self.checks.swap_ratio * given && swapped >= self.checks.min_match_rate {
+            self.warnings.push(Warning::new(
+                WarningKind::LeftRightSwapped,
+                format!(
+                    "left and right swapped? in the other order {:.1} % of the pixels match against {:.1} % as given (half resolution)",
+                    100.0 * swapped,
+                    100.0 * given
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The disparity range by the one rule of the module docs.
+fn disparity_range(camera: &CameraModel, config: &PipelineConfig) -> Result<u32, PipelineError> {
+    let limit = crate::camera::disparity_limit(camera.width);
+    let given = match (config.max_disparity, camera.max_disparity) {
+        (Some(d), _) => Some((d, "the config's max_disparity")),
+        (None, Some(d)) => Some((d, "camera.json's max_disparity")),
+        (None, None) => None,
+    };
+    if let Some((value, source_name)) = given
+        && value.div_ceil(16) * 16 > limit
+    {
+        return Err(PipelineError::DisparityRange {
+            value,
+            source_name,
+            limit,
+            width: camera.width,
+        });
+    }
+    let mut cam = camera.clone();
+    cam.max_disparity = given.map(|(d, _)| d);
+    Ok(cam.disparity_range())
+}
+
+fn fmt_mount(m: &crate::camera::Mount) -> String {
+    format!(
+        "pitch {:.1}°, height {:.2} m, roll {:.1}°",
+        m.pitch_rad.to_degrees(),
+        m.height_m,
+        m.roll_rad.to_degrees()
+    )
+}
+
+/// Warnings about the calibration in use.
+fn calibration_warnings(c: &GroundEstimate, out: &mut Vec<Warning>) {
+    let weak_why = match &c.rejected {
+        Some(crate::ground::RejectReason::Weak { why }) => Some(why.as_str()),
+        _ => None,
+    };
+    if c.mount.is_none() {
+        out.push(Warning::new(
+            WarningKind::NoCalibration,
+            "no floor found and no nominal mount in camera.json: obstacles cannot be told from the floor".into(),
+        ));
+    } else if !c.confirmed && c.verdict != Some(Verdict::Strong) {
+        let why = weak_why.unwrap_or("no floor plane found");
+        let using = if c.weak_in_use {
+            "this estimate is used for this frame only"
+        } else {
+            "the nominal mount of camera.json is in use, unconfirmed"
+        };
+        out.push(Warning::new(
+            WarningKind::WeakCalibration,
+            format!("calibration weak ({why}); {using}"),
+        ));
+    }
+    match c.notice {
+        Some(CalibrationNotice::NominalDisagrees {
+            nominal,
+            measured,
+            seen,
+            needed,
+            replaced,
+        }) => out.push(Warning {
+            kind: WarningKind::NominalMountDisagrees,
+            bbox_px: None,
+            // Replaced, the mount in use is this frame's own strong estimate.
+            distrusts: !replaced,
+            message: if replaced {
+                format!(
+                    "the floor disagrees with the nominal mount of camera.json ({}); measured {} now replaces it",
+                    fmt_mount(&nominal),
+                    fmt_mount(&measured)
+                )
+            } else {
+                format!(
+                    "the floor disagrees with the nominal mount of camera.json ({}): measured {} ({seen} of {needed} frames before it replaces the nominal)",
+                    fmt_mount(&nominal),
+                    fmt_mount(&measured)
+                )
+            },
+        }),
+        Some(CalibrationNotice::ReferenceReplaced { previous, current }) => {
+            out.push(Warning::new(
+                WarningKind::CalibrationReplaced,
+                format!(
+                    "strong estimates kept disagreeing with the reference ({}); now {}",
+                    fmt_mount(&previous),
+                    fmt_mount(&current)
+                ),
+            ))
+        }
+        None => {}
+    }
+}
+
+fn texture_gap_warnings(gaps: &[TextureGap], out: &mut Vec<Warning>) {
+    out.extend(gaps.iter().map(|g| Warning {
+        kind: WarningKind::TextureGap,
+        bbox_px: Some(g.bbox_px),
+        distrusts: WarningKind::TextureGap.distrusts_frame(),
+        message: format!(
+            "no disparity over {:.2} m² of floor from {:.2} m ahead (larger than the robot's footprint): untextured floor or an unseen obstacle",
+            g.area_m2, g.nearest_m
+        ),
+    }));
+}
+
+/// A drop over most of the floor's expected view, or an obstacle there while this frame's
+/// strong floor disagrees with the mount in use: the mount is wrong. (An obstacle alone may
+/// fill the view: a robot facing a wall.)
+fn geometry_warnings(
+    shares: &crate::checks::FloorViewShares,
+    config: &ChecksConfig,
+    strong_floor_disagrees: bool,
+    out: &mut Vec<Warning>,
+) {
+    /// Too few pixels where floor is expected to judge.
+    const MIN_VIEW_PIXELS: usize = 1000;
+    if shares.pixels < MIN_VIEW_PIXELS {
+        return;
+    }
+    let what = if shares.negative > config.max_drop_share {
+        Some(("below the floor", shares.negative))
+    } else if strong_floor_disagrees && shares.positive > config.max_obstacle_share {
+        Some(("obstacle", shares.positive))
+    } else {
+        None
+    };
+    if let Some((what, share)) = what {
+        out.push(Warning::new(
+            WarningKind::ImplausibleGeometry,
+            format!(
+                "{:.0} % of the view where the mount predicts floor is {what} (floor {:.0} %): the mount is probably wrong, not the world",
+                100.0 * share,
+                100.0 * shares.floor
+            ),
+        ));
     }
 }
 
@@ -379,12 +634,28 @@ pub struct CalibrationReport {
     /// This frame's own measurement, when it differs from the mount in use (rejected).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub measured: Option<MountJson>,
+    /// How sure this frame's estimate is: `strong` or `weak` (absent when no floor plane
+    /// was found).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub verdict: Option<Verdict>,
+    /// Whether the mount in use was found by a strong estimate (this frame's or an earlier
+    /// one) rather than only given as the nominal mount or weakly measured.
+    pub confirmed: bool,
     /// Floor pixels of the dense refinement.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub floor_pixels: Option<usize>,
-    /// Robust disparity scatter of the floor about the fit (σ), pixels.
+    /// Share of the image's rows with floor support.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub floor_rows_fraction: Option<f64>,
+    /// Share of the image width the floor support spreads over (5th–95th percentile).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub floor_spread: Option<f64>,
+    /// Robust disparity scatter of the floor about the fit (σ), pixels: the plane residual.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub floor_noise_px: Option<f64>,
+    /// Share of the searched view lying below the floor plane.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub below_floor_fraction: Option<f64>,
 }
 
 /// One entry of `clusters` in RESULT.json.
@@ -459,8 +730,13 @@ impl FrameOutput<'_> {
             } else {
                 c.measured.map(MountJson::from)
             },
-            floor_pixels: c.dense.map(|f| f.pixels),
-            floor_noise_px: c.dense.map(|f| round_to(f.noise_px, 3)),
+            verdict: c.verdict,
+            confirmed: c.confirmed,
+            floor_pixels: c.support.map(|f| f.pixels),
+            floor_rows_fraction: c.support.map(|f| round_to(f.rows_fraction, 3)),
+            floor_spread: c.support.map(|f| round_to(f.spread, 3)),
+            floor_noise_px: c.support.map(|f| round_to(f.noise_px, 3)),
+            below_floor_fraction: c.support.map(|f| round_to(f.below_fraction, 4)),
         };
         let clusters = self
             .clusters
@@ -479,25 +755,15 @@ impl FrameOutput<'_> {
                 unsafe_max_m: k.unsafe_area_m.map(|(_, b)| b.map(|x| round_to(x, 4))),
             })
             .collect();
-        let mut warnings: Vec<WarningReport> = self
-            .gaps
+        let warnings = self
+            .warnings
             .iter()
-            .map(|g| WarningReport {
-                kind: "texture_gap".into(),
-                bbox_px: Some(g.bbox_px),
-                message: format!(
-                    "no disparity over {:.2} m² of floor from {:.2} m ahead (larger than the robot's footprint): untextured floor or an unseen obstacle",
-                    g.area_m2, g.nearest_m
-                ),
+            .map(|w| WarningReport {
+                kind: w.kind.as_str().into(),
+                bbox_px: w.bbox_px,
+                message: w.message.clone(),
             })
             .collect();
-        if c.mount.is_none() {
-            warnings.push(WarningReport {
-                kind: "no_calibration".into(),
-                bbox_px: None,
-                message: "no floor found and no nominal mount in camera.json: obstacles cannot be told from the floor".into(),
-            });
-        }
         FrameReport {
             calibration,
             map: self.map.cloned(),

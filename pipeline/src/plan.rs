@@ -45,6 +45,9 @@ pub enum PlanError {
 #[serde(default, deny_unknown_fields)]
 pub struct PlannerConfig {
     /// Robot radius, metres (default: the Nomad Scout, 0.41 m diameter).
+    /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
+    /// there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub robot_radius_m: f64,
     /// Diffusion iterations per cell of the Lee path length (the paper: about 3).
     pub iteration_factor: f64,
@@ -66,6 +69,9 @@ pub struct PlannerConfig {
     /// A smaller inflation radius, metres, tried when the goal cannot be reached with
     /// `robot_radius_m`: a gap narrower than the robot plus its clearance but wider than
     /// the robot is then passed with less clearance. `None`: never.
+    /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
+    /// there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub tight_radius_m: Option<f64>,
 }
 
@@ -109,6 +115,10 @@ pub struct Plan {
     /// Lee path length, cells (8-connected steps); absent when there is none.
     pub lee_length_cells: Option<u32>,
     pub iterations: u32,
+    /// Whether the map it was planned on can be trusted: false when the frame's self-checks
+    /// warned that its perception is not to be believed (a weak calibration, a low match
+    /// rate, swapped images, implausible geometry); an agent should not drive on it.
+    pub trusted: bool,
     pub timing_ms: PlanTiming,
 }
 
@@ -286,6 +296,7 @@ impl Planner {
             length_m: 0.0,
             lee_length_cells: None,
             iterations: 0,
+            trusted: true,
             timing_ms: PlanTiming {
                 inflate_ms: ms(t0, t1),
                 ..Default::default()

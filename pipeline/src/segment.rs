@@ -46,6 +46,9 @@ pub enum SegmentError {
 #[serde(default, deny_unknown_fields)]
 pub struct SegmentConfig {
     /// Robot diameter, metres: ε_d is half of it.
+    /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
+    /// there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub robot_diameter_m: f64,
     /// Clusters with fewer pixels are dropped (label 2).
     pub min_pixels: u32,
@@ -136,6 +139,13 @@ const BIT_POSITIVE: u8 = 1;
 const BIT_NEGATIVE: u8 = 2;
 /// A voxel counts towards a cluster's extent when it holds at least this many pixels.
 const MIN_EXTENT_VOXEL_PIXELS: u32 = 8;
+/// Voxels reaching below this height, metres, are near the floor: there the tails of the
+/// matcher's floor noise pass the floor band, thinly spread over floor that is plainly seen.
+const LOW_VOXEL_BELOW_M: f64 = 0.25;
+/// A near-floor voxel takes part only when its obstacle pixels are at least this share of
+/// the floor pixels seen in the same ground cell (x, y). A real low object (a book, a
+/// scooter's deck) hides the floor it stands on; noise is a few percent of the floor.
+const LOW_VOXEL_FLOOR_SHARE: f64 = 0.4;
 
 /// The segmentation stage; the voxel grid and label buffers are allocated once.
 #[derive(Debug)]
@@ -149,6 +159,8 @@ pub struct Segmenter {
     touched: Vec<u32>,
     /// Obstacle pixels per voxel.
     voxel_pixels: Vec<u32>,
+    /// Floor pixels per ground cell (x, y) of the voxel grid.
+    floor_cells: Vec<u32>,
     pixel_voxel: Vec<u32>,
     stack: Vec<u32>,
     accums: Vec<Accum>,
@@ -220,6 +232,7 @@ impl Segmenter {
             component: [vec![NONE; voxels], vec![NONE; voxels]],
             touched: Vec::new(),
             voxel_pixels: vec![0; voxels],
+            floor_cells: vec![0; dims[0] * dims[1]],
             pixel_voxel: vec![NONE; n],
             stack: Vec::new(),
             accums: Vec::new(),
@@ -254,6 +267,19 @@ impl Segmenter {
             .then(|| (ix * self.dims[1] + iy) * self.dims[2] + iz)
     }
 
+    /// Whether voxel `vx` takes part in clusters: dense enough, and near the floor only
+    /// where it outweighs the floor seen in its ground cell.
+    fn takes_part(&self, vx: usize, min_voxel: u32) -> bool {
+        let pixels = self.voxel_pixels[vx];
+        if pixels < min_voxel {
+            return false;
+        }
+        let z_bottom = self.config.min_z_m + (vx % self.dims[2]) as f64 * self.cell_m;
+        z_bottom >= LOW_VOXEL_BELOW_M
+            || f64::from(pixels)
+                >= LOW_VOXEL_FLOOR_SHARE * f64::from(self.floor_cells[vx / self.dims[2]])
+    }
+
     /// Segments the obstacle pixels of `classes` into clusters.
     #[allow(clippy::needless_range_loop)] // x, y, z updated together per axis
     pub fn segment(
@@ -282,7 +308,8 @@ impl Segmenter {
             self.component[1][v] = NONE;
         }
         self.touched.clear();
-        // 1. Mark voxels.
+        self.floor_cells.fill(0);
+        // 1. Mark voxels, and count the floor pixels per ground cell.
         for v in 0..h {
             for u in 0..w {
                 let i = (v * w + u) as usize;
@@ -290,6 +317,7 @@ impl Segmenter {
                 let bit = match classes[i] {
                     PixelClass::Positive => BIT_POSITIVE,
                     PixelClass::Negative => BIT_NEGATIVE,
+                    PixelClass::Floor => 0,
                     _ => continue,
                 };
                 let Some(d) = disparity.get(u, v) else {
@@ -299,6 +327,12 @@ impl Segmenter {
                     .camera
                     .point_from_pixel(f64::from(u), f64::from(v), f64::from(d));
                 let g = frame.camera_to_ground(p);
+                if bit == 0 {
+                    if let Some(vx) = self.voxel_of([g[0], g[1], 0.0]) {
+                        self.floor_cells[vx / self.dims[2]] += 1;
+                    }
+                    continue;
+                }
                 if let Some(vx) = self.voxel_of(g) {
                     if self.occupancy[vx] == 0 {
                         self.touched.push(vx as u32);
@@ -324,7 +358,7 @@ impl Segmenter {
             {
                 if self.occupancy[start] & bit == 0
                     || self.component[k][start] != NONE
-                    || self.voxel_pixels[start] < min_voxel
+                    || !self.takes_part(start, min_voxel)
                 {
                     continue;
                 }
@@ -353,7 +387,7 @@ impl Segmenter {
                                 let q = (nx * self.dims[1] + ny) * self.dims[2] + nz;
                                 if self.occupancy[q] & bit != 0
                                     && self.component[k][q] == NONE
-                                    && self.voxel_pixels[q] >= min_voxel
+                                    && self.takes_part(q, min_voxel)
                                 {
                                     self.component[k][q] = id;
                                     self.stack.push(q as u32);

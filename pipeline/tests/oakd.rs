@@ -60,7 +60,7 @@ fn cycles_floor_suppressed_and_toys_clustered() -> TestResult {
         "pitch {}",
         m.pitch_rad.to_degrees()
     );
-    let dense = c.dense.ok_or("dense floor fit")?;
+    let dense = c.support.ok_or("dense floor fit")?;
     assert!(dense.pixels > 5000, "{dense:?}");
     // Parquet in front of the camera: floor.
     let floor = share(frame.labels, (250, 450, 400, 470), |l| l == label::FLOOR);

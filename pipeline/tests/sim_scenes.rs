@@ -1,7 +1,8 @@
 //! Pipeline behaviour on rendered scenes with ground truth (paper 2.2–2.5).
 
 use stereonav_pipeline::camera::MountJson;
-use stereonav_pipeline::ground::FloorModelKind;
+use stereonav_pipeline::ground::{FloorModelKind, Verdict};
+use stereonav_pipeline::plan::Plan;
 use stereonav_pipeline::segment::ClusterKind;
 use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
 use stereonav_sim::{BoxSpec, DropSpec, FlatSpec, PatchSpec, Scene, render, scenes};
@@ -12,6 +13,14 @@ fn run(scene: &Scene, config: &PipelineConfig) -> Result<FrameReport, Box<dyn st
     let r = render(scene)?;
     let mut p = Pipeline::new(&scene.camera_model()?, config)?;
     Ok(p.process(&r.left, &r.right)?.report())
+}
+
+/// The path of one frame of `scene` to `goal`.
+fn run_to(scene: &Scene, goal: [f64; 2]) -> Result<Plan, Box<dyn std::error::Error>> {
+    let r = render(scene)?;
+    let mut p = Pipeline::new(&scene.camera_model()?, &PipelineConfig::default())?;
+    let frame = p.process_to(&r.left, &r.right, Some(goal))?;
+    Ok(frame.path.ok_or("a path")?)
 }
 
 fn assert_mount(report: &FrameReport, truth: &MountJson) {
@@ -97,22 +106,86 @@ fn recalibrates_a_mount_off_by_8_degrees_and_8_cm() -> TestResult {
     Ok(())
 }
 
+/// A scene rendered with `mount` through the camera of `base` (same intrinsics).
+fn with_mount(base: &Scene, pitch_deg: f64, height_m: f64, roll_deg: f64) -> Scene {
+    let mut s = base.clone();
+    s.mount = MountJson {
+        pitch_deg,
+        height_m,
+        roll_deg,
+    };
+    s
+}
+
+fn warning_kinds(report: &FrameReport) -> Vec<String> {
+    report.warnings.iter().map(|w| w.kind.clone()).collect()
+}
+
 #[test]
-fn sanity_check_rejects_an_implausible_jump() -> TestResult {
-    let mut s = scenes::empty_floor();
-    s.nominal_mount = Some(MountJson {
-        pitch_deg: 40.0,
-        height_m: 0.45,
-        roll_deg: 0.0,
-    });
-    let report = run(&s, &PipelineConfig::default())?;
-    let c = &report.calibration;
-    assert!(!c.accepted);
-    assert_eq!(c.pitch_deg, Some(40.0), "the reference stays in use");
-    let reason = c.reason.clone().unwrap_or_default();
-    assert!(reason.contains("pitch changed by"), "{reason}");
-    let measured = c.measured.ok_or("measurement reported")?;
-    assert!((measured.pitch_deg - 20.0).abs() < 0.5);
+fn a_jump_from_the_reference_is_rejected_until_strong_frames_agree_on_it() -> TestResult {
+    let level = scenes::empty_floor();
+    let tilted = with_mount(&level, 32.0, 0.45, 0.0);
+    let mut p = Pipeline::new(&level.camera_model()?, &PipelineConfig::default())?;
+    let (a, b) = (render(&level)?, render(&tilted)?);
+    let first = p.process(&a.left, &a.right)?.report();
+    assert_mount(&first, &level.mount);
+    assert_eq!(first.calibration.verdict, Some(Verdict::Strong));
+    // A 12° jump from the accepted reference: rejected, the reference stays in use.
+    for frame in 1..3 {
+        let r = p.process(&b.left, &b.right)?.report();
+        let c = &r.calibration;
+        assert!(!c.accepted, "frame {frame}");
+        assert_eq!(c.pitch_deg, first.calibration.pitch_deg, "frame {frame}");
+        let reason = c.reason.clone().unwrap_or_default();
+        assert!(reason.contains("pitch changed by"), "{reason}");
+        let measured = c.measured.ok_or("measurement reported")?;
+        assert!((measured.pitch_deg - 32.0).abs() < 0.5, "{measured:?}");
+    }
+    // The third strong frame in a row that agrees on the new mount replaces the reference.
+    let third = p.process(&b.left, &b.right)?.report();
+    assert_mount(&third, &tilted.mount);
+    assert!(
+        warning_kinds(&third).contains(&"calibration_replaced".to_owned()),
+        "{:?}",
+        third.warnings
+    );
+    Ok(())
+}
+
+#[test]
+fn a_nominal_mount_10_to_15_degrees_off_is_replaced_with_a_warning() -> TestResult {
+    for (nominal, seed) in [
+        ((30.0, 0.45, 0.0), 1),
+        ((5.0, 0.52, 4.0), 2),
+        ((35.0, 0.40, -5.0), 3),
+    ] {
+        let mut s = scenes::empty_floor();
+        s.seed = seed;
+        s.nominal_mount = Some(MountJson {
+            pitch_deg: nominal.0,
+            height_m: nominal.1,
+            roll_deg: nominal.2,
+        });
+        let report = run(&s, &PipelineConfig::default())?;
+        assert_mount(&report, &s.mount);
+        let w = report
+            .warnings
+            .iter()
+            .find(|w| w.kind == "nominal_mount_disagrees")
+            .ok_or("nominal_mount_disagrees warning")?;
+        // The message names both mounts.
+        assert!(
+            w.message.contains(&format!("pitch {:.1}°", nominal.0))
+                && w.message.contains("pitch 20.0°"),
+            "{}",
+            w.message
+        );
+        let path = run_to(&s, [2.0, 0.0])?;
+        assert!(
+            path.trusted,
+            "the replaced mount is this frame's own strong estimate"
+        );
+    }
     Ok(())
 }
 
@@ -430,9 +503,15 @@ fn too_few_floor_points_is_reported_not_an_error() -> TestResult {
     let report = run(&s, &PipelineConfig::default())?;
     assert!(!report.calibration.accepted);
     let reason = report.calibration.reason.clone().unwrap_or_default();
-    assert!(reason.contains("too few floor points"), "{reason}");
-    // The nominal mount stays in use.
+    assert!(
+        reason.contains("weak estimate") || reason.contains("no floor plane"),
+        "{reason}"
+    );
+    // The nominal mount stays in use, unconfirmed: the frame says so and is not trusted.
     assert_eq!(report.calibration.pitch_deg, Some(s.mount.pitch_deg));
+    assert!(!report.calibration.confirmed);
+    assert!(warning_kinds(&report).contains(&"weak_calibration".to_owned()));
+    assert!(!run_to(&s, [1.0, 0.0])?.trusted);
     Ok(())
 }
 

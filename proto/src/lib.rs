@@ -309,6 +309,7 @@ fn path(p: &Plan) -> pb::Path {
         length_m: p.length_m,
         lee_length_cells: p.lee_length_cells.unwrap_or(0),
         iterations: p.iterations,
+        trusted: p.trusted,
     }
 }
 
@@ -322,6 +323,17 @@ pub fn calibration(c: &stereonav_pipeline::pipeline::CalibrationReport) -> pb::C
         accepted: c.accepted,
         inliers: c.inliers as u32,
         reason: c.reason.clone().unwrap_or_default(),
+        verdict: match c.verdict {
+            Some(stereonav_pipeline::ground::Verdict::Strong) => "strong".into(),
+            Some(stereonav_pipeline::ground::Verdict::Weak) => "weak".into(),
+            None => String::new(),
+        },
+        confirmed: c.confirmed,
+        floor_pixels: c.floor_pixels.unwrap_or(0) as u32,
+        floor_rows_fraction: c.floor_rows_fraction.unwrap_or(0.0),
+        floor_spread: c.floor_spread.unwrap_or(0.0),
+        floor_noise_px: c.floor_noise_px.unwrap_or(0.0),
+        below_floor_fraction: c.below_floor_fraction.unwrap_or(0.0),
     }
 }
 

@@ -39,6 +39,13 @@ fn calibration_json(c: &stereonav_proto::pb::Calibration) -> Value {
         "accepted": c.accepted,
         "inliers": c.inliers,
         "reason": (!c.reason.is_empty()).then(|| c.reason.clone()),
+        "verdict": (!c.verdict.is_empty()).then(|| c.verdict.clone()),
+        "confirmed": c.confirmed,
+        "floor_pixels": (c.floor_pixels > 0).then_some(c.floor_pixels),
+        "floor_rows_fraction": (c.floor_pixels > 0).then_some(c.floor_rows_fraction),
+        "floor_spread": (c.floor_pixels > 0).then_some(c.floor_spread),
+        "floor_noise_px": (c.floor_pixels > 0).then_some(c.floor_noise_px),
+        "below_floor_fraction": (c.floor_pixels > 0).then_some(c.below_floor_fraction),
     })
 }
 

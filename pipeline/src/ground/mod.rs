@@ -1,0 +1,722 @@
+//! On-line ground re-calibration (paper 2.2–2.3) with a verdict, and the floor model.
+//!
+//! **Finding the floor** ([`search`]): the paper's ground points — row-histogram peaks in
+//! the bottom rows, one per column band so that roll is seen (Fig. 6), RANSAC over pairs
+//! (eq. 2) or triples and a least-squares refit (eq. 3–4), in [`histogram`] — are a seed,
+//! not the answer: on real images the bottom rows often show furniture. The floor is the
+//! *lowest large plausible plane*: a dense LO-RANSAC over (u, v, d) samples scores each
+//! plane by its support minus what lies below it, and the winner is refined by least
+//! squares over thousands of pixels, which also measures the matcher's noise on the floor.
+//!
+//! **How sure** ([`FloorSupport`], [`Verdict`]): support in pixels and image rows, spread
+//! across the image, residual and the share of samples below the plane. A `weak` estimate
+//! never becomes the reference; without any reference it is used for its frame only, with
+//! a warning.
+//!
+//! **Sanity check** (paper 2.2.2): a strong estimate that jumps from the reference (the last
+//! accepted estimate, else the nominal mount of camera.json) by more than the limits is
+//! rejected for its frame. Strong estimates that keep disagreeing — `override_frames`
+//! frames in a row that agree with each other — replace the reference (for the nominal
+//! mount with a `nominal_mount_disagrees` warning naming both); one frame with
+//! overwhelming support replaces a nominal mount at once (a single pair can say so).
+//!
+//! **Learned mode** (paper 2.2.1, "direct learning"): a per-row floor-disparity profile is
+//! learned from the row histograms of frames, for floors that are not planar.
+
+mod histogram;
+mod search;
+
+use crate::camera::{CameraModel, Mount};
+use crate::geometry::{FloorDisparityPlane, GroundFrame, mount_from_plane};
+use crate::stereo::DisparityImage;
+use histogram::HistogramFloor;
+use search::FloorSearch;
+pub use search::fit_floor_in_box;
+
+/// Errors of the ground stage.
+#[derive(Debug, thiserror::Error)]
+pub enum GroundError {
+    #[error("ground config {field} = {value} is out of range: {expected}")]
+    Config {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error(
+        "disparity image is {width}x{height}, the camera is {expected_width}x{expected_height}"
+    )]
+    Size {
+        width: u32,
+        height: u32,
+        expected_width: u32,
+        expected_height: u32,
+    },
+}
+
+/// Which floor model the pipeline uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FloorModelKind {
+    /// A plane from the on-line calibration (paper 2.2.2).
+    Plane,
+    /// A per-row disparity profile learned from frames (paper 2.2.1).
+    Learned,
+}
+
+/// Configuration of [`GroundCalibrator`].
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundConfig {
+    pub model: FloorModelKind,
+    /// Rows sampled for floor points (the paper uses 10).
+    pub sample_rows: u32,
+    /// Part of the image, from the bottom, the rows are taken from (0–1].
+    pub bottom_fraction: f64,
+    /// Column bands per row; 1 is the paper's whole-row histogram.
+    pub column_bands: u32,
+    /// Histogram bin width, pixels of disparity.
+    pub bin_px: f64,
+    /// Least share of a band's pixels that its peak (±1 bin) must hold.
+    pub min_peak_share: f64,
+    /// Estimate roll too (needs `column_bands` ≥ 2).
+    pub estimate_roll: bool,
+    /// RANSAC hypotheses.
+    pub ransac_iterations: u32,
+    /// Inlier distance to the plane at 1 m depth, metres; grows with depth squared like
+    /// the disparity error does.
+    pub inlier_distance_m: f64,
+    /// Least number of inlier points for an estimate.
+    pub min_inliers: u32,
+    /// Sanity check: largest pitch change from the reference, degrees.
+    pub max_pitch_jump_deg: f64,
+    /// Sanity check: largest height change from the reference, metres.
+    pub max_height_jump_m: f64,
+    /// Sanity check: largest roll change from the reference, degrees.
+    pub max_roll_jump_deg: f64,
+    /// Learned mode: weight of a new frame in the per-row running mean (0–1].
+    pub learn_rate: f64,
+    /// Plausible mounts only: largest roll magnitude, degrees (robots mount cameras level).
+    pub max_abs_roll_deg: f64,
+    /// Plausible mounts only: camera height range, metres.
+    pub height_range_m: [f64; 2],
+    /// Plausible mounts only: pitch range, degrees (a robot camera sees ahead, not its feet;
+    /// a wall taken for the floor would look up by 90° less the camera's pitch).
+    pub pitch_range_deg: [f64; 2],
+    /// Part of the image, from the bottom, searched densely for the floor plane (0–1].
+    pub search_fraction: f64,
+    /// Hypotheses of the dense floor search.
+    pub search_iterations: u32,
+    /// Strong verdict: least floor support, share of the image's pixels.
+    pub strong_min_pixels_fraction: f64,
+    /// Strong verdict: least share of the image's rows the support spans.
+    pub strong_min_rows_fraction: f64,
+    /// Strong verdict: least share of the image width between the support's 5th and 95th
+    /// percentile columns.
+    pub strong_min_spread: f64,
+    /// Strong verdict: largest robust disparity scatter on the floor, pixels.
+    pub strong_max_noise_px: f64,
+    /// Strong verdict: largest share of the in-view samples lying below the floor
+    /// (mismatches and drops; a wrong plane has the floor below it).
+    pub strong_max_below_fraction: f64,
+    /// Strong estimates in a row, agreeing with each other within the sanity limits, that
+    /// replace a reference they all disagree with.
+    pub override_frames: u32,
+    /// A strong estimate with this many times the strong support (pixels and rows, and
+    /// twice the spread, at most 1.0) replaces a disagreeing nominal mount in one frame.
+    pub single_frame_override: f64,
+}
+
+impl Default for GroundConfig {
+    fn default() -> Self {
+        Self {
+            model: FloorModelKind::Plane,
+            sample_rows: 10,
+            bottom_fraction: 0.45,
+            column_bands: 6,
+            bin_px: 0.5,
+            min_peak_share: 0.15,
+            estimate_roll: true,
+            ransac_iterations: 300,
+            inlier_distance_m: 0.01,
+            min_inliers: 8,
+            // Wide enough that a nominal mount off by 8° and 8 cm is corrected.
+            max_pitch_jump_deg: 10.0,
+            max_height_jump_m: 0.10,
+            max_roll_jump_deg: 10.0,
+            learn_rate: 0.2,
+            max_abs_roll_deg: 15.0,
+            height_range_m: [0.05, 2.5],
+            pitch_range_deg: [-10.0, 60.0],
+            search_fraction: 0.75,
+            search_iterations: 300,
+            strong_min_pixels_fraction: 0.02,
+            strong_min_rows_fraction: 0.10,
+            strong_min_spread: 0.20,
+            strong_max_noise_px: 1.0,
+            strong_max_below_fraction: 0.10,
+            override_frames: 3,
+            single_frame_override: 3.0,
+        }
+    }
+}
+
+/// How sure an estimate is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Verdict {
+    /// Enough floor, spread over the image, fitting well: fit to be the reference.
+    Strong,
+    /// Too little floor or a poor fit: never the reference.
+    Weak,
+}
+
+/// The quality figures of a floor estimate (the dense refinement's support).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FloorSupport {
+    /// Floor pixels of the dense refinement (every second pixel of every second row
+    /// counted, ×4).
+    pub pixels: usize,
+    /// Share of the image's rows holding floor support.
+    pub rows_fraction: f64,
+    /// Share of the image width between the support's 5th and 95th percentile columns.
+    pub spread: f64,
+    /// Robust scatter of the floor's disparity about the fit (σ from the median absolute
+    /// residual), pixels.
+    pub noise_px: f64,
+    /// Share of the in-view search samples below the plane.
+    pub below_fraction: f64,
+    /// Search samples on the plane.
+    pub grid_inliers: usize,
+    /// Share of the search samples on the plane whose four neighbours are on it too.
+    pub compactness: f64,
+}
+
+/// Why an estimate was not accepted.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RejectReason {
+    /// No plausible floor plane was found (`sampled`: the paper's ground points found).
+    NoFloorPlane { sampled: usize },
+    /// The estimate jumped too far from the reference.
+    Jump {
+        what: &'static str,
+        change: f64,
+        limit: f64,
+        unit: &'static str,
+    },
+    /// The estimate is weak: `why` names the first figure short of a strong verdict.
+    Weak { why: String },
+}
+
+impl std::fmt::Display for RejectReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RejectReason::NoFloorPlane { sampled } => write!(
+                f,
+                "no floor plane found ({sampled} row-histogram ground points, no plausible plane over the view)"
+            ),
+            RejectReason::Jump {
+                what,
+                change,
+                limit,
+                unit,
+            } => write!(
+                f,
+                "{what} changed by {change:.3} {unit} from the reference, limit {limit:.3} {unit}"
+            ),
+            RejectReason::Weak { why } => write!(f, "weak estimate: {why}"),
+        }
+    }
+}
+
+/// Something about the reference that the frame's user must hear.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum CalibrationNotice {
+    /// Strong estimates disagree with the nominal mount of camera.json beyond the sanity
+    /// limits; `replaced` once the nominal gave way (after `seen` of `needed` frames, or at
+    /// once on overwhelming support).
+    NominalDisagrees {
+        nominal: Mount,
+        measured: Mount,
+        seen: u32,
+        needed: u32,
+        replaced: bool,
+    },
+    /// Strong estimates kept disagreeing with the last accepted reference and replaced it.
+    ReferenceReplaced { previous: Mount, current: Mount },
+}
+
+/// The outcome of one frame's re-calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundEstimate {
+    /// The mount the rest of the pipeline uses for this frame: this frame's estimate when
+    /// accepted (or, weak, when there is no reference), else the reference; `None` when there
+    /// is neither.
+    pub mount: Option<Mount>,
+    /// This frame's measurement, accepted or not.
+    pub measured: Option<Mount>,
+    /// Inliers of the paper's row-histogram RANSAC (its ground points).
+    pub inliers: usize,
+    /// `None` when accepted.
+    pub rejected: Option<RejectReason>,
+    /// The measurement's quality figures.
+    pub support: Option<FloorSupport>,
+    /// The measurement's verdict.
+    pub verdict: Option<Verdict>,
+    /// Whether the mount in use is a weak estimate (no reference to fall back on).
+    pub weak_in_use: bool,
+    /// Whether the mount in use was found by a strong estimate (this frame's or an earlier
+    /// one), not only the nominal mount or a weak estimate.
+    pub confirmed: bool,
+    pub notice: Option<CalibrationNotice>,
+}
+
+impl GroundEstimate {
+    pub fn accepted(&self) -> bool {
+        self.rejected.is_none()
+    }
+}
+
+/// On-line ground re-calibration with its state across frames.
+#[derive(Debug)]
+pub struct GroundCalibrator {
+    config: GroundConfig,
+    camera: CameraModel,
+    nominal: Option<Mount>,
+    last_accepted: Option<Mount>,
+    /// Strong estimates in a row that disagree with the reference: the latest, and how many.
+    disagreeing: Option<(Mount, u32)>,
+    histogram: HistogramFloor,
+    search: FloorSearch,
+    learned: Vec<f32>,
+}
+
+/// The floor as the pipeline sees it for one frame.
+#[derive(Debug, Clone, Copy)]
+pub enum FloorModel<'a> {
+    Plane(GroundFrame),
+    /// Per-row floor disparity (negative = unknown) and the geometry for heights.
+    Learned {
+        profile: &'a [f32],
+        frame: GroundFrame,
+    },
+}
+
+impl FloorModel<'_> {
+    /// The geometry used to turn pixels into ground-frame points.
+    pub fn frame(&self) -> &GroundFrame {
+        match self {
+            FloorModel::Plane(f) | FloorModel::Learned { frame: f, .. } => f,
+        }
+    }
+}
+
+fn config_error(field: &'static str, value: f64, expected: &'static str) -> GroundError {
+    GroundError::Config {
+        field,
+        value,
+        expected,
+    }
+}
+
+/// Floors a robot camera can face: pitch, roll and height within the config.
+fn plausible_mount(config: &GroundConfig, m: &Mount) -> bool {
+    let [h0, h1] = config.height_range_m;
+    let [p0, p1] = config.pitch_range_deg;
+    (p0..=p1).contains(&m.pitch_rad.to_degrees())
+        && m.roll_rad.to_degrees().abs() <= config.max_abs_roll_deg
+        && (h0..=h1).contains(&m.height_m)
+}
+
+/// [`plausible_mount`] of the camera-frame plane `n · P + h = 0`.
+fn plausible_plane(config: &GroundConfig, n: &nalgebra::Vector3<f64>, h: f64) -> bool {
+    plausible_mount(config, &mount_from_plane((*n).into(), h))
+}
+
+/// The first sanity limit `m` breaks against `reference`.
+fn jump(config: &GroundConfig, reference: &Mount, m: &Mount) -> Option<RejectReason> {
+    let checks = [
+        (
+            "pitch",
+            (m.pitch_rad - reference.pitch_rad).to_degrees().abs(),
+            config.max_pitch_jump_deg,
+            "deg",
+        ),
+        (
+            "height",
+            (m.height_m - reference.height_m).abs(),
+            config.max_height_jump_m,
+            "m",
+        ),
+        (
+            "roll",
+            (m.roll_rad - reference.roll_rad).to_degrees().abs(),
+            config.max_roll_jump_deg,
+            "deg",
+        ),
+    ];
+    checks
+        .into_iter()
+        .find(|&(_, change, limit, _)| change > limit)
+        .map(|(what, change, limit, unit)| RejectReason::Jump {
+            what,
+            change,
+            limit,
+            unit,
+        })
+}
+
+impl GroundConfig {
+    fn validate(&self, camera: &CameraModel) -> Result<(), GroundError> {
+        let c = self;
+        if c.sample_rows < 2 || c.sample_rows > camera.height {
+            return Err(config_error(
+                "sample_rows",
+                f64::from(c.sample_rows),
+                "2 to the image height",
+            ));
+        }
+        for (field, v) in [
+            ("bottom_fraction", c.bottom_fraction),
+            ("search_fraction", c.search_fraction),
+        ] {
+            if !(v > 0.0 && v <= 1.0) {
+                return Err(config_error(field, v, "in (0, 1]"));
+            }
+        }
+        if c.column_bands == 0 || c.column_bands > camera.width / 8 {
+            return Err(config_error(
+                "column_bands",
+                f64::from(c.column_bands),
+                "1 to width/8",
+            ));
+        }
+        if c.estimate_roll && c.column_bands < 2 {
+            return Err(config_error(
+                "column_bands",
+                f64::from(c.column_bands),
+                "at least 2 to estimate roll",
+            ));
+        }
+        if !(c.bin_px > 0.01 && c.bin_px <= 8.0) {
+            return Err(config_error("bin_px", c.bin_px, "0.01 to 8 pixels"));
+        }
+        for (field, v) in [
+            ("min_peak_share", c.min_peak_share),
+            ("strong_min_pixels_fraction", c.strong_min_pixels_fraction),
+            ("strong_min_rows_fraction", c.strong_min_rows_fraction),
+            ("strong_min_spread", c.strong_min_spread),
+            ("strong_max_below_fraction", c.strong_max_below_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                return Err(config_error(field, v, "0 to 1"));
+            }
+        }
+        if !(c.inlier_distance_m > 0.0 && c.inlier_distance_m < 1.0) {
+            return Err(config_error(
+                "inlier_distance_m",
+                c.inlier_distance_m,
+                "0 to 1 metre",
+            ));
+        }
+        if c.min_inliers < 3 {
+            return Err(config_error(
+                "min_inliers",
+                f64::from(c.min_inliers),
+                "at least 3",
+            ));
+        }
+        for (field, v) in [
+            ("max_pitch_jump_deg", c.max_pitch_jump_deg),
+            ("max_height_jump_m", c.max_height_jump_m),
+            ("max_roll_jump_deg", c.max_roll_jump_deg),
+            ("strong_max_noise_px", c.strong_max_noise_px),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(config_error(field, v, "a positive number"));
+            }
+        }
+        if !(c.single_frame_override.is_finite() && c.single_frame_override >= 1.0) {
+            return Err(config_error(
+                "single_frame_override",
+                c.single_frame_override,
+                "at least 1",
+            ));
+        }
+        if c.override_frames == 0 || c.search_iterations == 0 {
+            return Err(config_error(
+                if c.override_frames == 0 {
+                    "override_frames"
+                } else {
+                    "search_iterations"
+                },
+                0.0,
+                "at least 1",
+            ));
+        }
+        if !(c.max_abs_roll_deg > 0.0 && c.max_abs_roll_deg <= 60.0) {
+            return Err(config_error(
+                "max_abs_roll_deg",
+                c.max_abs_roll_deg,
+                "0 to 60 degrees",
+            ));
+        }
+        let [p0, p1] = c.pitch_range_deg;
+        if !(p0.is_finite() && p1.is_finite() && p0 >= -89.0 && p0 < p1 && p1 <= 89.0) {
+            return Err(config_error(
+                "pitch_range_deg",
+                p0,
+                "-89 <= min < max <= 89 degrees",
+            ));
+        }
+        let [h0, h1] = c.height_range_m;
+        if !(h0.is_finite() && h1.is_finite() && h0 > 0.0 && h0 < h1) {
+            return Err(config_error("height_range_m", h0, "0 < min < max metres"));
+        }
+        if !(c.learn_rate > 0.0 && c.learn_rate <= 1.0) {
+            return Err(config_error("learn_rate", c.learn_rate, "in (0, 1]"));
+        }
+        Ok(())
+    }
+
+    /// The verdict on `s` for an image of `pixels` pixels and `rows` rows, with the first
+    /// figure that falls short of a strong one.
+    fn verdict(&self, s: &FloorSupport, pixels: usize) -> (Verdict, Option<String>) {
+        let need_pixels = self.strong_min_pixels_fraction * pixels as f64;
+        let why = if (s.pixels as f64) < need_pixels {
+            Some(format!(
+                "{} floor pixels, {need_pixels:.0} needed ({:.1} % of the image)",
+                s.pixels,
+                100.0 * self.strong_min_pixels_fraction
+            ))
+        } else if s.rows_fraction < self.strong_min_rows_fraction {
+            Some(format!(
+                "floor in {:.1} % of the rows, {:.1} % needed",
+                100.0 * s.rows_fraction,
+                100.0 * self.strong_min_rows_fraction
+            ))
+        } else if s.spread < self.strong_min_spread {
+            Some(format!(
+                "floor spread over {:.1} % of the width, {:.1} % needed",
+                100.0 * s.spread,
+                100.0 * self.strong_min_spread
+            ))
+        } else if s.noise_px > self.strong_max_noise_px {
+            Some(format!(
+                "floor disparity scatter {:.2} px, at most {:.2} px",
+                s.noise_px, self.strong_max_noise_px
+            ))
+        } else if s.below_fraction > self.strong_max_below_fraction {
+            Some(format!(
+                "{:.1} % of the view lies below the floor, at most {:.1} %",
+                100.0 * s.below_fraction,
+                100.0 * self.strong_max_below_fraction
+            ))
+        } else {
+            None
+        };
+        (
+            if why.is_some() {
+                Verdict::Weak
+            } else {
+                Verdict::Strong
+            },
+            why,
+        )
+    }
+
+    /// Whether `s` is overwhelming: `single_frame_override` times the strong support.
+    fn overwhelming(&self, s: &FloorSupport, pixels: usize) -> bool {
+        let k = self.single_frame_override;
+        s.pixels as f64 >= k * self.strong_min_pixels_fraction * pixels as f64
+            && s.rows_fraction >= (k * self.strong_min_rows_fraction).min(1.0)
+            && s.spread >= (2.0 * self.strong_min_spread).min(1.0)
+    }
+}
+
+impl GroundCalibrator {
+    /// A calibrator for `camera`, starting from its nominal mount if it has one.
+    pub fn new(config: GroundConfig, camera: &CameraModel) -> Result<Self, GroundError> {
+        config.validate(camera)?;
+        Ok(Self {
+            nominal: camera.mount,
+            last_accepted: None,
+            disagreeing: None,
+            histogram: HistogramFloor::new(&config, camera),
+            search: FloorSearch::new(&config, camera),
+            learned: vec![-1.0; camera.height as usize],
+            camera: camera.clone(),
+            config,
+        })
+    }
+
+    /// The mount in use before this frame: last accepted estimate, else the nominal one.
+    pub fn reference(&self) -> Option<Mount> {
+        self.last_accepted.or(self.nominal)
+    }
+
+    /// The nominal mount of camera.json, if any.
+    pub fn nominal(&self) -> Option<Mount> {
+        self.nominal
+    }
+
+    /// Forgets the estimates and returns to the nominal mount.
+    pub fn reset(&mut self) {
+        self.last_accepted = None;
+        self.disagreeing = None;
+        self.learned.fill(-1.0);
+    }
+
+    /// Estimates the mount from this frame's disparity and updates the state.
+    pub fn estimate(&mut self, disparity: &DisparityImage) -> Result<GroundEstimate, GroundError> {
+        if disparity.width() != self.camera.width || disparity.height() != self.camera.height {
+            return Err(GroundError::Size {
+                width: disparity.width(),
+                height: disparity.height(),
+                expected_width: self.camera.width,
+                expected_height: self.camera.height,
+            });
+        }
+        let histogram = self.histogram.fit(&self.config, &self.camera, disparity);
+        let inliers = histogram.map_or(0, |f| f.inliers);
+        let seeds = [
+            histogram.map(|f| GroundFrame::new(&self.camera, &f.mount).floor_plane()),
+            self.reference()
+                .map(|m| GroundFrame::new(&self.camera, &m).floor_plane()),
+        ];
+        let seeds: Vec<FloorDisparityPlane> = seeds.into_iter().flatten().collect();
+        let found = self
+            .search
+            .find(&self.config, &self.camera, disparity, &seeds)
+            .and_then(|f| Some((f.plane.to_mount(&self.camera)?, f.support)));
+        if self.config.model == FloorModelKind::Learned {
+            self.learn_profile(disparity);
+        }
+        let Some((measured, support)) = found else {
+            return Ok(GroundEstimate {
+                mount: self.reference(),
+                measured: None,
+                inliers,
+                rejected: Some(RejectReason::NoFloorPlane {
+                    sampled: self.histogram.sampled(),
+                }),
+                support: None,
+                verdict: None,
+                weak_in_use: false,
+                confirmed: self.last_accepted.is_some(),
+                notice: None,
+            });
+        };
+        let pixels = self.camera.width as usize * self.camera.height as usize;
+        let (verdict, why) = self.config.verdict(&support, pixels);
+        let mut out = GroundEstimate {
+            mount: self.reference(),
+            measured: Some(measured),
+            inliers,
+            rejected: None,
+            support: Some(support),
+            verdict: Some(verdict),
+            weak_in_use: false,
+            confirmed: false,
+            notice: None,
+        };
+        if let Some(why) = why {
+            // Weak: never the reference; alone it is all there is for this frame.
+            self.disagreeing = None;
+            out.rejected = Some(RejectReason::Weak { why });
+            if out.mount.is_none() {
+                out.mount = Some(measured);
+                out.weak_in_use = true;
+            }
+        } else {
+            self.judge_strong(measured, &support, pixels, &mut out);
+        }
+        out.confirmed =
+            !out.weak_in_use && self.last_accepted.is_some() && out.mount == self.last_accepted;
+        Ok(out)
+    }
+
+    /// The sanity check of a strong estimate against the reference, and the override of a
+    /// reference that strong estimates keep disagreeing with.
+    fn judge_strong(
+        &mut self,
+        measured: Mount,
+        support: &FloorSupport,
+        pixels: usize,
+        out: &mut GroundEstimate,
+    ) {
+        let Some(reference) = self.reference() else {
+            self.accept(measured, out);
+            return;
+        };
+        let Some(reason) = jump(&self.config, &reference, &measured) else {
+            self.accept(measured, out);
+            return;
+        };
+        let seen = match self.disagreeing {
+            Some((last, n)) if jump(&self.config, &last, &measured).is_none() => n + 1,
+            _ => 1,
+        };
+        self.disagreeing = Some((measured, seen));
+        let needed = self.config.override_frames;
+        let nominal_only = self.last_accepted.is_none();
+        let replace = seen >= needed || (nominal_only && self.config.overwhelming(support, pixels));
+        out.notice = Some(if nominal_only {
+            CalibrationNotice::NominalDisagrees {
+                nominal: reference,
+                measured,
+                seen,
+                needed,
+                replaced: replace,
+            }
+        } else {
+            CalibrationNotice::ReferenceReplaced {
+                previous: reference,
+                current: measured,
+            }
+        });
+        if replace {
+            self.accept(measured, out);
+        } else {
+            if !nominal_only {
+                // Not replaced yet: a jump, reported as such.
+                out.notice = None;
+            }
+            out.rejected = Some(reason);
+        }
+    }
+
+    fn accept(&mut self, measured: Mount, out: &mut GroundEstimate) {
+        self.last_accepted = Some(measured);
+        self.disagreeing = None;
+        out.mount = Some(measured);
+        out.rejected = None;
+    }
+
+    /// The floor model for this frame, given the estimate's mount.
+    pub fn floor_model(&self, mount: &Mount) -> FloorModel<'_> {
+        let frame = GroundFrame::new(&self.camera, mount);
+        match self.config.model {
+            FloorModelKind::Plane => FloorModel::Plane(frame),
+            FloorModelKind::Learned => FloorModel::Learned {
+                profile: &self.learned,
+                frame,
+            },
+        }
+    }
+
+    /// Learned mode: updates the per-row floor disparity with this frame's row peaks.
+    fn learn_profile(&mut self, disparity: &DisparityImage) {
+        let (w, h) = (self.camera.width, self.camera.height);
+        let rate = self.config.learn_rate as f32;
+        for v in 0..h {
+            if let Some((d, _)) = self.histogram.peak(&self.config, disparity, v, (0, w)) {
+                let slot = &mut self.learned[v as usize];
+                *slot = if *slot < 0.0 {
+                    d as f32
+                } else {
+                    *slot + rate * (d as f32 - *slot)
+                };
+            }
+        }
+    }
+}

@@ -1,0 +1,623 @@
+//! The floor as the lowest large plane in front of the robot, found in clutter.
+//!
+//! The floor is a plane in (u, v, d) (see [`crate::geometry`]), so candidate floors are
+//! fitted to (u, v, d) samples of the disparity image directly. On a real indoor image the
+//! largest plane is often not the floor: a table top, a bed or a sofa seat fills the bottom
+//! rows of a camera 1–2 m up, and a wall fills the view of a robot facing it. Two facts tell
+//! the floor apart:
+//!
+//! - it is **lowest**: nothing the camera sees lies below it (a point beyond the floor along
+//!   its ray would be underground), except through a drop or by mismatch, while a table
+//!   top has the floor, the table's legs and every chair seat's front below it;
+//! - a robot camera's floor is **plausible**: pitch, roll and height within the config's
+//!   ranges, which rules out walls (pitch ≈ −90° + the camera's) and most furniture faces.
+//!
+//! So every hypothesis is scored `inliers − BELOW_WEIGHT · below` over a grid of samples,
+//! and the best plausible one wins. Hypotheses come from RANSAC over *local* triples of
+//! samples (a first sample anywhere, two more near it: a small surface is then as likely to
+//! be hit as a large one, so a floor seen in 10 % of the image is still sampled), locally
+//! optimised by least squares on their inliers (LO-RANSAC, Chum et al. 2003), and from the
+//! seeds: the paper's row-histogram fit and the reference mount.
+//!
+//! The winner is refined by least squares over every second pixel of every second row
+//! near it (three passes with a shrinking tolerance), which also gives the figures the
+//! verdict rests on ([`super::FloorSupport`]).
+
+use super::{FloorSupport, GroundConfig, plausible_mount};
+use crate::camera::CameraModel;
+use crate::geometry::FloorDisparityPlane;
+use crate::stereo::DisparityImage;
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+
+/// A sample is on the plane within this many pixels of disparity (or `INLIER_REL` of the
+/// plane's disparity, whichever is larger): real matchers scatter ~0.5–1 px on floors.
+const INLIER_PX: f64 = 1.0;
+const INLIER_REL: f64 = 0.03;
+/// A sample is below the plane when its disparity is smaller than the plane's by more than
+/// this (or `BELOW_REL` of it): well outside the matcher's noise, so a true floor collects
+/// only mismatches and drops.
+const BELOW_PX: f64 = 3.0;
+const BELOW_REL: f64 = 0.12;
+/// Weight of a sample below the plane against one on it. Points below the floor are
+/// impossible but for drops and mismatches; a table top has the whole floor below it.
+const BELOW_WEIGHT: f64 = 2.0;
+/// Samples of the search grid, scored for every hypothesis (a strided subset of the grid;
+/// the winner is rescored on all).
+const SCORING_SAMPLES: usize = 1500;
+/// The second and third points of a hypothesis lie within this many grid steps of the
+/// first.
+const LOCAL_STEPS: i64 = 12;
+/// Tolerances of the dense refinement's three passes, pixels of disparity; the later ones
+/// are also bounded by 3× the scatter of the pass before.
+const PASS_TOLERANCE_PX: [f64; 3] = [1.5, 1.0, 0.75];
+/// Fewer refinement pixels (sampled) than this and the refinement is not trusted.
+const MIN_DENSE_SAMPLES: usize = 100;
+/// The dense refinement reads every `DENSE_STEP`-th pixel of every `DENSE_STEP`-th row.
+pub(super) const DENSE_STEP: u32 = 2;
+
+/// A (u, v, d) sample of the disparity image.
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    u: f32,
+    v: f32,
+    d: f32,
+    /// Grid column and row, for local sampling.
+    col: u16,
+    row: u16,
+    /// Whether the match here searched the whole disparity range (see
+    /// [`DisparityImage::full_range_from_u`]): only such samples count as below a plane.
+    full_range: bool,
+}
+
+/// How a plane fits the samples.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub(super) struct PlaneScore {
+    pub inliers: usize,
+    pub below: usize,
+    /// Samples where the plane is in view (its disparity positive and searchable).
+    pub in_view: usize,
+}
+
+impl PlaneScore {
+    fn value(&self) -> f64 {
+        self.inliers as f64 - BELOW_WEIGHT * self.below as f64
+    }
+}
+
+/// The dense floor search with its buffers.
+#[derive(Debug)]
+pub(super) struct FloorSearch {
+    step: u32,
+    top_row: u32,
+    bottom_row: u32,
+    grid_cols: usize,
+    grid_rows: usize,
+    /// Grid cell → index into `samples`, or `u32::MAX`.
+    grid: Vec<u32>,
+    samples: Vec<Sample>,
+    scoring: Vec<u32>,
+    inliers: Vec<u32>,
+    /// Support per image row and per column of the last refinement (sampled pixels).
+    row_support: Vec<u32>,
+    col_support: Vec<u32>,
+    max_disparity: f64,
+    rng: u64,
+}
+
+/// The search's answer: the refined plane, its support and its score on the grid.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct FloorFound {
+    pub plane: FloorDisparityPlane,
+    pub support: FloorSupport,
+}
+
+impl FloorSearch {
+    pub fn new(config: &GroundConfig, camera: &CameraModel) -> Self {
+        let (w, h) = (camera.width, camera.height);
+        // About 160 samples across: ~14 000 on a 640×480 image's lower 3/4.
+        let step = (w / 160).max(2);
+        let top_row = (f64::from(h) * (1.0 - config.search_fraction)) as u32;
+        let bottom_row = h.saturating_sub(1 + crate::stereo::CENSUS_MARGIN_ROWS);
+        let grid_cols = w.div_ceil(step) as usize;
+        let grid_rows = (bottom_row.saturating_sub(top_row) / step + 1) as usize;
+        Self {
+            step,
+            top_row,
+            bottom_row,
+            grid_cols,
+            grid_rows,
+            grid: vec![u32::MAX; grid_cols * grid_rows],
+            samples: Vec::with_capacity(grid_cols * grid_rows),
+            scoring: Vec::with_capacity(SCORING_SAMPLES),
+            inliers: Vec::with_capacity(grid_cols * grid_rows),
+            row_support: vec![0; h as usize],
+            col_support: vec![0; w as usize],
+            max_disparity: f64::from(camera.disparity_range()),
+            rng: 0x2545_f491_4f6c_dd1d,
+        }
+    }
+
+    fn collect(&mut self, disparity: &DisparityImage) {
+        self.samples.clear();
+        self.grid.fill(u32::MAX);
+        let full_from = disparity.full_range_from_u();
+        for row in 0..self.grid_rows {
+            let v = self.top_row + row as u32 * self.step;
+            for col in 0..self.grid_cols {
+                let u = col as u32 * self.step;
+                if let Some(d) = disparity.get(u, v) {
+                    self.grid[row * self.grid_cols + col] = self.samples.len() as u32;
+                    self.samples.push(Sample {
+                        u: u as f32,
+                        v: v as f32,
+                        d,
+                        col: col as u16,
+                        row: row as u16,
+                        full_range: u >= full_from,
+                    });
+                }
+            }
+        }
+        self.scoring.clear();
+        let stride = self.samples.len().div_ceil(SCORING_SAMPLES).max(1);
+        self.scoring
+            .extend((0..self.samples.len()).step_by(stride).map(|i| i as u32));
+    }
+
+    fn next(&mut self) -> u64 {
+        // xorshift64*: deterministic, so results repeat frame for frame.
+        self.rng ^= self.rng >> 12;
+        self.rng ^= self.rng << 25;
+        self.rng ^= self.rng >> 27;
+        self.rng.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 33
+    }
+
+    /// A sample within `LOCAL_STEPS` grid steps of `s`, if the cell drawn holds one.
+    fn local_sample(&mut self, s: &Sample) -> Option<Sample> {
+        let span = 2 * LOCAL_STEPS as u64 + 1;
+        let dc = (self.next() % span) as i64 - LOCAL_STEPS;
+        let dr = (self.next() % span) as i64 - LOCAL_STEPS;
+        let (c, r) = (i64::from(s.col) + dc, i64::from(s.row) + dr);
+        if c < 0 || r < 0 || c >= self.grid_cols as i64 || r >= self.grid_rows as i64 {
+            return None;
+        }
+        let i = self.grid[r as usize * self.grid_cols + c as usize];
+        (i != u32::MAX && (dc, dr) != (0, 0)).then(|| self.samples[i as usize])
+    }
+
+    fn classify(&self, plane: &FloorDisparityPlane, s: &Sample) -> Fit {
+        let p = plane.at(f64::from(s.u), f64::from(s.v));
+        // The plane out of view here: above its horizon, or nearer than the range searched.
+        if p <= 0.5 || p >= self.max_disparity - 1.0 {
+            return Fit::OutOfView;
+        }
+        let d = f64::from(s.d);
+        if (d - p).abs() <= INLIER_PX.max(INLIER_REL * p) {
+            Fit::Inlier
+        } else if s.full_range && d < p - BELOW_PX.max(BELOW_REL * p) {
+            Fit::Below
+        } else {
+            Fit::Above
+        }
+    }
+
+    fn score(&self, plane: &FloorDisparityPlane, subset: Option<&[u32]>) -> PlaneScore {
+        let mut score = PlaneScore::default();
+        let mut add = |s: &Sample| match self.classify(plane, s) {
+            Fit::OutOfView => {}
+            Fit::Inlier => {
+                score.inliers += 1;
+                score.in_view += 1;
+            }
+            Fit::Below => {
+                score.below += 1;
+                score.in_view += 1;
+            }
+            Fit::Above => score.in_view += 1,
+        };
+        match subset {
+            Some(idx) => idx.iter().for_each(|&i| add(&self.samples[i as usize])),
+            None => self.samples.iter().for_each(add),
+        }
+        score
+    }
+
+    /// Least squares over the samples that are inliers of `plane`.
+    fn refit(
+        &mut self,
+        config: &GroundConfig,
+        plane: &FloorDisparityPlane,
+    ) -> Option<FloorDisparityPlane> {
+        self.inliers.clear();
+        for (i, s) in self.samples.iter().enumerate() {
+            if self.classify(plane, s) == Fit::Inlier {
+                self.inliers.push(i as u32);
+            }
+        }
+        let mut fit = PlaneAccumulator::new(config.estimate_roll);
+        for &i in &self.inliers {
+            let s = &self.samples[i as usize];
+            fit.add(f64::from(s.u), f64::from(s.v), f64::from(s.d));
+        }
+        fit.solve()
+    }
+
+    /// The best plausible floor plane of `disparity`, from RANSAC and the `seeds`.
+    fn best_plane(
+        &mut self,
+        config: &GroundConfig,
+        camera: &CameraModel,
+        seeds: &[FloorDisparityPlane],
+    ) -> Option<(FloorDisparityPlane, PlaneScore)> {
+        let scoring = std::mem::take(&mut self.scoring);
+        let mut best: Option<(FloorDisparityPlane, f64)> = None;
+        let mut consider = |this: &mut Self, plane: FloorDisparityPlane, optimise: bool| {
+            if !plausible_plane_of(config, camera, &plane) {
+                return;
+            }
+            let value = this.score(&plane, Some(&scoring)).value();
+            if best.is_some_and(|(_, b)| value <= b) {
+                return;
+            }
+            best = Some((plane, value));
+            if optimise {
+                // Local optimisation: least squares on the inliers, kept when it scores better.
+                for _ in 0..2 {
+                    let Some(refit) = this.refit(config, &best.map_or(plane, |b| b.0)) else {
+                        break;
+                    };
+                    if !plausible_plane_of(config, camera, &refit) {
+                        break;
+                    }
+                    let v = this.score(&refit, Some(&scoring)).value();
+                    if best.is_some_and(|(_, b)| v <= b) {
+                        break;
+                    }
+                    best = Some((refit, v));
+                }
+            }
+        };
+        for &seed in seeds {
+            consider(self, seed, true);
+        }
+        if self.samples.len() >= 3 {
+            for _ in 0..config.search_iterations {
+                let pick = self.next() as usize % self.samples.len();
+                let first = self.samples[pick];
+                let (Some(second), Some(third)) =
+                    (self.local_sample(&first), self.local_sample(&first))
+                else {
+                    continue;
+                };
+                if let Some(plane) = plane_through(config.estimate_roll, &[first, second, third]) {
+                    consider(self, plane, true);
+                }
+            }
+        }
+        self.scoring = scoring;
+        let (plane, _) = best?;
+        Some((plane, self.score(&plane, None)))
+    }
+
+    /// Finds the floor: the best plane of the grid search, refined densely.
+    pub fn find(
+        &mut self,
+        config: &GroundConfig,
+        camera: &CameraModel,
+        disparity: &DisparityImage,
+        seeds: &[FloorDisparityPlane],
+    ) -> Option<FloorFound> {
+        self.collect(disparity);
+        let (found, score) = self.best_plane(config, camera, seeds)?;
+        // The dense refinement may drift onto other surfaces where the floor is a small part
+        // of the view; an implausible refinement leaves the search's plane.
+        let plane = self
+            .refine_dense(config, disparity, found)
+            .filter(|p| plausible_plane_of(config, camera, p))
+            .unwrap_or(found);
+        let pixels = self.measure_support(disparity, &plane);
+        let grid_score = self.score(&plane, None);
+        let noise_px = self.floor_noise(camera, disparity, &plane)?;
+        let h = f64::from(camera.height);
+        let rows = self.row_support.iter().filter(|&&n| n > 0).count() as u32 * DENSE_STEP;
+        Some(FloorFound {
+            plane,
+            support: FloorSupport {
+                pixels: pixels * (DENSE_STEP * DENSE_STEP) as usize,
+                rows_fraction: f64::from(rows) / h,
+                spread: self.column_spread(camera.width),
+                noise_px,
+                below_fraction: grid_score.below as f64 / grid_score.in_view.max(1) as f64,
+                grid_inliers: score.inliers.max(grid_score.inliers),
+                compactness: self.compactness(&plane),
+            },
+        })
+    }
+
+    /// Share of the grid's inliers of `plane` whose four grid neighbours are inliers too: a
+    /// floor is one surface, while a plane that only cuts through furniture meets it in
+    /// scattered lines.
+    fn compactness(&self, plane: &FloorDisparityPlane) -> f64 {
+        let inlier = |col: i64, row: i64| -> bool {
+            if col < 0 || row < 0 || col >= self.grid_cols as i64 || row >= self.grid_rows as i64 {
+                return false;
+            }
+            let i = self.grid[row as usize * self.grid_cols + col as usize];
+            i != u32::MAX && self.classify(plane, &self.samples[i as usize]) == Fit::Inlier
+        };
+        let (mut inliers, mut inside) = (0usize, 0usize);
+        for s in &self.samples {
+            let (c, r) = (i64::from(s.col), i64::from(s.row));
+            if !inlier(c, r) {
+                continue;
+            }
+            inliers += 1;
+            inside += usize::from(
+                inlier(c - 1, r) && inlier(c + 1, r) && inlier(c, r - 1) && inlier(c, r + 1),
+            );
+        }
+        inside as f64 / inliers.max(1) as f64
+    }
+
+    /// Counts the (sampled) pixels within the final tolerance of `plane`, per row and column.
+    fn measure_support(
+        &mut self,
+        disparity: &DisparityImage,
+        plane: &FloorDisparityPlane,
+    ) -> usize {
+        let tol = PASS_TOLERANCE_PX[PASS_TOLERANCE_PX.len() - 1];
+        self.row_support.fill(0);
+        self.col_support.fill(0);
+        let mut n = 0;
+        for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
+            for u in (0..disparity.width()).step_by(DENSE_STEP as usize) {
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let pred = plane.at(f64::from(u), f64::from(v));
+                if pred <= 0.5 || f64::from(u) < pred || (f64::from(d) - pred).abs() > tol {
+                    continue;
+                }
+                self.row_support[v as usize] += 1;
+                self.col_support[u as usize] += 1;
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Share of the image width between the 5th and the 95th percentile column of the last
+    /// refinement's support.
+    fn column_spread(&self, width: u32) -> f64 {
+        let total: u32 = self.col_support.iter().sum();
+        if total == 0 {
+            return 0.0;
+        }
+        let (lo, hi) = (total / 20, total - total / 20);
+        let (mut seen, mut first, mut last) = (0u32, None, 0usize);
+        for (u, &n) in self.col_support.iter().enumerate() {
+            seen += n;
+            if first.is_none() && seen > lo {
+                first = Some(u);
+            }
+            if seen <= hi {
+                last = u;
+            }
+        }
+        (last.saturating_sub(first.unwrap_or(0)) + 1) as f64 / f64::from(width)
+    }
+
+    /// Least squares of `d = a·u + b·v + c` over every second pixel of every second row of
+    /// the searched region near the current plane, three passes with shrinking tolerance.
+    /// Thousands of pixels average the matcher's noise far better than any sample set.
+    fn refine_dense(
+        &self,
+        config: &GroundConfig,
+        disparity: &DisparityImage,
+        mut plane: FloorDisparityPlane,
+    ) -> Option<FloorDisparityPlane> {
+        let w = disparity.width();
+        let mut rms = f64::INFINITY;
+        for (pass, &base_tol) in PASS_TOLERANCE_PX.iter().enumerate() {
+            let tol = if pass == 0 {
+                base_tol
+            } else {
+                base_tol.min(3.0 * rms).max(0.3)
+            };
+            let mut fit = PlaneAccumulator::new(config.estimate_roll);
+            let mut sq = 0.0;
+            for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
+                for u in (0..w).step_by(DENSE_STEP as usize) {
+                    let Some(d) = disparity.get(u, v) else {
+                        continue;
+                    };
+                    let (uf, vf, d) = (f64::from(u), f64::from(v), f64::from(d));
+                    let pred = plane.at(uf, vf);
+                    if pred <= 0.5 || uf < pred || (d - pred).abs() > tol {
+                        continue;
+                    }
+                    fit.add(uf, vf, d);
+                    sq += (d - pred).powi(2);
+                }
+            }
+            if fit.count < MIN_DENSE_SAMPLES {
+                return None;
+            }
+            plane = fit.solve()?;
+            rms = (sq / fit.count as f64).sqrt();
+        }
+        Some(plane)
+    }
+
+    /// Robust disparity scatter about the floor plane: 1.4826 × the median absolute residual
+    /// of the pixels within 2 px of it (a Gaussian's σ), from a histogram of 0.02 px bins.
+    fn floor_noise(
+        &self,
+        camera: &CameraModel,
+        disparity: &DisparityImage,
+        plane: &FloorDisparityPlane,
+    ) -> Option<f64> {
+        const BIN_PX: f64 = 0.02;
+        const BINS: usize = 100;
+        let mut hist = [0u32; BINS];
+        let mut n = 0u32;
+        for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
+            for u in (0..camera.width).step_by(DENSE_STEP as usize) {
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let (uf, vf) = (f64::from(u), f64::from(v));
+                let pred = plane.at(uf, vf);
+                if pred <= 0.5 || uf < pred {
+                    continue;
+                }
+                let bin = ((f64::from(d) - pred).abs() / BIN_PX) as usize;
+                if bin < BINS {
+                    hist[bin] += 1;
+                    n += 1;
+                }
+            }
+        }
+        let mut seen = 0;
+        for (i, &c) in hist.iter().enumerate() {
+            seen += c;
+            if 2 * seen >= n && n > 0 {
+                return Some(1.4826 * (i as f64 + 0.5) * BIN_PX);
+            }
+        }
+        None
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fit {
+    OutOfView,
+    Inlier,
+    Below,
+    Above,
+}
+
+fn plausible_plane_of(
+    config: &GroundConfig,
+    camera: &CameraModel,
+    plane: &FloorDisparityPlane,
+) -> bool {
+    plane
+        .to_mount(camera)
+        .is_some_and(|m| plausible_mount(config, &m))
+}
+
+/// The plane `d = a·u + b·v + c` through three samples (with `roll` false: `a = 0`, through
+/// the first two).
+fn plane_through(roll: bool, s: &[Sample; 3]) -> Option<FloorDisparityPlane> {
+    let f = |x: f32| f64::from(x);
+    if roll {
+        let m = Matrix3::new(
+            f(s[0].u),
+            f(s[0].v),
+            1.0,
+            f(s[1].u),
+            f(s[1].v),
+            1.0,
+            f(s[2].u),
+            f(s[2].v),
+            1.0,
+        );
+        let x = m
+            .lu()
+            .solve(&Vector3::new(f(s[0].d), f(s[1].d), f(s[2].d)))?;
+        Some(FloorDisparityPlane {
+            du: x[0],
+            dv: x[1],
+            d0: x[2],
+        })
+    } else {
+        let m = Matrix2::new(f(s[0].v), 1.0, f(s[1].v), 1.0);
+        let x = m.lu().solve(&Vector2::new(f(s[0].d), f(s[1].d)))?;
+        Some(FloorDisparityPlane {
+            du: 0.0,
+            dv: x[0],
+            d0: x[1],
+        })
+    }
+}
+
+/// Normal equations of `d = a·u + b·v + c`, in coordinates centred on the first point for
+/// conditioning; with `roll` false `a` is held at 0.
+#[derive(Debug)]
+struct PlaneAccumulator {
+    roll: bool,
+    origin: Option<(f64, f64)>,
+    normal: Matrix3<f64>,
+    rhs: Vector3<f64>,
+    count: usize,
+}
+
+impl PlaneAccumulator {
+    fn new(roll: bool) -> Self {
+        Self {
+            roll,
+            origin: None,
+            normal: Matrix3::zeros(),
+            rhs: Vector3::zeros(),
+            count: 0,
+        }
+    }
+
+    fn add(&mut self, u: f64, v: f64, d: f64) {
+        let (u0, v0) = *self.origin.get_or_insert((u, v));
+        let x = Vector3::new(if self.roll { u - u0 } else { 0.0 }, v - v0, 1.0);
+        self.normal += x * x.transpose();
+        self.rhs += x * d;
+        self.count += 1;
+    }
+
+    fn solve(&self) -> Option<FloorDisparityPlane> {
+        let (u0, v0) = self.origin?;
+        let mut m = self.normal;
+        if !self.roll {
+            m[(0, 0)] = 1.0;
+        }
+        let x = m.cholesky()?.solve(&self.rhs);
+        x.iter()
+            .all(|c| c.is_finite())
+            .then(|| FloorDisparityPlane {
+                du: x[0],
+                dv: x[1],
+                d0: x[2] - x[0] * u0 - x[1] * v0,
+            })
+    }
+}
+
+/// Least squares of the floor's disparity plane over the valid pixels of the image box
+/// `[u0, v0, u1, v1)` alone (a region known to be floor, e.g. marked by hand), with two
+/// refits that drop pixels more than `RESIDUAL_CUT_PX` off; the mount and the pixels used.
+pub fn fit_floor_in_box(
+    camera: &CameraModel,
+    disparity: &DisparityImage,
+    [u0, v0, u1, v1]: [u32; 4],
+    estimate_roll: bool,
+) -> Option<(crate::camera::Mount, usize)> {
+    /// Pixels this far off the previous fit are outliers (mismatches, things on the floor).
+    const RESIDUAL_CUT_PX: f64 = 1.5;
+    let mut plane: Option<FloorDisparityPlane> = None;
+    let mut used = 0;
+    for _ in 0..3 {
+        let mut fit = PlaneAccumulator::new(estimate_roll);
+        for v in v0..v1.min(disparity.height()) {
+            for u in u0..u1.min(disparity.width()) {
+                let Some(d) = disparity.get(u, v) else {
+                    continue;
+                };
+                let (uf, vf, d) = (f64::from(u), f64::from(v), f64::from(d));
+                if plane.is_some_and(|p| (p.at(uf, vf) - d).abs() > RESIDUAL_CUT_PX) {
+                    continue;
+                }
+                fit.add(uf, vf, d);
+            }
+        }
+        used = fit.count;
+        plane = Some(fit.solve()?);
+    }
+    Some((plane?.to_mount(camera)?, used))
+}
