@@ -5,7 +5,7 @@ use stereonav_pipeline::ground::{FloorModelKind, Verdict};
 use stereonav_pipeline::plan::Plan;
 use stereonav_pipeline::segment::ClusterKind;
 use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
-use stereonav_sim::{BoxSpec, DropSpec, FlatSpec, PatchSpec, Scene, render, scenes};
+use stereonav_sim::{BoxSpec, DropSpec, FlatSpec, PatchSpec, Scene, WallSpec, render, scenes};
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
@@ -542,5 +542,119 @@ fn map_marks_obstacles_floor_and_unseen_cells() -> TestResult {
     assert_eq!(at(2.6, 1.0), Some(OCCUPIED));
     let path = frame.path.ok_or("path")?;
     assert_eq!(path.status, stereonav_pipeline::plan::PlanStatus::Found);
+    Ok(())
+}
+
+/// A living room seen from a camera `height_m` up, pitched 35° down: a low bed, a sofa, a
+/// table on legs and boxes fill the lower half of the image; floor shows between them and
+/// beyond.
+fn cluttered_room(height_m: f64, seed: u64) -> Scene {
+    let mut s = scenes::empty_floor();
+    s.seed = seed;
+    s.mount = MountJson {
+        pitch_deg: 35.0,
+        height_m,
+        roll_deg: 2.0,
+    };
+    let d = 0.6 * height_m; // the nearest furniture keeps to the bottom of the view
+    let mut table = vec![BoxSpec {
+        base_z: 0.72,
+        ..box_at(d + 1.1, 0.55, [0.8, 0.9, 0.04])
+    }];
+    for (dx, dy) in [(-0.35, -0.4), (-0.35, 0.4), (0.35, -0.4), (0.35, 0.4)] {
+        table.push(box_at(d + 1.1 + dx, 0.55 + dy, [0.05, 0.05, 0.72]));
+    }
+    s.boxes = [
+        vec![
+            // A low bed across the right of the view, a sofa behind it.
+            box_at(d + 0.7, -0.55, [1.0, 1.2, 0.45]),
+            box_at(d + 2.0, -0.8, [0.8, 1.6, 0.8]),
+            box_at(d + 0.3, 0.35, [0.3, 0.3, 0.3]),
+            box_at(d + 0.5, 1.0, [0.4, 0.3, 0.5]),
+        ],
+        table,
+    ]
+    .concat();
+    s.walls = vec![WallSpec {
+        from: [d + 3.2, -3.0],
+        to: [d + 3.2, 3.0],
+        height: 2.4,
+        thickness: 0.1,
+        albedo: 0.7,
+        textured: true,
+    }];
+    s
+}
+
+#[test]
+fn a_high_camera_over_a_cluttered_room_finds_the_floor_not_the_furniture() -> TestResult {
+    for (height, seed) in [(1.8, 3), (1.5, 2), (1.2, 1)] {
+        let s = cluttered_room(height, seed);
+        let report = run(&s, &PipelineConfig::default())?;
+        assert_eq!(
+            report.calibration.verdict,
+            Some(Verdict::Strong),
+            "h {height}: {:?}",
+            report.calibration
+        );
+        // 1.2–1.8 m up the floor is 1.5–4 m away (9–25 px of disparity), and the bottom
+        // 10 cm of every face standing on it lies within the fit's 0.75 px: a looser bound
+        // than the 0.45 m camera's 0.5° / 1 cm.
+        let c = &report.calibration;
+        let (p, h) = (
+            c.pitch_deg.unwrap_or(f64::NAN),
+            c.height_m.unwrap_or(f64::NAN),
+        );
+        assert!(c.accepted && c.confirmed, "h {height}: {c:?}");
+        assert!(
+            (p - s.mount.pitch_deg).abs() < 1.0 && (h - height).abs() < 0.03,
+            "h {height}: pitch {p}, height {h}"
+        );
+        // The bed stands out as an obstacle; the floor before it is not one.
+        let bed = [0.6 * height + 0.7, -0.55];
+        assert!(
+            report
+                .clusters
+                .iter()
+                .any(|k| k.kind == ClusterKind::Positive
+                    && (k.min_m[0]..=k.max_m[0]).contains(&bed[0])
+                    && (k.min_m[1]..=k.max_m[1]).contains(&bed[1])),
+            "h {height}: no cluster over the bed in {:?}",
+            report.clusters
+        );
+        assert!(
+            report
+                .clusters
+                .iter()
+                .all(|k| k.nearest_m > 0.6 * height + 0.1),
+            "h {height}: an obstacle before the furniture: {:?}",
+            report.clusters
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn a_cluttered_room_with_a_nominal_mount_12_degrees_off_is_recalibrated() -> TestResult {
+    let mut s = cluttered_room(1.5, 4);
+    s.nominal_mount = Some(MountJson {
+        pitch_deg: 23.0,
+        height_m: 1.4,
+        roll_deg: 0.0,
+    });
+    let config = PipelineConfig::default();
+    let r = render(&s)?;
+    let mut p = Pipeline::new(&s.camera_model()?, &config)?;
+    // Overwhelming floor at once, else the third frame in a row: either way with the
+    // warning.
+    let mut warned = false;
+    let mut last = None;
+    for _ in 0..config.ground.override_frames {
+        let report = p.process(&r.left, &r.right)?.report();
+        warned |= warning_kinds(&report).contains(&"nominal_mount_disagrees".to_owned());
+        last = Some(report);
+    }
+    assert!(warned);
+    assert_mount(&last.ok_or("a frame")?, &s.mount);
     Ok(())
 }
