@@ -211,6 +211,47 @@ fn bad_inputs_exit_2_with_a_message_naming_the_file() -> TestResult {
         .output()?;
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8(out.stderr)?.contains("fx"));
+    // Impossible geometry: with doffs -100 no disparity of the 64 searched has a depth.
+    let camera: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(oak.join("camera.json"))?)?;
+    let with =
+        |key: &str, value: serde_json::Value| -> Result<PathBuf, Box<dyn std::error::Error>> {
+            let mut c = camera.clone();
+            c[key] = value;
+            let path = dir.join(format!("camera-{key}.json"));
+            std::fs::write(&path, serde_json::to_string(&c)?)?;
+            Ok(path)
+        };
+    let oak_pair = |camera: &Path| {
+        let mut c = bin();
+        c.arg("process")
+            .args(["--camera", &camera.display().to_string()])
+            .args(["--left", &oak.join("desk_left.png").display().to_string()])
+            .args(["--right", &oak.join("desk_right.png").display().to_string()]);
+        c
+    };
+    let out = oak_pair(&with("doffs_px", serde_json::json!(-100.0))?).output()?;
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr)?;
+    assert!(
+        err.contains("doffs_px") && err.contains("positive depth"),
+        "{err}"
+    );
+    // A disparity range beyond min(512, width/2) is refused, not clamped.
+    let out = oak_pair(&with("max_disparity", serde_json::json!(400))?).output()?;
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8(out.stderr)?.contains("max_disparity"));
+    // A config field the pipeline derives from [robot] is refused, not overwritten.
+    std::fs::write(dir.join("derived.toml"), "[floor]\nrobot_height_m = 0.3\n")?;
+    let out = oak_pair(&oak.join("camera.json"))
+        .args(["--config", &dir.join("derived.toml").display().to_string()])
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr)?;
+    assert!(
+        err.contains("robot_height_m") && err.contains("[robot]"),
+        "{err}"
+    );
     Ok(())
 }
 

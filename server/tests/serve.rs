@@ -203,8 +203,15 @@ async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResul
         .abs()
             < 1e-3
     );
+    assert_eq!(cal.verdict, "strong");
+    assert_eq!(
+        cal.verdict,
+        expected["calibration"]["verdict"].as_str().unwrap_or("")
+    );
     let path = first.path.as_ref().ok_or("path")?;
     assert_eq!(path.status, pb::PathStatus::Found as i32);
+    assert!(path.trusted);
+    assert_eq!(Some(path.trusted), expected["path"]["trusted"].as_bool());
     assert!(
         (path.length_m - expected["path"]["length_m"].as_f64().unwrap_or(f64::NAN)).abs() < 1e-6
     );
