@@ -658,3 +658,55 @@ fn a_cluttered_room_with_a_nominal_mount_12_degrees_off_is_recalibrated() -> Tes
     assert_mount(&last.ok_or("a frame")?, &s.mount);
     Ok(())
 }
+
+#[test]
+fn low_and_steep_cameras_are_calibrated_too() -> TestResult {
+    // The ends of the range a robot camera is mounted in: 0.2 m up looking 10° down,
+    // 0.3 m up looking 45° down, each with a box in view.
+    for (pitch, height, roll) in [(10.0, 0.2, 0.0), (45.0, 0.3, -3.0)] {
+        let mut s = with_mount(&scenes::empty_floor(), pitch, height, roll);
+        s.boxes = vec![box_at(1.2, 0.3, [0.3, 0.3, 0.3])];
+        let mut cam = s.camera_model()?;
+        cam.mount = None;
+        cam.max_disparity = Some(128);
+        let r = render(&s)?;
+        let mut p = Pipeline::new(&cam, &PipelineConfig::default())?;
+        let report = p.process(&r.left, &r.right)?.report();
+        assert_eq!(
+            report.calibration.verdict,
+            Some(Verdict::Strong),
+            "{pitch}°"
+        );
+        assert_mount(&report, &s.mount);
+    }
+    Ok(())
+}
+
+#[test]
+fn a_drop_over_the_whole_floor_under_a_wrong_mount_is_implausible_geometry() -> TestResult {
+    // A nominal mount 10° too steep predicts the floor nearer than it is: the floor then
+    // reads as below it everywhere. Told not to give way at once, the pipeline keeps the
+    // nominal for this frame and says that its world is not to be believed.
+    let mut s = scenes::empty_floor();
+    s.nominal_mount = Some(MountJson {
+        pitch_deg: 30.0,
+        height_m: 0.45,
+        roll_deg: 0.0,
+    });
+    let mut config = PipelineConfig::default();
+    config.ground.single_frame_override = 100.0;
+    let r = render(&s)?;
+    let mut p = Pipeline::new(&s.camera_model()?, &config)?;
+    let frame = p.process_to(&r.left, &r.right, Some([2.0, 0.0]))?;
+    let report = frame.report();
+    assert!(!report.calibration.accepted);
+    let kinds = warning_kinds(&report);
+    for kind in ["implausible_geometry", "nominal_mount_disagrees"] {
+        assert!(
+            kinds.contains(&kind.to_owned()),
+            "{kind} missing: {kinds:?}"
+        );
+    }
+    assert!(!report.path.ok_or("path")?.trusted);
+    Ok(())
+}
