@@ -5,12 +5,26 @@
 //! cargo run --release -p stereonav-pipeline --example real_pairs -- DIR NAME [NAME ...]
 //! ```
 //! reads `DIR/camera.json` and `DIR/NAME_left.png`, `DIR/NAME_right.png`; `--swap` feeds
-//! each pair right-to-left.
+//! each pair right-to-left. For annotating: `CLASSES_DIR=D` writes each pair's pixel classes
+//! and clusters as pictures into D; `FIT_BOX=u0,v0,u1,v1` prints the dense floor fit over
+//! that box; `WHERE_BOX="u0,v0,u1,v1;..."` prints the ground-frame position of each box's
+//! pixels.
 
 use std::path::Path;
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::decode_png;
 use stereonav_pipeline::{Pipeline, PipelineConfig};
+
+/// Writes an RGB picture of the camera's size.
+fn write_rgb(cam: &CameraModel, path: &Path, rgb: &[u8]) -> Result<(), Box<dyn std::error::Error>> {
+    let png = stereonav_pipeline::image::encode_png(
+        cam.width,
+        cam.height,
+        stereonav_pipeline::image::PngPixels::Rgb8(rgb),
+    )?;
+    std::fs::write(path, png)?;
+    Ok(())
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -87,12 +101,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 };
                 rgb.extend_from_slice(&px);
             }
-            let png = stereonav_pipeline::image::encode_png(
-                cam.width,
-                cam.height,
-                stereonav_pipeline::image::PngPixels::Rgb8(&rgb),
+            write_rgb(
+                &cam,
+                &Path::new(&dir).join(format!("{name}_classes.png")),
+                &rgb,
             )?;
-            std::fs::write(Path::new(&dir).join(format!("{name}_classes.png")), png)?;
         }
         if let Ok(dir) = std::env::var("CLASSES_DIR") {
             // Each cluster in a colour of its own over the grey left image.
@@ -111,12 +124,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 };
                 rgb.extend_from_slice(&px);
             }
-            let png = stereonav_pipeline::image::encode_png(
-                cam.width,
-                cam.height,
-                stereonav_pipeline::image::PngPixels::Rgb8(&rgb),
+            write_rgb(
+                &cam,
+                &Path::new(&dir).join(format!("{name}_clusters.png")),
+                &rgb,
             )?;
-            std::fs::write(Path::new(&dir).join(format!("{name}_clusters.png")), png)?;
         }
         if let (Ok(boxes), Some(mount)) = (std::env::var("WHERE_BOX"), frame.calibration.mount) {
             // Ground-frame position (median x, y, z) of a box's pixels.

@@ -47,6 +47,8 @@ const SCORING_SAMPLES: usize = 1500;
 /// The second and third points of a hypothesis lie within this many grid steps of the
 /// first.
 const LOCAL_STEPS: i64 = 12;
+/// Least-squares refits of a hypothesis that improves on the best (LO-RANSAC's local step).
+const LOCAL_REFITS: usize = 2;
 /// Tolerances of the dense refinement's three passes, pixels of disparity; the later ones
 /// are also bounded by 3× the scatter of the pass before.
 const PASS_TOLERANCE_PX: [f64; 3] = [1.5, 1.0, 0.75];
@@ -251,34 +253,26 @@ impl FloorSearch {
     ) -> Option<(FloorDisparityPlane, PlaneScore)> {
         let scoring = std::mem::take(&mut self.scoring);
         let mut best: Option<(FloorDisparityPlane, f64)> = None;
-        let mut consider = |this: &mut Self, plane: FloorDisparityPlane, optimise: bool| {
-            if !plausible_plane_of(config, camera, &plane) {
-                return;
-            }
-            let value = this.score(&plane, Some(&scoring)).value();
-            if best.is_some_and(|(_, b)| value <= b) {
-                return;
-            }
-            best = Some((plane, value));
-            if optimise {
-                // Local optimisation: least squares on the inliers, kept when it scores better.
-                for _ in 0..2 {
-                    let Some(refit) = this.refit(config, &best.map_or(plane, |b| b.0)) else {
-                        break;
-                    };
-                    if !plausible_plane_of(config, camera, &refit) {
-                        break;
-                    }
-                    let v = this.score(&refit, Some(&scoring)).value();
-                    if best.is_some_and(|(_, b)| v <= b) {
-                        break;
-                    }
-                    best = Some((refit, v));
+        // A hypothesis, then its least-squares refits on its inliers (local optimisation),
+        // each kept while plausible and better than the best so far.
+        let mut consider = |this: &mut Self, mut plane: FloorDisparityPlane| {
+            for _ in 0..=LOCAL_REFITS {
+                if !plausible_plane_of(config, camera, &plane) {
+                    return;
+                }
+                let value = this.score(&plane, Some(&scoring)).value();
+                if best.is_some_and(|(_, b)| value <= b) {
+                    return;
+                }
+                best = Some((plane, value));
+                match this.refit(config, &plane) {
+                    Some(refit) => plane = refit,
+                    None => return,
                 }
             }
         };
         for &seed in seeds {
-            consider(self, seed, true);
+            consider(self, seed);
         }
         if self.samples.len() >= 3 {
             for _ in 0..config.search_iterations {
@@ -290,7 +284,7 @@ impl FloorSearch {
                     continue;
                 };
                 if let Some(plane) = plane_through(config.estimate_roll, &[first, second, third]) {
-                    consider(self, plane, true);
+                    consider(self, plane);
                 }
             }
         }
