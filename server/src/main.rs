@@ -648,12 +648,17 @@ fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) -> Result<(
     let c = &report.calibration;
     let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
     outln!(
-        "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} inliers); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
+        "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} verdict, {} floor pixels); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
         fmt(c.pitch_deg),
         fmt(c.height_m),
         fmt(c.roll_deg),
         if c.accepted { "accepted" } else { "rejected" },
-        c.inliers,
+        match c.verdict {
+            Some(stereonav_pipeline::ground::Verdict::Strong) => "strong",
+            Some(stereonav_pipeline::ground::Verdict::Weak) => "weak",
+            None => "no",
+        },
+        c.floor_pixels.unwrap_or(0),
         scene.mount.pitch_deg,
         scene.mount.height_m,
         scene.mount.roll_deg

@@ -50,6 +50,7 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
         .ok_or("no calibration line")?
         .parse()?;
     assert!((pitch - 20.0).abs() < 0.1, "{text}");
+    assert!(text.contains("accepted (strong verdict"), "{text}");
     // The closed loop ran over the service, safely, and left its picture and log. (Reaching
     // goals is tested in tests/closed_loop.rs; the demo's room can, rarely, end in a timeout.)
     let traj: serde_json::Value =

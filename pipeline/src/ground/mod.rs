@@ -187,8 +187,6 @@ pub struct FloorSupport {
     pub below_fraction: f64,
     /// Search samples on the plane.
     pub grid_inliers: usize,
-    /// Share of the search samples on the plane whose four neighbours are on it too.
-    pub compactness: f64,
 }
 
 /// Why an estimate was not accepted.

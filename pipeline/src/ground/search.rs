@@ -323,34 +323,8 @@ impl FloorSearch {
                 noise_px,
                 below_fraction: grid_score.below as f64 / grid_score.in_view.max(1) as f64,
                 grid_inliers: score.inliers.max(grid_score.inliers),
-                compactness: self.compactness(&plane),
             },
         })
-    }
-
-    /// Share of the grid's inliers of `plane` whose four grid neighbours are inliers too: a
-    /// floor is one surface, while a plane that only cuts through furniture meets it in
-    /// scattered lines.
-    fn compactness(&self, plane: &FloorDisparityPlane) -> f64 {
-        let inlier = |col: i64, row: i64| -> bool {
-            if col < 0 || row < 0 || col >= self.grid_cols as i64 || row >= self.grid_rows as i64 {
-                return false;
-            }
-            let i = self.grid[row as usize * self.grid_cols + col as usize];
-            i != u32::MAX && self.classify(plane, &self.samples[i as usize]) == Fit::Inlier
-        };
-        let (mut inliers, mut inside) = (0usize, 0usize);
-        for s in &self.samples {
-            let (c, r) = (i64::from(s.col), i64::from(s.row));
-            if !inlier(c, r) {
-                continue;
-            }
-            inliers += 1;
-            inside += usize::from(
-                inlier(c - 1, r) && inlier(c + 1, r) && inlier(c, r - 1) && inlier(c, r + 1),
-            );
-        }
-        inside as f64 / inliers.max(1) as f64
     }
 
     /// Counts the (sampled) pixels within the final tolerance of `plane`, per row and column.
