@@ -378,13 +378,13 @@ impl Pipeline {
             .segment(disparity, self.floor.classes(), &model)?;
         let t4 = Instant::now();
         texture_gap_warnings(self.floor.gaps(), &mut self.warnings);
-        let shares = crate::checks::floor_view_shares(
-            self.floor.classes(),
-            self.camera.width,
-            &model.frame().floor_plane(),
-        );
         // Only a mount that this frame's floor did not confirm can be wrong this way.
         if !calibration.accepted() || calibration.weak_in_use {
+            let shares = crate::checks::floor_view_shares(
+                self.floor.classes(),
+                self.camera.width,
+                &model.frame().floor_plane(),
+            );
             let strong_disagrees = calibration.verdict == Some(Verdict::Strong);
             geometry_warnings(&shares, &self.checks, strong_disagrees, &mut self.warnings);
         }

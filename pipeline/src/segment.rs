@@ -146,6 +146,8 @@ const LOW_VOXEL_BELOW_M: f64 = 0.25;
 /// the floor pixels seen in the same ground cell (x, y). A real low object (a book, a
 /// scooter's deck) hides the floor it stands on; noise is a few percent of the floor.
 const LOW_VOXEL_FLOOR_SHARE: f64 = 0.4;
+/// Floor pixels are counted on this grid (each counts for STEP² pixels).
+const FLOOR_SAMPLE_STEP: u32 = 2;
 
 /// The segmentation stage; the voxel grid and label buffers are allocated once.
 #[derive(Debug)]
@@ -317,7 +319,13 @@ impl Segmenter {
                 let bit = match classes[i] {
                     PixelClass::Positive => BIT_POSITIVE,
                     PixelClass::Negative => BIT_NEGATIVE,
-                    PixelClass::Floor => 0,
+                    // Floor counted on every FLOOR_SAMPLE_STEP-th pixel and row: a count per
+                    // 10 cm cell needs no more, and it is most of the image.
+                    PixelClass::Floor
+                        if u % FLOOR_SAMPLE_STEP == 0 && v % FLOOR_SAMPLE_STEP == 0 =>
+                    {
+                        0
+                    }
                     _ => continue,
                 };
                 let Some(d) = disparity.get(u, v) else {
@@ -329,7 +337,8 @@ impl Segmenter {
                 let g = frame.camera_to_ground(p);
                 if bit == 0 {
                     if let Some(vx) = self.voxel_of([g[0], g[1], 0.0]) {
-                        self.floor_cells[vx / self.dims[2]] += 1;
+                        self.floor_cells[vx / self.dims[2]] +=
+                            FLOOR_SAMPLE_STEP * FLOOR_SAMPLE_STEP;
                     }
                     continue;
                 }
