@@ -185,8 +185,6 @@ pub struct FloorSupport {
     pub noise_px: f64,
     /// Share of the in-view search samples below the plane.
     pub below_fraction: f64,
-    /// Search samples on the plane.
-    pub grid_inliers: usize,
 }
 
 /// Why an estimate was not accepted.

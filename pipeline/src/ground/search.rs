@@ -250,7 +250,7 @@ impl FloorSearch {
         config: &GroundConfig,
         camera: &CameraModel,
         seeds: &[FloorDisparityPlane],
-    ) -> Option<(FloorDisparityPlane, PlaneScore)> {
+    ) -> Option<FloorDisparityPlane> {
         let scoring = std::mem::take(&mut self.scoring);
         let mut best: Option<(FloorDisparityPlane, f64)> = None;
         // A hypothesis, then its least-squares refits on its inliers (local optimisation),
@@ -289,8 +289,7 @@ impl FloorSearch {
             }
         }
         self.scoring = scoring;
-        let (plane, _) = best?;
-        Some((plane, self.score(&plane, None)))
+        best.map(|(plane, _)| plane)
     }
 
     /// Finds the floor: the best plane of the grid search, refined densely.
@@ -302,7 +301,7 @@ impl FloorSearch {
         seeds: &[FloorDisparityPlane],
     ) -> Option<FloorFound> {
         self.collect(disparity);
-        let (found, score) = self.best_plane(config, camera, seeds)?;
+        let found = self.best_plane(config, camera, seeds)?;
         // The dense refinement may drift onto other surfaces where the floor is a small part
         // of the view; an implausible refinement leaves the search's plane.
         let plane = self
@@ -322,7 +321,6 @@ impl FloorSearch {
                 spread: self.column_spread(camera.width),
                 noise_px,
                 below_fraction: grid_score.below as f64 / grid_score.in_view.max(1) as f64,
-                grid_inliers: score.inliers.max(grid_score.inliers),
             },
         })
     }
