@@ -77,16 +77,52 @@ pub struct Trajectory {
     pub stops: Vec<(f64, String)>,
     /// Paths planned, in the world frame, as they arrived.
     pub paths: Vec<Vec<[f64; 2]>>,
+    /// Ways out taken while stopped without a path `[t, what]`: `turn_to_look` (turning in
+    /// place to see the surroundings anew), `forget_blind_zone` (after a full turn without
+    /// a path, the service was asked to forget what it remembers where the camera cannot
+    /// look: closer than the nearest floor in view).
+    pub recoveries: Vec<(f64, String)>,
+    /// Every frame sent, with the poses needed to replay the run (`stereonav-agent
+    /// --replay`).
+    pub captures: Vec<CaptureLog>,
     pub outcome: Option<Outcome>,
 }
+
+/// One frame sent (TRAJ.json `captures`).
+#[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
+pub struct CaptureLog {
+    pub t: f64,
+    pub sequence: u64,
+    /// A simulated base's true pose `[x, y, theta]` at capture (what the camera rendered).
+    pub truth: Option<[f64; 3]>,
+    /// The odometry pose `[x, y, theta]` sent with the frame.
+    pub odom: [f64; 3],
+    /// The goal sent with the frame, in its ground frame.
+    pub goal: Option<[f64; 2]>,
+    /// The frame asked the service to forget its blind zone.
+    #[serde(default)]
+    pub forget_blind_zone: bool,
+}
+
+/// The recovery names of TRAJ.json `recoveries`.
+pub const TURN_TO_LOOK: &str = "turn_to_look";
+pub const FORGET_BLIND_ZONE: &str = "forget_blind_zone";
 
 /// The stop reason for a path planned on a frame the service does not trust.
 const UNTRUSTED_PATH: &str = "path untrusted (perception warnings)";
 
 /// Without a path for this long, the robot turns in place to look around.
 const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
+/// Turning this far in place without finding a path (a full turn: everything the camera
+/// can see from here has been seen) asks the service to forget its blind zone, radians.
+const LOOK_AROUND_RAD: f64 = std::f64::consts::TAU;
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
 const RECOVERY_TURN_RAD_S: f64 = 0.3;
+
+/// The turn from heading `from` to heading `to`, radians in [−π, π).
+fn heading_change(from: f64, to: f64) -> f64 {
+    (to - from + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
 
 fn now_ns() -> i64 {
     std::time::SystemTime::now()
@@ -154,6 +190,11 @@ pub async fn run(
     let mut last_stop_reason = String::new();
     let mut no_path_since: Option<Instant> = None;
     let mut untrusted_path = false;
+    // The look-around: how far the robot has turned in place without a path, the heading
+    // it had at the last tick of it, and a pending request to forget the blind zone.
+    let mut looked_rad = 0.0_f64;
+    let mut look_heading: Option<f64> = None;
+    let mut forget_pending = false;
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
@@ -270,7 +311,18 @@ pub async fn run(
                     right: Some(right),
                     goal: goal_local.map(|g| pb::Point2 { x: g[0], y: g[1] }),
                     odom_pose: Some(stereonav_proto::encode_pose(odom)),
+                    forget_blind_zone: std::mem::take(&mut forget_pending),
                 };
+                traj.captures.push(CaptureLog {
+                    t: t(now),
+                    sequence: seq,
+                    truth: base
+                        .ground_truth()
+                        .map(|g| [g.pose.x, g.pose.y, g.pose.theta]),
+                    odom: [odom.x, odom.y, odom.theta],
+                    goal: goal_local,
+                    forget_blind_zone: frame.forget_blind_zone,
+                });
                 captures.push_back((seq, odom, now));
                 while captures.len() > 64 {
                     captures.pop_front();
@@ -329,8 +381,32 @@ pub async fn run(
             no_path_since.get_or_insert_with(Instant::now);
         } else {
             no_path_since = None;
+            looked_rad = 0.0;
         }
         let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
+        // Recovery applies to a robot stopped without a path for a while, for want of a
+        // path (none, or one not trusted) or for an obstacle ahead: an obstacle it cannot
+        // see any more (at its feet, below the camera's view) would otherwise hold it for
+        // good. Stale results, a lost link or odometry stop it completely.
+        let recovering = plan.is_empty()
+            && no_path_for > NO_PATH_RECOVERY
+            && matches!(stop_reason, Some(why) if why == "no path" || why == UNTRUSTED_PATH || blocked_ahead);
+        if recovering {
+            match look_heading {
+                Some(h) => looked_rad += heading_change(h, odom.theta).abs(),
+                // A new look-around (not one resumed after a stale result).
+                None if looked_rad == 0.0 => traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned())),
+                None => {}
+            }
+            look_heading = Some(odom.theta);
+            if looked_rad >= LOOK_AROUND_RAD {
+                looked_rad = 0.0;
+                forget_pending = true;
+                traj.recoveries.push((now_t, FORGET_BLIND_ZONE.to_owned()));
+            }
+        } else {
+            look_heading = None;
+        }
         match stop_reason {
             Some(why) => {
                 if why != last_stop_reason {
@@ -347,10 +423,7 @@ pub async fn run(
                     // clear remembered obstacles that were not there and show the way.
                     // A path the service does not trust is no path: new views may give it
                     // back its floor.
-                    (false, _)
-                        if (why == "no path" || why == UNTRUSTED_PATH)
-                            && no_path_for > NO_PATH_RECOVERY =>
-                    {
+                    _ if recovering => {
                         let side = opts.goal.map_or(1.0, |g| {
                             if odom.inverse_apply(g)[1] < 0.0 {
                                 -1.0

@@ -167,6 +167,7 @@ impl SimScout {
             .scene
             .boxes
             .iter()
+            .filter(|b| !b.is_phantom())
             .map(|b| (b.center, [b.size[0], b.size[1]], b.yaw_deg, "box"))
             .chain(self.scene.walls.iter().map(|w| {
                 let (dx, dy) = (w.to[0] - w.from[0], w.to[1] - w.from[1]);
@@ -257,6 +258,7 @@ mod tests {
             base_z: 0.0,
             albedo: 0.5,
             textured: true,
+            visible_frames: None,
         });
         let mut s = SimScout::new(&scene, ScoutLimits::default());
         s.command(10.0, 0.0);

@@ -22,6 +22,8 @@ pub trait FrameSource: Send {
 pub struct SimCamera {
     camera: CameraModel,
     scene: stereonav_sim::Scene,
+    /// Frames rendered so far (phantom boxes vanish after their `visible_frames`).
+    frames: u32,
 }
 
 impl SimCamera {
@@ -29,6 +31,7 @@ impl SimCamera {
         Ok(Self {
             camera: scene.camera_model()?,
             scene: scene.clone(),
+            frames: 0,
         })
     }
 }
@@ -45,6 +48,11 @@ impl FrameSource for SimCamera {
         self.scene.robot.x = pose.x;
         self.scene.robot.y = pose.y;
         self.scene.robot.yaw_deg = pose.theta.to_degrees();
+        let frames = self.frames;
+        self.scene
+            .boxes
+            .retain(|b| b.visible_frames.is_none_or(|n| frames < n));
+        self.frames = self.frames.saturating_add(1);
         let r = stereonav_sim::render(&self.scene)?;
         Ok(Some((
             stereonav_proto::raw_mono8(&r.left),

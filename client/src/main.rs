@@ -68,6 +68,71 @@ struct Cli {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 120.0)]
     max_seconds: f64,
+    /// Developer tool: instead of driving, replay a recorded simulated run (its TRAJ.json
+    /// `captures`) through the service frame by frame, each rendered again from its true
+    /// pose in --sim-scene, and print what the service answered to each (JSON lines).
+    #[arg(long, requires = "sim_scene", conflicts_with_all = ["goal", "frames", "ros2_base"])]
+    replay: Option<PathBuf>,
+    /// Write the replay's lines here instead of standard output.
+    #[arg(long, requires = "replay")]
+    replay_out: Option<PathBuf>,
+}
+
+/// The part of TRAJ.json a replay reads.
+#[derive(Debug, serde::Deserialize)]
+struct Recorded {
+    captures: Vec<stereonav_agent::agent::CaptureLog>,
+}
+
+/// `--replay`: the recorded run's frames through the service, one at a time.
+fn replay(cli: &Cli, trajectory: &std::path::Path, transport: &dyn Transport) -> Result<()> {
+    use std::io::Write;
+    let scene_path = cli
+        .sim_scene
+        .as_ref()
+        .context("--replay needs --sim-scene")?;
+    let text = std::fs::read_to_string(scene_path)
+        .with_context(|| format!("cannot read scene {}", scene_path.display()))?;
+    let scene = stereonav_sim::Scene::from_toml(&text, &scene_path.display().to_string())?;
+    let recorded: Recorded = serde_json::from_str(
+        &std::fs::read_to_string(trajectory)
+            .with_context(|| format!("cannot read {}", trajectory.display()))?,
+    )
+    .with_context(|| format!("{} is not a TRAJ.json with captures", trajectory.display()))?;
+    let mut camera = SimCamera::new(&scene)?;
+    let mut out: Box<dyn Write> = match &cli.replay_out {
+        Some(p) => Box::new(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("cannot write {}", p.display()))?,
+        )),
+        None => Box::new(std::io::stdout().lock()),
+    };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(stereonav_agent::replay::replay(
+        &recorded.captures,
+        &mut camera,
+        transport,
+        &cli.robot_id,
+        |line| {
+            writeln!(out, "{}", serde_json::to_string(&line)?)?;
+            Ok(())
+        },
+    ))?;
+    out.flush()?;
+    Ok(())
+}
+
+fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
+    Ok(match (&cli.server, &cli.zenoh) {
+        (Some(url), _) => Box::new(GrpcTransport { url: url.clone() }),
+        (None, Some(endpoint)) => Box::new(ZenohTransport {
+            endpoints: ZenohEndpoints::client_of(endpoint),
+            key_prefix: cli.zenoh_prefix.clone(),
+            robot_id: cli.robot_id.clone(),
+        }),
+        (None, None) => bail!("give --server URL or --zenoh ENDPOINT"),
+    })
 }
 
 fn main() {
@@ -79,6 +144,9 @@ fn main() {
 
 fn real_main() -> Result<()> {
     let cli = Cli::parse();
+    if let Some(trajectory) = &cli.replay {
+        return replay(&cli, trajectory, transport_of(&cli)?.as_ref());
+    }
     anyhow::ensure!(
         cli.capture_hz > 0.0 && cli.capture_hz <= 60.0,
         "--capture-hz {} must be in (0, 60]",
@@ -139,15 +207,7 @@ fn real_main() -> Result<()> {
                 )
             }
         };
-        let transport: Box<dyn Transport> = match (&cli.server, &cli.zenoh) {
-            (Some(url), _) => Box::new(GrpcTransport { url: url.clone() }),
-            (None, Some(endpoint)) => Box::new(ZenohTransport {
-                endpoints: ZenohEndpoints::client_of(endpoint),
-                key_prefix: cli.zenoh_prefix.clone(),
-                robot_id: cli.robot_id.clone(),
-            }),
-            (None, None) => bail!("give --server URL or --zenoh ENDPOINT"),
-        };
+        let transport = transport_of(&cli)?;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             let _ = tokio::signal::ctrl_c().await;

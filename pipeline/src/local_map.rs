@@ -64,6 +64,25 @@ pub fn obstacle_range_m(camera: &crate::camera::CameraModel, tolerance_m: f64) -
     (tolerance_m * camera.fx * camera.baseline_m / DISPARITY_ERROR_PX).sqrt()
 }
 
+/// Ground distance (metres) from the camera to the nearest floor its view reaches: where
+/// the image's bottom row meets the floor under the mount. Closer floor, and anything on it
+/// lower than that row's ray, is never in view: the camera's blind zone. 0 when the bottom
+/// row looks straight down or behind.
+pub fn blind_zone_radius_m(
+    camera: &crate::camera::CameraModel,
+    mount: &crate::camera::Mount,
+) -> f64 {
+    let bottom_row_below_axis = ((f64::from(camera.height) - 1.0 - camera.cy) / camera.fy).atan();
+    let below_horizon = mount.pitch_rad + bottom_row_below_axis;
+    if below_horizon >= std::f64::consts::FRAC_PI_2 {
+        0.0
+    } else if below_horizon <= 0.0 {
+        f64::INFINITY
+    } else {
+        mount.height_m / below_horizon.tan()
+    }
+}
+
 impl Default for LocalMapConfig {
     fn default() -> Self {
         Self {
@@ -211,6 +230,42 @@ impl LocalMap {
         self.evidence.fill(UNSEEN);
         self.seen_in.fill(0);
         self.last_pose = None;
+    }
+
+    /// Forgets what is remembered within `radius_m` of the robot at `pose` (the cells
+    /// become unseen), except cells the latest frame observed. Returns the number of
+    /// obstacle cells forgotten.
+    pub fn forget_within(&mut self, pose: Pose2, radius_m: f64) -> usize {
+        if !(pose.is_finite() && radius_m.is_finite() && radius_m > 0.0) {
+            return 0;
+        }
+        let res = self.resolution_m;
+        let reach = (radius_m / res).ceil() as i64 + 1;
+        let Some(centre) = self.cell([pose.x, pose.y]) else {
+            return 0;
+        };
+        let n = self.side as i64;
+        let (cc, cr) = ((centre % self.side) as i64, (centre / self.side) as i64);
+        let mut forgotten = 0;
+        for r in (cr - reach).max(0)..(cr + reach + 1).min(n) {
+            for c in (cc - reach).max(0)..(cc + reach + 1).min(n) {
+                let i = (r * n + c) as usize;
+                let p = [
+                    self.origin[0] + (c as f64 + 0.5) * res,
+                    self.origin[1] + (r as f64 + 0.5) * res,
+                ];
+                if (p[0] - pose.x).hypot(p[1] - pose.y) > radius_m
+                    || (self.frame > 0 && self.seen_in[i] == self.frame)
+                {
+                    continue;
+                }
+                if self.evidence[i] > 0 {
+                    forgotten += 1;
+                }
+                self.evidence[i] = UNSEEN;
+            }
+        }
+        forgotten
     }
 
     /// Odometry-frame cell of a point, `None` outside the memory.

@@ -14,6 +14,7 @@ use crate::ground::{
     CalibrationNotice, GroundCalibrator, GroundConfig, GroundError, GroundEstimate, Verdict,
 };
 use crate::image::GrayImage;
+use crate::plan::PlanStatus;
 use crate::segment::{Cluster, ClusterKind, SegmentConfig, SegmentError, Segmenter};
 use crate::stereo::{DisparityImage, StereoConfig, StereoError, StereoMatcher, StereoTiming};
 use serde::{Deserialize, Serialize};
@@ -159,6 +160,10 @@ pub struct Pipeline {
     checks: ChecksConfig,
     swap_check: Option<SwapCheck>,
     warnings: Vec<Warning>,
+    /// The route the robot was last given and its goal, in the odometry frame (with the
+    /// memory only): kept while no clearly better one appears.
+    route: Vec<[f64; 2]>,
+    route_goal: Option<[f64; 2]>,
 }
 
 /// One frame's results, borrowed from the pipeline's buffers.
@@ -232,6 +237,8 @@ impl Pipeline {
                 .transpose()?,
             planner: crate::plan::Planner::new(plan_cfg)?,
             negative: Vec::new(),
+            route: Vec::new(),
+            route_goal: None,
             no_mount_labels: vec![0; camera.width as usize * camera.height as usize],
             camera: camera.clone(),
         })
@@ -256,6 +263,21 @@ impl Pipeline {
         if let Some(m) = self.local_map.as_mut() {
             m.clear();
         }
+    }
+
+    /// Forgets the obstacles remembered in the camera's blind zone around the robot at the
+    /// odometry pose `pose` (closer than the nearest floor in view, under the mount in use,
+    /// plus [`BLIND_ZONE_MARGIN_M`]), except what the latest frame saw: a way out for a
+    /// robot held by an obstacle it cannot look at again. Returns the number of obstacle
+    /// cells forgotten (0 without the memory or a mount).
+    pub fn forget_blind_zone(&mut self, pose: crate::geometry::Pose2) -> usize {
+        let Some(mount) = self.ground.reference().or_else(|| self.ground.nominal()) else {
+            return 0;
+        };
+        let radius = crate::local_map::blind_zone_radius_m(&self.camera, &mount);
+        self.local_map.as_mut().map_or(0, |m| {
+            m.forget_within(pose, (radius + BLIND_ZONE_MARGIN_M).min(m.reach_m()))
+        })
     }
 
     /// The disparity stage alone.
@@ -421,6 +443,17 @@ impl Pipeline {
             Some(g) => {
                 let mut plan = self.planner.plan_within(map, [0.0, 0.0], g, horizon)?;
                 plan.trusted = trusted;
+                if let Some(pose) = odom.filter(|_| horizon.is_some()) {
+                    commit_route(
+                        &self.planner,
+                        map,
+                        pose,
+                        g,
+                        &mut self.route,
+                        &mut self.route_goal,
+                        &mut plan,
+                    );
+                }
                 Some(plan)
             }
             None => None,
@@ -704,6 +737,46 @@ pub struct FrameReport {
 /// How far the planning horizon reaches past the goal, metres: room for a path round an
 /// obstacle at the goal's distance.
 const HORIZON_BEYOND_GOAL_M: f64 = 1.5;
+/// Keeps the robot on its route (`route`, odometry frame, for the goal `route_goal`) when
+/// `plan` is not clearly better (see [`crate::plan::ROUTE_SWITCH_GAIN`]), then remembers
+/// the route given. A frame at `pose` with the goal `goal` in its ground frame.
+fn commit_route(
+    planner: &crate::plan::Planner,
+    map: &crate::map::OccupancyGrid,
+    pose: crate::geometry::Pose2,
+    goal: [f64; 2],
+    route: &mut Vec<[f64; 2]>,
+    route_goal: &mut Option<[f64; 2]>,
+    plan: &mut crate::plan::Plan,
+) {
+    /// A goal moved by more than this is another goal, metres.
+    const SAME_GOAL_M: f64 = 0.1;
+    let goal_odom = pose.apply(goal);
+    let same_goal =
+        route_goal.is_some_and(|g| (g[0] - goal_odom[0]).hypot(g[1] - goal_odom[1]) < SAME_GOAL_M);
+    if same_goal {
+        for p in route.iter_mut() {
+            *p = pose.inverse_apply(*p);
+        }
+        if let Some(kept) = planner.committed_route(map, [0.0, 0.0], route, plan) {
+            plan.length_m = kept
+                .windows(2)
+                .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
+                .sum();
+            plan.waypoints_m = kept;
+        }
+    }
+    route.clear();
+    *route_goal = None;
+    if matches!(plan.status, PlanStatus::Found | PlanStatus::TowardGoal) {
+        route.extend(plan.waypoints_m.iter().map(|p| pose.apply(*p)));
+        *route_goal = Some(goal_odom);
+    }
+}
+
+/// Added to the blind zone's radius when forgetting it, metres: the image's bottom rows
+/// rarely match (the census window's border) and a cell straddles the edge.
+pub const BLIND_ZONE_MARGIN_M: f64 = 0.1;
 
 fn round_to(x: f64, digits: i32) -> f64 {
     let k = 10f64.powi(digits);

@@ -132,6 +132,18 @@ pub struct PlanTiming {
     pub total_ms: f64,
 }
 
+/// Route commitment: a new plan replaces the route the robot is on only when it is
+/// shorter by this fraction of the route's remaining length, or by
+/// [`ROUTE_SWITCH_MIN_M`], whichever is more. Two routes round a box cost nearly the
+/// same, and noise in the memory tips the balance from frame to frame: a robot that took
+/// each new one turned back and forth between them.
+pub const ROUTE_SWITCH_GAIN: f64 = 0.15;
+/// See [`ROUTE_SWITCH_GAIN`], metres.
+pub const ROUTE_SWITCH_MIN_M: f64 = 0.3;
+/// A route is the robot's only while it is within this of it, metres (the follower's
+/// error is a few centimetres).
+const ROUTE_NEAR_M: f64 = 0.35;
+
 /// Unreached cell in a wavefront.
 const UNREACHED: u32 = u32::MAX;
 /// The 8 neighbours (dc, dr).
@@ -754,6 +766,56 @@ impl Planner {
         out
     }
 
+    /// The rest of the route the robot was on (`previous`, in this request's frame),
+    /// from the point of it nearest to `start`, when it still leads where `plan` leads and
+    /// is free of the last request's inflated obstacles, and `plan` is not clearly shorter
+    /// (see [`ROUTE_SWITCH_GAIN`]); `None` when `plan` should be taken.
+    pub fn committed_route(
+        &self,
+        grid: &OccupancyGrid,
+        start: [f64; 2],
+        previous: &[[f64; 2]],
+        plan: &Plan,
+    ) -> Option<Vec<[f64; 2]>> {
+        if !matches!(plan.status, PlanStatus::Found | PlanStatus::TowardGoal) || previous.len() < 2
+        {
+            return None;
+        }
+        let (end, prev_end) = (plan.waypoints_m.last()?, previous.last()?);
+        if (end[0] - prev_end[0]).hypot(end[1] - prev_end[1]) > grid.resolution_m * 2.0 {
+            return None;
+        }
+        let (segment, nearest, off) = nearest_on_polyline(previous, start)?;
+        if off > ROUTE_NEAR_M {
+            return None;
+        }
+        let mut route = Vec::with_capacity(previous.len() - segment + 1);
+        route.push(start);
+        route.push(nearest);
+        route.extend_from_slice(&previous[segment + 1..]);
+        route.dedup_by(|a, b| (a[0] - b[0]).hypot(a[1] - b[1]) < 1e-9);
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        let start_cell = grid.cell_of(start[0], start[1])?;
+        let start_free = !self.blocked[start_cell.1 as usize * w + start_cell.0 as usize];
+        for (k, pair) in route.windows(2).enumerate() {
+            // A robot standing in the inflation (escaping it) may not have a free first leg.
+            if k == 0 && !start_free {
+                continue;
+            }
+            let a = grid.cell_of(pair[0][0], pair[0][1])?;
+            let b = grid.cell_of(pair[1][0], pair[1][1])?;
+            if !self.line_free(a, b, w, h) {
+                return None;
+            }
+        }
+        let length: f64 = route
+            .windows(2)
+            .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
+            .sum();
+        let saving = length - plan.length_m;
+        (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some(route)
+    }
+
     /// Whether the segment between two cell centres crosses only free cells: a grid
     /// traversal (Amanatides & Woo) visits every cell the segment touches; through an exact
     /// corner both side cells must be free.
@@ -810,6 +872,26 @@ impl Planner {
         }
         true
     }
+}
+
+/// The point of the polyline nearest to `p`: the index of its segment, the point and its
+/// distance from `p`.
+fn nearest_on_polyline(line: &[[f64; 2]], p: [f64; 2]) -> Option<(usize, [f64; 2], f64)> {
+    line.windows(2)
+        .enumerate()
+        .map(|(i, s)| {
+            let (a, b) = (s[0], s[1]);
+            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+            let len2 = dx * dx + dy * dy;
+            let t = if len2 > 0.0 {
+                (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let q = [a[0] + t * dx, a[1] + t * dy];
+            (i, q, (q[0] - p[0]).hypot(q[1] - p[1]))
+        })
+        .min_by(|x, y| x.2.total_cmp(&y.2))
 }
 
 /// Whether the move from (c, r) by (dc, dr) stays clear: a diagonal step needs both cells

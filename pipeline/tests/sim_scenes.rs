@@ -56,6 +56,7 @@ fn box_at(x: f64, y: f64, size: [f64; 3]) -> BoxSpec {
         base_z: 0.0,
         albedo: 0.6,
         textured: true,
+        visible_frames: None,
     }
 }
 

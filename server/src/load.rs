@@ -88,6 +88,7 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
                 right: Some(stereonav_proto::raw_mono8(&rendered.right)),
                 goal: None,
                 odom_pose: None,
+                forget_blind_zone: false,
             };
             let (rate, seconds) = (opts.rate_hz, opts.seconds);
             tasks.push(tokio::spawn(async move {

@@ -469,6 +469,12 @@ impl Engine {
             ));
         };
         check_size(&left, camera)?;
+        if frame.forget_blind_zone
+            && let Some(pose) = odom
+        {
+            let forgotten = pipeline.forget_blind_zone(pose);
+            tracing::info!(robot = %session.id, forgotten, "forgot the obstacles remembered in the camera's blind zone, as the robot asked");
+        }
         let out = pipeline
             .process_at(&left, &right, goal, odom)
             .map_err(|e| FrameError::Pipeline(e.to_string()))?;

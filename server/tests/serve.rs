@@ -106,6 +106,7 @@ fn frame(
         right: Some(stereonav_proto::raw_mono8(&r.right)),
         goal: Some(pb::Point2 { x: 3.2, y: -1.0 }),
         odom_pose: None,
+        forget_blind_zone: false,
     }
 }
 

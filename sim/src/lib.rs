@@ -78,6 +78,18 @@ pub struct BoxSpec {
     pub albedo: f64,
     #[serde(default = "default_textured")]
     pub textured: bool,
+    /// A phantom: the simulated camera renders the box in its first `visible_frames` frames
+    /// only, and the simulated base never collides with it (a passer-by, a reflection: an
+    /// obstacle the service saw that is not there). `None`: a real box.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visible_frames: Option<u32>,
+}
+
+impl BoxSpec {
+    /// Whether the box is a phantom (see [`Self::visible_frames`]).
+    pub fn is_phantom(&self) -> bool {
+        self.visible_frames.is_some()
+    }
 }
 
 /// A wall from one floor point to another (`[[walls]]`).
@@ -861,6 +873,7 @@ pub mod scenes {
                 base_z: 0.0,
                 albedo: 0.7,
                 textured: true,
+                visible_frames: None,
             },
             BoxSpec {
                 center: [2.4, -0.55],
@@ -869,6 +882,7 @@ pub mod scenes {
                 base_z: 0.0,
                 albedo: 0.6,
                 textured: true,
+                visible_frames: None,
             },
         ];
         s.walls = vec![WallSpec {
