@@ -53,10 +53,10 @@ impl FrameSource for SimCamera {
             .boxes
             .retain(|b| b.visible_frames.is_none_or(|n| frames < n));
         self.frames = self.frames.saturating_add(1);
-        let r = stereonav_sim::render(&self.scene)?;
+        let (left, right) = stereonav_sim::render_views(&self.scene)?;
         Ok(Some((
-            stereonav_proto::raw_mono8(&r.left),
-            stereonav_proto::raw_mono8(&r.right),
+            stereonav_proto::raw_mono8(&left),
+            stereonav_proto::raw_mono8(&right),
         )))
     }
 }

@@ -348,7 +348,7 @@ impl Pipeline {
         }
         let t_checks = Instant::now();
         let disparity = self.stereo.disparity_image();
-        let calibration = self.ground.estimate(disparity)?;
+        let calibration = self.ground.estimate_at(disparity, odom)?;
         let t2 = Instant::now();
         let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
         let mut timing = StageTiming {

@@ -322,6 +322,38 @@ impl Solid {
         Some((t_near, axis, p))
     }
 
+    /// The image rows (continuous, v) the solid can cover for a camera at `origin` with
+    /// camera-to-world rotation `rot`: the span of its projected corners, or every row when
+    /// a corner lies at or behind the camera's plane. Rows do not depend on the view of a
+    /// rectified pair.
+    fn rows_seen(&self, origin: [f64; 3], rot: &[[f64; 3]; 3], fy: f64, cy: f64) -> (f64, f64) {
+        /// Corners closer to the camera's plane than this, metres, make the span unbounded.
+        const NEAR_PLANE_M: f64 = 1e-3;
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                for sz in [-1.0, 1.0] {
+                    let l = [sx * self.half[0], sy * self.half[1], sz * self.half[2]];
+                    let d = [
+                        self.centre[0] + self.cos_yaw * l[0] - self.sin_yaw * l[1] - origin[0],
+                        self.centre[1] + self.sin_yaw * l[0] + self.cos_yaw * l[1] - origin[1],
+                        self.centre[2] + l[2] - origin[2],
+                    ];
+                    // Camera frame: rotᵀ · d (y down, z forward).
+                    let y = rot[0][1] * d[0] + rot[1][1] * d[1] + rot[2][1] * d[2];
+                    let z = rot[0][2] * d[0] + rot[1][2] * d[1] + rot[2][2] * d[2];
+                    if z <= NEAR_PLANE_M {
+                        return (f64::NEG_INFINITY, f64::INFINITY);
+                    }
+                    let v = fy * y / z + cy;
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+        }
+        (lo, hi)
+    }
+
     fn ground_box(&self, to_ground: &dyn Fn([f64; 3]) -> [f64; 3]) -> GroundBox {
         let mut min = [f64::INFINITY; 3];
         let mut max = [f64::NEG_INFINITY; 3];
@@ -620,12 +652,19 @@ impl Scene {
     /// Traces one ray: distance along the unit ray, what it hit and the brightness there.
     fn trace(&self, solids: &[Solid], o: [f64; 3], r: [f64; 3]) -> (f64, Surface, f64) {
         let mut best_t = f64::INFINITY;
-        let mut best = (Surface::Nothing, 0.0);
+        let mut nearest = None;
         for s in solids {
             if let Some((t, axis, p)) = s.hit(o, r)
                 && t < best_t
             {
                 best_t = t;
+                nearest = Some((s, axis, p));
+            }
+        }
+        // Shaded once, for the nearest solid only.
+        let best = match nearest {
+            None => (Surface::Nothing, 0.0),
+            Some((s, axis, p)) => {
                 let (a, b) = match axis {
                     0 => (p[1], p[2]),
                     1 => (p[0], p[2]),
@@ -647,9 +686,9 @@ impl Scene {
                     s.sin_yaw * nl[0] + s.cos_yaw * nl[1],
                     nl[2],
                 ];
-                best = (s.surface, s.albedo * tex * shade(n));
+                (s.surface, s.albedo * tex * shade(n))
             }
-        }
+        };
         if r[2] < -1e-12 {
             let t = -o[2] / r[2];
             if t < best_t {
@@ -739,11 +778,39 @@ const SUBSAMPLES: [(f64, f64); 4] = [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25
 
 /// Renders both views of `scene` with ground truth for the left one.
 pub fn render(scene: &Scene) -> Result<Rendered, SimError> {
+    render_with(scene, true)
+}
+
+/// Renders both views of `scene`, without the ground truth (what a simulated camera
+/// needs: about a tenth less work).
+pub fn render_views(scene: &Scene) -> Result<(GrayImage, GrayImage), SimError> {
+    let r = render_with(scene, false)?;
+    Ok((r.left, r.right))
+}
+
+fn render_with(scene: &Scene, truth: bool) -> Result<Rendered, SimError> {
     use rayon::prelude::*;
     let cam = scene.camera_model()?;
     let (w, h) = (cam.width as usize, cam.height as usize);
-    let solids = scene.solids();
+    let all_solids = scene.solids();
     let (origin, rot) = scene.camera_pose();
+    // Each row traces only the solids that can cover it (a ray of row v, sub-sampled
+    // within ±0.25 px, meets only solids whose projection spans v).
+    let spans: Vec<(f64, f64)> = all_solids
+        .iter()
+        .map(|s| s.rows_seen(origin, &rot, cam.fy, cam.cy))
+        .collect();
+    let row_solids: Vec<Vec<Solid>> = (0..h)
+        .map(|v| {
+            let v = v as f64;
+            all_solids
+                .iter()
+                .zip(&spans)
+                .filter(|(_, (lo, hi))| v + 0.5 >= *lo && v - 0.5 <= *hi)
+                .map(|(s, _)| *s)
+                .collect()
+        })
+        .collect();
     let baseline = [
         rot[0][0] * cam.baseline_m,
         rot[1][0] * cam.baseline_m,
@@ -771,7 +838,7 @@ pub fn render(scene: &Scene) -> Result<Rendered, SimError> {
                 let mut acc = 0.0;
                 for (du, dv) in SUBSAMPLES {
                     let (r, _) = ray(u as f64 + du, v as f64 + dv);
-                    acc += scene.trace(&solids, o, r).2;
+                    acc += scene.trace(&row_solids[v], o, r).2;
                 }
                 let key = scene.seed ^ (view << 60) ^ ((v * w + u) as u64);
                 let value = acc / SUBSAMPLES.len() as f64 * 255.0 + scene.noise * noise_sample(key);
@@ -782,8 +849,11 @@ pub fn render(scene: &Scene) -> Result<Rendered, SimError> {
     };
     let left = render_view(origin, 1);
     let right = render_view(right_origin, 2);
-    let mut disparity = vec![-1.0f32; w * h];
-    let mut labels = vec![label::NOTHING; w * h];
+    let (mut disparity, mut labels) = if truth {
+        (vec![-1.0f32; w * h], vec![label::NOTHING; w * h])
+    } else {
+        (Vec::new(), Vec::new())
+    };
     disparity
         .par_chunks_mut(w)
         .zip(labels.par_chunks_mut(w))
@@ -791,7 +861,7 @@ pub fn render(scene: &Scene) -> Result<Rendered, SimError> {
         .for_each(|(v, (drow, lrow))| {
             for u in 0..w {
                 let (r, norm) = ray(u as f64, v as f64);
-                let (t, surface, _) = scene.trace(&solids, origin, r);
+                let (t, surface, _) = scene.trace(&row_solids[v], origin, r);
                 if surface == Surface::Nothing || !t.is_finite() {
                     continue;
                 }

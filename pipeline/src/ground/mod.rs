@@ -13,12 +13,16 @@
 //! never becomes the reference; without any reference it is used for its frame only, with
 //! a warning.
 //!
-//! **Sanity check** (paper 2.2.2): a strong estimate that jumps from the reference (the last
-//! accepted estimate, else the nominal mount of camera.json) by more than the limits is
-//! rejected for its frame. Strong estimates that keep disagreeing — `override_frames`
-//! frames in a row that agree with each other — replace the reference (for the nominal
-//! mount with a `nominal_mount_disagrees` warning naming both); one frame with
-//! overwhelming support replaces a nominal mount at once (a single pair can say so).
+//! **Sanity check** (paper 2.2.2): a strong estimate that jumps by more than the limits from
+//! the reference (the last accepted estimate, else the nominal mount of camera.json) or
+//! from the anchor (the nominal mount, else the first accepted estimate) is rejected for
+//! its frame: small steps cannot walk the reference away. Strong estimates that keep
+//! disagreeing — `override_frames` frames in a row that agree with the first of them and,
+//! with odometry, come from views `override_turn_deg` or `override_travel_m` apart —
+//! replace the reference and the anchor (for the nominal mount with a
+//! `nominal_mount_disagrees` warning naming both): the floor is the same plane from every
+//! view, a wall that fills the view is not. Without odometry one frame with overwhelming
+//! support replaces a nominal mount at once (a single pair can say so).
 //!
 //! **Learned mode** (paper 2.2.1, "direct learning"): a per-row floor-disparity profile is
 //! learned from the row histograms of frames, for floors that are not planar.
@@ -27,7 +31,7 @@ mod histogram;
 mod search;
 
 use crate::camera::{CameraModel, Mount};
-use crate::geometry::{FloorDisparityPlane, GroundFrame, mount_from_plane};
+use crate::geometry::{FloorDisparityPlane, GroundFrame, Pose2, mount_from_plane};
 use crate::stereo::DisparityImage;
 use histogram::HistogramFloor;
 use search::FloorSearch;
@@ -122,8 +126,27 @@ pub struct GroundConfig {
     /// replace a reference they all disagree with.
     pub override_frames: u32,
     /// A strong estimate with this many times the strong support (pixels and rows, and
-    /// twice the spread, at most 1.0) replaces a disagreeing nominal mount in one frame.
+    /// twice the spread, at most 1.0) replaces a disagreeing nominal mount in one frame;
+    /// only for frames without odometry (a lone pair has no next frame to agree with).
     pub single_frame_override: f64,
+    /// With odometry, the disagreeing frames of an override must also have been taken
+    /// from views this far apart in heading, degrees, or [`Self::override_travel_m`]
+    /// apart in position: the floor is the same plane from everywhere, a wall filling the
+    /// view looks the same only from one place (seen: a robot facing a wall 0.45 m away
+    /// replaced a 20° mount by 55° on three frames of the wall).
+    pub override_turn_deg: f64,
+    /// See [`Self::override_turn_deg`], metres.
+    pub override_travel_m: f64,
+    /// A strong estimate further than this from the anchored mount (the nominal one, else
+    /// the first accepted) in pitch, degrees, is a disagreement (only an override replaces
+    /// the reference with it), even within the jump limits of the last accepted one: a
+    /// rigid mount moves by a degree or two on a bump, and a walk of small steps is how a
+    /// wall near the camera drags the estimate off.
+    pub anchor_max_pitch_deg: f64,
+    /// See [`Self::anchor_max_pitch_deg`], metres of height.
+    pub anchor_max_height_m: f64,
+    /// See [`Self::anchor_max_pitch_deg`], degrees of roll.
+    pub anchor_max_roll_deg: f64,
 }
 
 impl Default for GroundConfig {
@@ -156,6 +179,11 @@ impl Default for GroundConfig {
             strong_max_below_fraction: 0.10,
             override_frames: 3,
             single_frame_override: 3.0,
+            override_turn_deg: 25.0,
+            override_travel_m: 0.3,
+            anchor_max_pitch_deg: 4.0,
+            anchor_max_height_m: 0.05,
+            anchor_max_roll_deg: 4.0,
         }
     }
 }
@@ -201,6 +229,14 @@ pub enum RejectReason {
     },
     /// The estimate is weak: `why` names the first figure short of a strong verdict.
     Weak { why: String },
+    /// The estimate lies too far from the anchored mount (the nominal one, else the first
+    /// accepted), though within the jump limits of the last.
+    Drift {
+        what: &'static str,
+        change: f64,
+        limit: f64,
+        unit: &'static str,
+    },
 }
 
 impl std::fmt::Display for RejectReason {
@@ -220,6 +256,15 @@ impl std::fmt::Display for RejectReason {
                 "{what} changed by {change:.3} {unit} from the reference, limit {limit:.3} {unit}"
             ),
             RejectReason::Weak { why } => write!(f, "weak estimate: {why}"),
+            RejectReason::Drift {
+                what,
+                change,
+                limit,
+                unit,
+            } => write!(
+                f,
+                "{what} is {change:.3} {unit} from the anchored mount (the nominal one, else the first accepted), limit {limit:.3} {unit}"
+            ),
         }
     }
 }
@@ -279,11 +324,58 @@ pub struct GroundCalibrator {
     camera: CameraModel,
     nominal: Option<Mount>,
     last_accepted: Option<Mount>,
-    /// Strong estimates in a row that disagree with the reference: the latest, and how many.
-    disagreeing: Option<(Mount, u32)>,
+    /// The mount the reference may not drift away from in small steps: the nominal one,
+    /// else the first accepted, until an override replaces it.
+    anchor: Option<Mount>,
+    /// Strong estimates in a row that disagree with the reference.
+    disagreeing: Option<Disagreement>,
+    /// This frame's odometry pose, when the caller gave one.
+    pose: Option<Pose2>,
     histogram: HistogramFloor,
     search: FloorSearch,
     learned: Vec<f32>,
+}
+
+/// A run of strong estimates that disagree with the reference and agree with the first of
+/// them, and how far apart the views they came from lie.
+#[derive(Debug, Clone, Copy)]
+struct Disagreement {
+    first: Mount,
+    seen: u32,
+    first_pose: Option<Pose2>,
+    /// Largest heading change (radians) and distance (metres) from the first view.
+    turned_rad: f64,
+    travelled_m: f64,
+}
+
+impl Disagreement {
+    fn new(first: Mount, pose: Option<Pose2>) -> Self {
+        Self {
+            first,
+            seen: 1,
+            first_pose: pose,
+            turned_rad: 0.0,
+            travelled_m: 0.0,
+        }
+    }
+
+    /// Counts one more agreeing frame, taken at `pose`.
+    fn add(&mut self, pose: Option<Pose2>) {
+        self.seen += 1;
+        if let (Some(a), Some(b)) = (self.first_pose, pose) {
+            let turn = (b.theta - a.theta + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            self.turned_rad = self.turned_rad.max(turn.abs());
+            self.travelled_m = self.travelled_m.max((b.x - a.x).hypot(b.y - a.y));
+        }
+    }
+
+    /// Whether the views differ enough (always, for frames without odometry).
+    fn views_differ(&self, config: &GroundConfig) -> bool {
+        self.first_pose.is_none()
+            || self.turned_rad >= config.override_turn_deg.to_radians()
+            || self.travelled_m >= config.override_travel_m
+    }
 }
 
 /// The floor as the pipeline sees it for one frame.
@@ -330,35 +422,58 @@ fn plausible_plane(config: &GroundConfig, n: &nalgebra::Vector3<f64>, h: f64) ->
 
 /// The first sanity limit `m` breaks against `reference`.
 fn jump(config: &GroundConfig, reference: &Mount, m: &Mount) -> Option<RejectReason> {
-    let checks = [
+    let limits = [
+        config.max_pitch_jump_deg,
+        config.max_height_jump_m,
+        config.max_roll_jump_deg,
+    ];
+    beyond(reference, m, limits).map(|(what, change, limit, unit)| RejectReason::Jump {
+        what,
+        change,
+        limit,
+        unit,
+    })
+}
+
+/// The first anchor limit `m` breaks against `anchor`.
+fn drift(config: &GroundConfig, anchor: &Mount, m: &Mount) -> Option<RejectReason> {
+    let limits = [
+        config.anchor_max_pitch_deg,
+        config.anchor_max_height_m,
+        config.anchor_max_roll_deg,
+    ];
+    beyond(anchor, m, limits).map(|(what, change, limit, unit)| RejectReason::Drift {
+        what,
+        change,
+        limit,
+        unit,
+    })
+}
+
+/// The first of pitch, height, roll (limits in degrees, metres, degrees) in which `m`
+/// differs from `reference` by more than its limit: name, change, limit, unit.
+fn beyond(
+    reference: &Mount,
+    m: &Mount,
+    [pitch_deg, height_m, roll_deg]: [f64; 3],
+) -> Option<(&'static str, f64, f64, &'static str)> {
+    [
         (
             "pitch",
             (m.pitch_rad - reference.pitch_rad).to_degrees().abs(),
-            config.max_pitch_jump_deg,
+            pitch_deg,
             "deg",
         ),
-        (
-            "height",
-            (m.height_m - reference.height_m).abs(),
-            config.max_height_jump_m,
-            "m",
-        ),
+        ("height", (m.height_m - reference.height_m).abs(), height_m, "m"),
         (
             "roll",
             (m.roll_rad - reference.roll_rad).to_degrees().abs(),
-            config.max_roll_jump_deg,
+            roll_deg,
             "deg",
         ),
-    ];
-    checks
-        .into_iter()
-        .find(|&(_, change, limit, _)| change > limit)
-        .map(|(what, change, limit, unit)| RejectReason::Jump {
-            what,
-            change,
-            limit,
-            unit,
-        })
+    ]
+    .into_iter()
+    .find(|&(_, change, limit, _)| change > limit)
 }
 
 impl GroundConfig {
@@ -437,6 +552,17 @@ impl GroundConfig {
                 c.single_frame_override,
                 "at least 1",
             ));
+        }
+        for (field, v) in [
+            ("override_turn_deg", c.override_turn_deg),
+            ("override_travel_m", c.override_travel_m),
+            ("anchor_max_pitch_deg", c.anchor_max_pitch_deg),
+            ("anchor_max_height_m", c.anchor_max_height_m),
+            ("anchor_max_roll_deg", c.anchor_max_roll_deg),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(config_error(field, v, "a non-negative number"));
+            }
         }
         if c.override_frames == 0 || c.search_iterations == 0 {
             return Err(config_error(
@@ -536,7 +662,9 @@ impl GroundCalibrator {
         Ok(Self {
             nominal: camera.mount,
             last_accepted: None,
+            anchor: camera.mount,
             disagreeing: None,
+            pose: None,
             histogram: HistogramFloor::new(&config, camera),
             search: FloorSearch::new(&config, camera),
             learned: vec![-1.0; camera.height as usize],
@@ -558,12 +686,25 @@ impl GroundCalibrator {
     /// Forgets the estimates and returns to the nominal mount.
     pub fn reset(&mut self) {
         self.last_accepted = None;
+        self.anchor = self.nominal;
         self.disagreeing = None;
         self.learned.fill(-1.0);
     }
 
     /// Estimates the mount from this frame's disparity and updates the state.
     pub fn estimate(&mut self, disparity: &DisparityImage) -> Result<GroundEstimate, GroundError> {
+        self.estimate_at(disparity, None)
+    }
+
+    /// Like [`Self::estimate`], for a frame taken at the odometry pose `pose`: an override
+    /// of the reference then also needs views that differ (see
+    /// [`GroundConfig::override_turn_deg`]), and no single frame overrides a nominal mount.
+    pub fn estimate_at(
+        &mut self,
+        disparity: &DisparityImage,
+        pose: Option<Pose2>,
+    ) -> Result<GroundEstimate, GroundError> {
+        self.pose = pose.filter(|p| p.is_finite());
         if disparity.width() != self.camera.width || disparity.height() != self.camera.height {
             return Err(GroundError::Size {
                 width: disparity.width(),
@@ -644,18 +785,27 @@ impl GroundCalibrator {
             self.accept(measured, out);
             return;
         };
-        let Some(reason) = jump(&self.config, &reference, &measured) else {
+        // Against the reference and the anchor: small steps, each within the limits of the
+        // last, must not walk the reference away (seen: 21.6° → 24.2° → 34.2° … 49° on
+        // frames of a wall, true 20°).
+        let reason = jump(&self.config, &reference, &measured)
+            .or_else(|| self.anchor.and_then(|a| drift(&self.config, &a, &measured)));
+        let Some(reason) = reason else {
             self.accept(measured, out);
             return;
         };
-        let seen = match self.disagreeing {
-            Some((last, n)) if jump(&self.config, &last, &measured).is_none() => n + 1,
-            _ => 1,
+        let run = match self.disagreeing.as_mut() {
+            Some(run) if jump(&self.config, &run.first, &measured).is_none() => {
+                run.add(self.pose);
+                *run
+            }
+            _ => Disagreement::new(measured, self.pose),
         };
-        self.disagreeing = Some((measured, seen));
-        let needed = self.config.override_frames;
+        self.disagreeing = Some(run);
+        let (seen, needed) = (run.seen, self.config.override_frames);
         let nominal_only = self.last_accepted.is_none();
-        let replace = seen >= needed || (nominal_only && self.config.overwhelming(support, pixels));
+        let replace = (seen >= needed && run.views_differ(&self.config))
+            || (nominal_only && self.pose.is_none() && self.config.overwhelming(support, pixels));
         out.notice = Some(if nominal_only {
             CalibrationNotice::NominalDisagrees {
                 nominal: reference,
@@ -672,6 +822,7 @@ impl GroundCalibrator {
         });
         if replace {
             self.accept(measured, out);
+            self.anchor = Some(measured);
         } else {
             if !nominal_only {
                 // Not replaced yet: a jump, reported as such.
@@ -683,6 +834,7 @@ impl GroundCalibrator {
 
     fn accept(&mut self, measured: Mount, out: &mut GroundEstimate) {
         self.last_accepted = Some(measured);
+        self.anchor.get_or_insert(measured);
         self.disagreeing = None;
         out.mount = Some(measured);
         out.rejected = None;
