@@ -4,8 +4,8 @@
 use std::time::{Duration, Instant};
 use stereonav_agent::agent::Outcome;
 use stereonav_e2e::{
-    ONE_AT_A_TIME, TestResult, drive, free_port, min_clearance, min_drop_margin, options, scene,
-    serve,
+    ONE_AT_A_TIME, TestError, TestResult, drive, free_port, min_clearance, min_drop_margin,
+    options, scene, serve,
 };
 
 /// The Scout's radius, metres.
@@ -239,5 +239,119 @@ async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
         "still moving at the end: {xs:?}"
     );
     std::fs::remove_dir_all(&dir)?;
+    Ok(())
+}
+
+/// The side (sign of y) each planned path passes `x` on, in order, for paths that reach it.
+fn sides_at(traj: &stereonav_agent::agent::Trajectory, x: f64) -> Vec<f64> {
+    traj.paths
+        .iter()
+        .filter_map(|path| {
+            path.windows(2).find_map(|s| {
+                let ([x0, y0], [x1, y1]) = (s[0], s[1]);
+                ((x0 - x) * (x1 - x) <= 0.0 && (x1 - x0).abs() > 1e-9)
+                    .then(|| (y0 + (y1 - y0) * (x - x0) / (x1 - x0)).signum())
+            })
+        })
+        .collect()
+}
+
+/// Runs `name` to `goal` on a fresh service and checks it arrived without touching
+/// anything; returns the record and the footprint's smallest true clearance.
+async fn arrives(
+    name: &str,
+    goal: [f64; 2],
+    max_s: u64,
+) -> Result<(stereonav_agent::agent::Trajectory, f64), TestError> {
+    let (grpc, http) = (free_port()?, free_port()?);
+    let _svc = serve(grpc, http, &[])?;
+    let s = scene(name)?;
+    let mut opts = options(name, goal);
+    opts.capture_hz = 5.0;
+    opts.max_duration = Duration::from_secs(max_s);
+    let traj = drive(&s, &opts, grpc).await?;
+    assert_eq!(
+        traj.outcome,
+        Some(Outcome::Reached),
+        "{name}: stops {:?}, recoveries {:?}",
+        traj.stops,
+        traj.recoveries
+    );
+    let clearance = min_clearance(&traj, &s, RADIUS_M);
+    assert!(clearance > 0.0, "{name}: touched ({clearance:.3} m)");
+    Ok((traj, clearance))
+}
+
+/// Issue 13, 1: a 0.65 m doorway (12 cm each side of the 0.41 m robot) between two closed
+/// rooms is passed at the defaults.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn passes_a_doorway_of_0_65_m() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (traj, clearance) = arrives("doorway.toml", [3.0, 0.0], 90).await?;
+    let end = traj.poses.last().copied().unwrap_or_default();
+    assert!(end[1] > 1.7, "did not go through: {end:?}");
+    assert!(clearance > 0.03, "clearance {clearance:.3} m");
+    Ok(())
+}
+
+/// Issue 13, 2: facing a wall half a metre away at the start does not walk the calibration
+/// away: every result's mount stays near the true one (20°, 0.45 m).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_wall_in_view_does_not_walk_the_calibration_away() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (traj, _) = arrives("wall-facing.toml", [-2.4, 0.6], 90).await?;
+    let worst = traj
+        .results
+        .iter()
+        .filter_map(|r| r.mount)
+        .map(|[pitch, height, _]| ((pitch - 20.0).abs(), (height - 0.45).abs()))
+        .fold((0.0_f64, 0.0_f64), |a, b| (a.0.max(b.0), a.1.max(b.1)));
+    assert!(
+        worst.0 < 4.5 && worst.1 < 0.055,
+        "mount off by {:.2}° / {:.3} m",
+        worst.0,
+        worst.1
+    );
+    Ok(())
+}
+
+/// Issue 13, 3: an obstacle seen only where the camera cannot look again (at the robot's
+/// feet) and gone since does not hold the robot for good: it turns to look all round, asks
+/// the service to forget its blind zone, and goes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_phantom_at_its_feet_does_not_hold_it() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (traj, _) = arrives("phantom-pocket.toml", [3.0, 0.0], 110).await?;
+    let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
+    assert!(
+        taken.contains(&"turn_to_look") && taken.contains(&"forget_blind_zone"),
+        "{taken:?}"
+    );
+    Ok(())
+}
+
+/// Issue 13, 4: with two routes of the same cost round a box, the robot keeps to the one
+/// it took.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keeps_to_one_route_round_a_box() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (traj, _) = arrives("clutter.toml", [3.8, 0.0], 90).await?;
+    let sides = sides_at(&traj, 1.7);
+    let flips = sides.windows(2).filter(|s| s[0] != s[1]).count();
+    assert!(
+        flips <= 2,
+        "{flips} flips of side over {} paths",
+        sides.len()
+    );
+    Ok(())
+}
+
+/// Issue 13, 5: the true clearance at box corners the camera never sees from behind stays
+/// near the planned one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn keeps_its_clearance_round_box_corners() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    let (_, clearance) = arrives("box-corners.toml", [3.5, 0.0], 90).await?;
+    assert!(clearance > 0.1, "clearance {clearance:.3} m");
     Ok(())
 }

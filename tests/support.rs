@@ -137,6 +137,7 @@ pub fn min_clearance(traj: &Trajectory, scene: &stereonav_sim::Scene, radius: f6
     let rects = scene
         .boxes
         .iter()
+        .filter(|b| !b.is_phantom())
         .map(|b| (b.center, [b.size[0], b.size[1]], b.yaw_deg))
         .chain(scene.walls.iter().map(|w| {
             let (dx, dy) = (w.to[0] - w.from[0], w.to[1] - w.from[1]);

@@ -62,6 +62,10 @@ pub struct ResultLog {
     pub sequence: u64,
     pub latency_ms: f64,
     pub path_status: String,
+    /// The mount the service used for the frame: `[pitch_deg, height_m, roll_deg]`.
+    pub mount: Option<[f64; 3]>,
+    /// Whether the service trusted the frame's path.
+    pub trusted: bool,
 }
 
 /// The run's record (TRAJ.json).
@@ -247,6 +251,12 @@ pub async fn run(
                                         .unwrap_or(pb::PathStatus::Unspecified)
                                 )
                             }),
+                            mount: r
+                                .calibration
+                                .as_ref()
+                                .filter(|c| c.has_mount)
+                                .map(|c| [c.pitch_deg, c.height_m, c.roll_deg]),
+                            trusted: r.path.as_ref().is_some_and(|p| p.trusted),
                         });
                         last_result = Some(arrived);
                         latest_map = r.map.take().map(|m| (m, pose));

@@ -464,7 +464,12 @@ fn beyond(
             pitch_deg,
             "deg",
         ),
-        ("height", (m.height_m - reference.height_m).abs(), height_m, "m"),
+        (
+            "height",
+            (m.height_m - reference.height_m).abs(),
+            height_m,
+            "m",
+        ),
         (
             "roll",
             (m.roll_rad - reference.roll_rad).to_degrees().abs(),
