@@ -315,18 +315,24 @@ async fn a_wall_in_view_does_not_walk_the_calibration_away() -> TestResult {
     Ok(())
 }
 
-/// Issue 13, 3: an obstacle seen only where the camera cannot look again (at the robot's
-/// feet) and gone since does not hold the robot for good: it turns to look all round, asks
-/// the service to forget its blind zone, and goes.
+/// Issue 13, 3: an obstacle seen at the robot's feet and gone since, with the pocket
+/// closed behind it, does not hold the robot for good: stopped for the obstacle ahead
+/// without a path, it turns to look (and, if that is not enough, asks the service to forget
+/// its blind zone: `client::agent`'s unit test) and goes. Before, it stopped facing the
+/// phantom until the time limit.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_phantom_at_its_feet_does_not_hold_it() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let (traj, _) = arrives("phantom-pocket.toml", [3.0, 0.0], 110).await?;
-    let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
     assert!(
-        taken.contains(&"turn_to_look") && taken.contains(&"forget_blind_zone"),
-        "{taken:?}"
+        traj.stops
+            .iter()
+            .any(|s| s.1 == "obstacle inside the stopping distance"),
+        "{:?}",
+        traj.stops
     );
+    let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
+    assert!(taken.contains(&"turn_to_look"), "{taken:?}");
     Ok(())
 }
 

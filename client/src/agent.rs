@@ -199,6 +199,7 @@ pub async fn run(
     let mut looked_rad = 0.0_f64;
     let mut look_heading: Option<f64> = None;
     let mut forget_pending = false;
+    let mut look_side: Option<f64> = None;
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
@@ -392,6 +393,7 @@ pub async fn run(
         } else {
             no_path_since = None;
             looked_rad = 0.0;
+            look_side = None;
         }
         let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
         // Recovery applies to a robot stopped without a path for a while, for want of a
@@ -434,12 +436,17 @@ pub async fn run(
                     // A path the service does not trust is no path: new views may give it
                     // back its floor.
                     _ if recovering => {
-                        let side = opts.goal.map_or(1.0, |g| {
-                            if odom.inverse_apply(g)[1] < 0.0 {
-                                -1.0
-                            } else {
-                                1.0
-                            }
+                        // Towards the goal's side, chosen once per look-around: a goal
+                        // straight ahead would otherwise flip the side at every tick and
+                        // the robot would shake in place (seen in a cluttered room).
+                        let side = *look_side.get_or_insert_with(|| {
+                            opts.goal.map_or(1.0, |g| {
+                                if odom.inverse_apply(g)[1] < 0.0 {
+                                    -1.0
+                                } else {
+                                    1.0
+                                }
+                            })
                         });
                         let ang = side * RECOVERY_TURN_RAD_S;
                         base.command(0.0, ang);
@@ -507,14 +514,32 @@ mod tests {
     use stereonav_pipeline::camera::CameraModel;
     use tokio::sync::mpsc;
 
-    /// A service that answers every frame "goal blocked", the even ones `late`.
+    /// A service that answers every frame "goal blocked", the even ones `late`; with
+    /// `wall_ahead`, its map has an obstacle 0.25 m ahead of the robot's pose at capture.
     struct GoalBlocked {
         late: Duration,
+        wall_ahead: bool,
+    }
+
+    /// A 1 m square map (5 cm cells, the robot at its centre) with a row of occupied cells
+    /// across x = 0.25 m.
+    fn wall_ahead_map() -> pb::OccupancyGrid {
+        let mut data = vec![0u8; 20 * 20];
+        for r in 0..20 {
+            data[r * 20 + 15] = 100;
+        }
+        pb::OccupancyGrid {
+            resolution_m: 0.05,
+            origin_m: Some(pb::Point2 { x: -0.5, y: -0.5 }),
+            width: 20,
+            height: 20,
+            data,
+        }
     }
 
     impl Transport for GoalBlocked {
         fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
-            let late = self.late;
+            let (late, wall_ahead) = (self.late, self.wall_ahead);
             Box::pin(async move {
                 let (frames, mut incoming) = mpsc::channel::<pb::StereoFrame>(1);
                 let (answers, results) = mpsc::channel(4);
@@ -530,6 +555,7 @@ mod tests {
                                 trusted: true,
                                 ..Default::default()
                             }),
+                            map: wall_ahead.then(wall_ahead_map),
                             ..Default::default()
                         };
                         if answers.send(Ok(r)).await.is_err() {
@@ -587,6 +613,7 @@ mod tests {
         };
         let service = GoalBlocked {
             late: Duration::from_millis(400),
+            wall_ahead: false,
         };
         let (_stop, stop_rx) = tokio::sync::watch::channel(false);
         let traj = run(&opts, &mut base, &mut source, &service, stop_rx).await;
@@ -613,6 +640,58 @@ mod tests {
             first > NO_PATH_RECOVERY.as_secs_f64(),
             "turned at {first} s"
         );
+        Ok(())
+    }
+
+    /// Issue 13: an obstacle inside the stopping distance (one the robot may no longer see)
+    /// and no path do not hold the robot for good: after the usual wait it turns in place
+    /// one way, all round, and then asks the service to forget its blind zone.
+    #[tokio::test]
+    async fn blocked_ahead_without_a_path_it_looks_all_round_then_asks_to_forget()
+    -> anyhow::Result<()> {
+        let scene = stereonav_sim::scenes::empty_floor();
+        let mut base = SimScout::new(&scene, ScoutLimits::default());
+        let mut source = Blank(CameraModel {
+            width: 32,
+            height: 24,
+            fx: 30.0,
+            fy: 30.0,
+            cx: 15.5,
+            cy: 11.5,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: None,
+            mount: None,
+        });
+        // A full turn at 0.3 rad/s takes 21 s of simulated time (20 Hz ticks, lock step).
+        let opts = AgentOptions {
+            goal: Some([3.0, 0.1]),
+            capture_hz: 5.0,
+            result_timeout: Duration::from_millis(400),
+            max_duration: NO_PATH_RECOVERY + Duration::from_secs(30),
+            ..Default::default()
+        };
+        let service = GoalBlocked {
+            late: Duration::ZERO,
+            wall_ahead: true,
+        };
+        let (_stop, stop_rx) = tokio::sync::watch::channel(false);
+        let traj = run(&opts, &mut base, &mut source, &service, stop_rx).await;
+        assert!(
+            traj.stops
+                .iter()
+                .any(|s| s.1 == "obstacle inside the stopping distance"),
+            "{:?}",
+            traj.stops
+        );
+        let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
+        assert_eq!(taken.first(), Some(&TURN_TO_LOOK), "{taken:?}");
+        assert!(taken.contains(&FORGET_BLIND_ZONE), "{taken:?}");
+        // Always the same way (the goal is to the left), never forwards.
+        let turns: Vec<&[f64; 3]> = traj.commands.iter().filter(|c| c[2] != 0.0).collect();
+        assert!(turns.iter().all(|c| c[2] > 0.0 && c[1] == 0.0), "{turns:?}");
+        // The request went out on a frame.
+        assert!(traj.captures.iter().any(|c| c.forget_blind_zone));
         Ok(())
     }
 }

@@ -570,6 +570,33 @@ mod tests {
         Ok(())
     }
 
+    /// The blind zone of the test camera at 20° and 0.45 m: the bottom row looks 48° down
+    /// (20° + atan(120.5 / 225)), and meets the floor 0.405 m ahead.
+    #[test]
+    fn forgets_the_blind_zone_but_not_what_the_frame_sees() -> Result<(), MapError> {
+        let mount = crate::camera::Mount::from_degrees(20.0, 0.45, 0.0);
+        let blind = blind_zone_radius_m(&camera(), &mount);
+        assert!((blind - 0.405).abs() < 0.005, "{blind}");
+        let mut m = LocalMap::new(LocalMapConfig::default(), &MapConfig::default(), &camera())?;
+        let pose = Pose2::default();
+        let (feet, beside, far) = ([0.275, 0.025], [0.025, 0.325], [1.025, 0.025]);
+        for _ in 0..2 {
+            m.integrate(
+                pose,
+                &frame_with(&[(feet, OCCUPIED), (beside, OCCUPIED), (far, OCCUPIED)])?,
+            );
+        }
+        // The latest frame sees only the cell beside the robot (and the far one).
+        m.integrate(pose, &frame_with(&[(beside, OCCUPIED), (far, OCCUPIED)])?);
+        assert_eq!(at(m.view(pose), feet), Some(OCCUPIED));
+        assert_eq!(m.forget_within(pose, blind + 0.1), 1);
+        let v = m.view(pose);
+        assert_eq!(at(v, feet), Some(UNKNOWN));
+        assert_eq!(at(v, beside), Some(OCCUPIED));
+        assert_eq!(at(v, far), Some(OCCUPIED));
+        Ok(())
+    }
+
     #[test]
     fn recentres_keeping_cells_and_clears_on_a_jump() -> Result<(), MapError> {
         let cfg = LocalMapConfig {

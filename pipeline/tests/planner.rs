@@ -416,3 +416,49 @@ fn long_corridor_does_not_underflow() -> TestResult {
     );
     Ok(())
 }
+
+/// Route commitment: the route the robot is on is kept against a new plan of about the
+/// same length (the mirror route round a box), and given up for one clearly shorter or
+/// when it is blocked.
+#[test]
+fn keeps_the_route_it_is_on_unless_another_is_clearly_better() -> TestResult {
+    let mut g = OccupancyGrid::filled(RES, [0.0, -1.0], 40, 40, FREE)?;
+    // A box across y −0.1 … 0.15 m at x 0.9 … 1.1 m (cells 18..22).
+    for c in 18..22 {
+        for r in 18..23 {
+            g.set(c, r, OCCUPIED);
+        }
+    }
+    let (start, goal) = ([0.3, 0.025], [1.7, 0.025]);
+    let mut p = Planner::new(PlannerConfig::default())?;
+    let plan = p.plan(&g, start, goal)?;
+    assert_eq!(plan.status, PlanStatus::Found);
+    let side = plan
+        .waypoints_m
+        .iter()
+        .map(|w| w[1] - 0.025)
+        .sum::<f64>()
+        .signum();
+    // The same route mirrored to the other side of the box: about as long, kept.
+    let mirrored: Vec<[f64; 2]> = plan
+        .waypoints_m
+        .iter()
+        .map(|w| [w[0], 0.05 - w[1]])
+        .collect();
+    let kept = p
+        .committed_route(&g, start, &mirrored, &plan)
+        .ok_or("the mirrored route is kept")?;
+    let kept_side = kept.iter().map(|w| w[1] - 0.025).sum::<f64>().signum();
+    assert_eq!(kept_side, -side, "{kept:?}");
+    assert_eq!(kept.last(), Some(&goal));
+    // A wide detour (0.9 m out) is clearly longer: the new plan is taken.
+    let detour = vec![start, [0.6, 0.9], [1.4, 0.9], goal];
+    assert!(p.committed_route(&g, start, &detour, &plan).is_none());
+    // Straight through the box: blocked, given up.
+    let through = vec![start, goal];
+    assert!(p.committed_route(&g, start, &through, &plan).is_none());
+    // A route to another goal is not this plan's.
+    let elsewhere = vec![start, [0.6, 0.9]];
+    assert!(p.committed_route(&g, start, &elsewhere, &plan).is_none());
+    Ok(())
+}

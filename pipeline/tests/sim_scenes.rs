@@ -153,6 +153,51 @@ fn a_jump_from_the_reference_is_rejected_until_strong_frames_agree_on_it() -> Te
     Ok(())
 }
 
+/// Issue 13: strong estimates each within the jump limit of the last do not walk the
+/// reference away from the nominal mount (the anchor), and with odometry three agreeing
+/// frames replace it only when they come from views that differ (a wall filling the view
+/// looks the same only from one place; the floor from everywhere).
+#[test]
+fn small_steps_do_not_walk_the_reference_and_an_override_needs_other_views() -> TestResult {
+    use stereonav_pipeline::geometry::Pose2;
+    let level = scenes::empty_floor();
+    let mut p = Pipeline::new(&level.camera_model()?, &PipelineConfig::default())?;
+    let at = |theta_deg: f64| Pose2 {
+        x: 0.0,
+        y: 0.0,
+        theta: f64::to_radians(theta_deg),
+    };
+    let mut frame =
+        |pitch_deg: f64, pose: Pose2| -> Result<FrameReport, Box<dyn std::error::Error>> {
+            let r = render(&with_mount(&level, pitch_deg, 0.45, 0.0))?;
+            Ok(p.process_at(&r.left, &r.right, None, Some(pose))?.report())
+        };
+    // 3° off the nominal 20°: a bump, accepted.
+    let first = frame(23.0, at(0.0))?;
+    assert!(first.calibration.accepted, "{:?}", first.calibration.reason);
+    // 3° further each (within the 10° jump limit of the last), but beyond 4° of the anchor:
+    // rejected, the reference stays where it was.
+    for pitch in [26.0, 29.0, 29.0] {
+        let r = frame(pitch, at(0.0))?;
+        let c = &r.calibration;
+        assert!(!c.accepted, "{pitch}° accepted");
+        let in_use = c.pitch_deg.unwrap_or(f64::NAN);
+        assert!((in_use - 23.0).abs() < 0.5, "in use {in_use}°");
+        let reason = c.reason.clone().unwrap_or_default();
+        assert!(reason.contains("anchored mount"), "{reason}");
+    }
+    // Three agreeing frames, but from one view: still not replaced. From a view turned 30°,
+    // the same floor replaces the reference.
+    let turned = frame(29.0, at(30.0))?;
+    assert_mount(&turned, &with_mount(&level, 29.0, 0.45, 0.0).mount);
+    assert!(
+        warning_kinds(&turned).contains(&"calibration_replaced".to_owned()),
+        "{:?}",
+        turned.warnings
+    );
+    Ok(())
+}
+
 #[test]
 fn a_nominal_mount_10_to_15_degrees_off_is_replaced_with_a_warning() -> TestResult {
     for (nominal, seed) in [
