@@ -307,7 +307,7 @@ async fn a_wall_in_view_does_not_walk_the_calibration_away() -> TestResult {
         .map(|[pitch, height, _]| ((pitch - 20.0).abs(), (height - 0.45).abs()))
         .fold((0.0_f64, 0.0_f64), |a, b| (a.0.max(b.0), a.1.max(b.1)));
     assert!(
-        worst.0 < 4.5 && worst.1 < 0.055,
+        worst.0 < 3.0 && worst.1 < 0.045,
         "mount off by {:.2}° / {:.3} m",
         worst.0,
         worst.1

@@ -120,6 +120,8 @@ const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
 /// Turning this far in place without finding a path (a full turn: everything the camera
 /// can see from here has been seen) asks the service to forget its blind zone, radians.
 const LOOK_AROUND_RAD: f64 = std::f64::consts::TAU;
+/// Held by an obstacle ahead for this long though a path exists, the robot does the same.
+const BLOCKED_WITH_PATH_RECOVERY: Duration = Duration::from_secs(8);
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
 const RECOVERY_TURN_RAD_S: f64 = 0.3;
 
@@ -386,22 +388,33 @@ pub async fn run(
         };
         let now_t = t(Instant::now());
         let blocked_ahead = stop_reason == Some("obstacle inside the stopping distance");
-        // How long the robot has been without a path: other stops in between (a late
-        // result, an obstacle ahead) do not restart it.
-        if plan.is_empty() {
+        // How long the robot has been without a path it can drive on (none, or one it is
+        // blocked on): only driving restarts it, other stops in between (a late result) do
+        // not.
+        let held = plan.is_empty() || blocked_ahead;
+        if held {
             no_path_since.get_or_insert_with(Instant::now);
-        } else {
+        } else if stop_reason.is_none() {
             no_path_since = None;
             looked_rad = 0.0;
             look_side = None;
         }
         let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
-        // Recovery applies to a robot stopped without a path for a while, for want of a
-        // path (none, or one not trusted) or for an obstacle ahead: an obstacle it cannot
+        // Recovery applies to a robot held for a while for want of a path (none, or one not
+        // trusted) or by an obstacle ahead, with or without a path: an obstacle it cannot
         // see any more (at its feet, below the camera's view) would otherwise hold it for
-        // good. Stale results, a lost link or odometry stop it completely.
-        let recovering = plan.is_empty()
-            && no_path_for > NO_PATH_RECOVERY
+        // good — seen both without a path and with one that squeezed past what was left of
+        // a phantom, straight ahead, which the robot turned to and from. Stale results, a
+        // lost link or odometry stop it completely.
+        let wait = if plan.is_empty() {
+            NO_PATH_RECOVERY
+        } else {
+            // With a path the robot first turns towards it (up to half a turn at half the
+            // base's rate: about 5 s).
+            BLOCKED_WITH_PATH_RECOVERY
+        };
+        let recovering = held
+            && no_path_for > wait
             && matches!(stop_reason, Some(why) if why == "no path" || why == UNTRUSTED_PATH || blocked_ahead);
         if recovering {
             match look_heading {

@@ -11,7 +11,8 @@ use crate::camera::{CameraModel, MountJson};
 use crate::checks::{ChecksConfig, ChecksError, SwapCheck, Warning, WarningKind};
 use crate::floor::{FloorClassifier, FloorConfig, FloorError, PixelClass, TextureGap};
 use crate::ground::{
-    CalibrationNotice, GroundCalibrator, GroundConfig, GroundError, GroundEstimate, Verdict,
+    CalibrationNotice, GroundCalibrator, GroundConfig, GroundError, GroundEstimate, RejectReason,
+    Verdict,
 };
 use crate::image::GrayImage;
 use crate::plan::PlanStatus;
@@ -407,7 +408,11 @@ impl Pipeline {
                 self.camera.width,
                 &model.frame().floor_plane(),
             );
-            let strong_disagrees = calibration.verdict == Some(Verdict::Strong);
+            // A strong estimate that only drifted from the anchor (within the jump limits
+            // of the last) says little against the mount: near a wall the "floor" picks up
+            // the wall's foot. One that jumped does.
+            let strong_disagrees = calibration.verdict == Some(Verdict::Strong)
+                && !matches!(calibration.rejected, Some(RejectReason::Drift { .. }));
             geometry_warnings(&shares, &self.checks, strong_disagrees, &mut self.warnings);
         }
         self.negative.clear();

@@ -172,24 +172,24 @@ fn small_steps_do_not_walk_the_reference_and_an_override_needs_other_views() -> 
             let r = render(&with_mount(&level, pitch_deg, 0.45, 0.0))?;
             Ok(p.process_at(&r.left, &r.right, None, Some(pose))?.report())
         };
-    // 3° off the nominal 20°: a bump, accepted.
-    let first = frame(23.0, at(0.0))?;
+    // 2° off the nominal 20°: a bump, accepted.
+    let first = frame(22.0, at(0.0))?;
     assert!(first.calibration.accepted, "{:?}", first.calibration.reason);
-    // 3° further each (within the 10° jump limit of the last), but beyond 4° of the anchor:
-    // rejected, the reference stays where it was.
-    for pitch in [26.0, 29.0, 29.0] {
+    // 2.5° further each (within the 10° jump limit of the last), but beyond 2.5° of the
+    // anchor: rejected, the reference stays where it was.
+    for pitch in [24.8, 27.0, 27.0] {
         let r = frame(pitch, at(0.0))?;
         let c = &r.calibration;
         assert!(!c.accepted, "{pitch}° accepted");
         let in_use = c.pitch_deg.unwrap_or(f64::NAN);
-        assert!((in_use - 23.0).abs() < 0.5, "in use {in_use}°");
+        assert!((in_use - 22.0).abs() < 0.5, "in use {in_use}°");
         let reason = c.reason.clone().unwrap_or_default();
         assert!(reason.contains("anchored mount"), "{reason}");
     }
     // Three agreeing frames, but from one view: still not replaced. From a view turned 30°,
     // the same floor replaces the reference.
-    let turned = frame(29.0, at(30.0))?;
-    assert_mount(&turned, &with_mount(&level, 29.0, 0.45, 0.0).mount);
+    let turned = frame(27.0, at(30.0))?;
+    assert_mount(&turned, &with_mount(&level, 27.0, 0.45, 0.0).mount);
     assert!(
         warning_kinds(&turned).contains(&"calibration_replaced".to_owned()),
         "{:?}",

@@ -140,8 +140,9 @@ pub struct GroundConfig {
     /// A strong estimate further than this from the anchored mount (the nominal one, else
     /// the first accepted) in pitch, degrees, is a disagreement (only an override replaces
     /// the reference with it), even within the jump limits of the last accepted one: a
-    /// rigid mount moves by a degree or two on a bump, and a walk of small steps is how a
-    /// wall near the camera drags the estimate off.
+    /// rigid mount moves by a degree or so on a bump, and a walk of small steps is how a
+    /// wall near the camera drags the estimate off (strong estimates of 22–24° on a true
+    /// 20° facing a wall 0.56 m away).
     pub anchor_max_pitch_deg: f64,
     /// See [`Self::anchor_max_pitch_deg`], metres of height.
     pub anchor_max_height_m: f64,
@@ -181,9 +182,9 @@ impl Default for GroundConfig {
             single_frame_override: 3.0,
             override_turn_deg: 25.0,
             override_travel_m: 0.3,
-            anchor_max_pitch_deg: 4.0,
-            anchor_max_height_m: 0.05,
-            anchor_max_roll_deg: 4.0,
+            anchor_max_pitch_deg: 2.5,
+            anchor_max_height_m: 0.04,
+            anchor_max_roll_deg: 2.5,
         }
     }
 }
