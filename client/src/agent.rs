@@ -120,6 +120,8 @@ const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
 /// Turning this far in place without finding a path (a full turn: everything the camera
 /// can see from here has been seen) asks the service to forget its blind zone, radians.
 const LOOK_AROUND_RAD: f64 = std::f64::consts::TAU;
+/// A look-around is over once the robot has driven this far from where it began, metres.
+const LOOK_RESET_M: f64 = 0.3;
 /// Held by an obstacle ahead for this long though a path exists, the robot does the same.
 const BLOCKED_WITH_PATH_RECOVERY: Duration = Duration::from_secs(8);
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
@@ -202,6 +204,7 @@ pub async fn run(
     let mut look_heading: Option<f64> = None;
     let mut forget_pending = false;
     let mut look_side: Option<f64> = None;
+    let mut look_from: Option<[f64; 2]> = None;
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
@@ -396,8 +399,15 @@ pub async fn run(
             no_path_since.get_or_insert_with(Instant::now);
         } else if stop_reason.is_none() {
             no_path_since = None;
-            looked_rad = 0.0;
-            look_side = None;
+            // The look-around so far counts until the robot has got somewhere: a path that
+            // comes and goes while it creeps past what holds it must not restart it.
+            if look_from
+                .is_none_or(|p: [f64; 2]| (odom.x - p[0]).hypot(odom.y - p[1]) > LOOK_RESET_M)
+            {
+                looked_rad = 0.0;
+                look_side = None;
+                look_from = None;
+            }
         }
         let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
         // Recovery applies to a robot held for a while for want of a path (none, or one not
@@ -420,7 +430,10 @@ pub async fn run(
             match look_heading {
                 Some(h) => looked_rad += heading_change(h, odom.theta).abs(),
                 // A new look-around (not one resumed after a stale result).
-                None if looked_rad == 0.0 => traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned())),
+                None if looked_rad == 0.0 => {
+                    traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned()));
+                    look_from.get_or_insert([odom.x, odom.y]);
+                }
                 None => {}
             }
             look_heading = Some(odom.theta);
