@@ -597,6 +597,23 @@ mod tests {
     /// Blank 32 × 24 pairs (the fake service looks at none of them).
     struct Blank(CameraModel);
 
+    impl Blank {
+        fn new() -> Self {
+            Blank(CameraModel {
+                width: 32,
+                height: 24,
+                fx: 30.0,
+                fy: 30.0,
+                cx: 15.5,
+                cy: 11.5,
+                baseline_m: 0.075,
+                doffs_px: 0.0,
+                max_disparity: None,
+                mount: None,
+            })
+        }
+    }
+
     impl FrameSource for Blank {
         fn camera(&self) -> &CameraModel {
             &self.0
@@ -618,18 +635,7 @@ mod tests {
     async fn without_a_path_it_turns_to_look_even_with_late_results() -> anyhow::Result<()> {
         let scene = stereonav_sim::scenes::empty_floor();
         let mut base = SimScout::new(&scene, ScoutLimits::default());
-        let mut source = Blank(CameraModel {
-            width: 32,
-            height: 24,
-            fx: 30.0,
-            fy: 30.0,
-            cx: 15.5,
-            cy: 11.5,
-            baseline_m: 0.075,
-            doffs_px: 0.0,
-            max_disparity: None,
-            mount: None,
-        });
+        let mut source = Blank::new();
         let opts = AgentOptions {
             goal: Some([3.0, 1.0]),
             capture_hz: 5.0,
@@ -677,18 +683,7 @@ mod tests {
     -> anyhow::Result<()> {
         let scene = stereonav_sim::scenes::empty_floor();
         let mut base = SimScout::new(&scene, ScoutLimits::default());
-        let mut source = Blank(CameraModel {
-            width: 32,
-            height: 24,
-            fx: 30.0,
-            fy: 30.0,
-            cx: 15.5,
-            cy: 11.5,
-            baseline_m: 0.075,
-            doffs_px: 0.0,
-            max_disparity: None,
-            mount: None,
-        });
+        let mut source = Blank::new();
         // A full turn at 0.3 rad/s takes 21 s of simulated time (20 Hz ticks, lock step).
         let opts = AgentOptions {
             goal: Some([3.0, 0.1]),

@@ -262,6 +262,18 @@ mod tests {
     }
 }
 
+/// The point of the segment `a`–`b` nearest to `p` (all in one planar frame, metres).
+pub fn nearest_on_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let len2 = dx * dx + dy * dy;
+    let t = if len2 > 0.0 {
+        (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    [a[0] + t * dx, a[1] + t * dy]
+}
+
 /// A planar pose in an odometry frame (REP 105 `odom`): x, y in metres, theta (yaw,
 /// counter-clockwise from x) in radians. A ground-frame point `p` of a frame taken at this
 /// pose lies at `apply(p)` in the odometry frame.

@@ -880,15 +880,7 @@ fn nearest_on_polyline(line: &[[f64; 2]], p: [f64; 2]) -> Option<(usize, [f64; 2
     line.windows(2)
         .enumerate()
         .map(|(i, s)| {
-            let (a, b) = (s[0], s[1]);
-            let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-            let len2 = dx * dx + dy * dy;
-            let t = if len2 > 0.0 {
-                (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / len2).clamp(0.0, 1.0)
-            } else {
-                0.0
-            };
-            let q = [a[0] + t * dx, a[1] + t * dy];
+            let q = crate::geometry::nearest_on_segment(p, s[0], s[1]);
             (i, q, (q[0] - p[0]).hypot(q[1] - p[1]))
         })
         .min_by(|x, y| x.2.total_cmp(&y.2))

@@ -17,7 +17,8 @@
 //! the reference (the last accepted estimate, else the nominal mount of camera.json) or
 //! from the anchor (the nominal mount, else the first accepted estimate) is rejected for
 //! its frame: small steps cannot walk the reference away. Strong estimates that keep
-//! disagreeing — `override_frames` frames in a row that agree with the first of them and,
+//! disagreeing — `override_frames` frames in a row that agree with the first of them (within
+//! the anchor's tolerance) and,
 //! with odometry, come from views `override_turn_deg` or `override_travel_m` apart —
 //! replace the reference and the anchor (for the nominal mount with a
 //! `nominal_mount_disagrees` warning naming both): the floor is the same plane from every
@@ -122,8 +123,8 @@ pub struct GroundConfig {
     /// Strong verdict: largest share of the in-view samples lying below the floor
     /// (mismatches and drops; a wrong plane has the floor below it).
     pub strong_max_below_fraction: f64,
-    /// Strong estimates in a row, agreeing with each other within the sanity limits, that
-    /// replace a reference they all disagree with.
+    /// Strong estimates in a row, agreeing with the first of them within the anchor's
+    /// tolerance (`anchor_max_*`), that replace a reference they all disagree with.
     pub override_frames: u32,
     /// A strong estimate with this many times the strong support (pixels and rows, and
     /// twice the spread, at most 1.0) replaces a disagreeing nominal mount in one frame;
@@ -801,7 +802,10 @@ impl GroundCalibrator {
             return;
         };
         let run = match self.disagreeing.as_mut() {
-            Some(run) if jump(&self.config, &run.first, &measured).is_none() => {
+            // Agreeing within the anchor's tolerance: the floor from another view gives the
+            // same mount within the noise; a wall's foot seen while turning does not (within
+            // the jump limits it did, and replaced a 20° mount by 23.7°).
+            Some(run) if drift(&self.config, &run.first, &measured).is_none() => {
                 run.add(self.pose);
                 *run
             }
