@@ -127,11 +127,6 @@ const BLOCKED_WITH_PATH_RECOVERY: Duration = Duration::from_secs(8);
 /// Turn rate of that recovery, rad/s: slow enough for sharp frames.
 const RECOVERY_TURN_RAD_S: f64 = 0.3;
 
-/// The turn from heading `from` to heading `to`, radians in [−π, π).
-fn heading_change(from: f64, to: f64) -> f64 {
-    (to - from + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
-}
-
 fn now_ns() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -428,7 +423,9 @@ pub async fn run(
             && matches!(stop_reason, Some(why) if why == "no path" || why == UNTRUSTED_PATH || blocked_ahead);
         if recovering {
             match look_heading {
-                Some(h) => looked_rad += heading_change(h, odom.theta).abs(),
+                Some(h) => {
+                    looked_rad += stereonav_pipeline::geometry::heading_change(h, odom.theta).abs()
+                }
                 // A new look-around (not one resumed after a stale result).
                 None if looked_rad == 0.0 => {
                     traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned()));

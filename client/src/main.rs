@@ -78,6 +78,16 @@ struct Cli {
     replay_out: Option<PathBuf>,
 }
 
+/// A scene file (TOML, see the README).
+fn load_scene(path: &std::path::Path) -> Result<stereonav_sim::Scene> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read scene {}", path.display()))?;
+    Ok(stereonav_sim::Scene::from_toml(
+        &text,
+        &path.display().to_string(),
+    )?)
+}
+
 /// The part of TRAJ.json a replay reads.
 #[derive(Debug, serde::Deserialize)]
 struct Recorded {
@@ -91,9 +101,7 @@ fn replay(cli: &Cli, trajectory: &std::path::Path, transport: &dyn Transport) ->
         .sim_scene
         .as_ref()
         .context("--replay needs --sim-scene")?;
-    let text = std::fs::read_to_string(scene_path)
-        .with_context(|| format!("cannot read scene {}", scene_path.display()))?;
-    let scene = stereonav_sim::Scene::from_toml(&text, &scene_path.display().to_string())?;
+    let scene = load_scene(scene_path)?;
     let recorded: Recorded = serde_json::from_str(
         &std::fs::read_to_string(trajectory)
             .with_context(|| format!("cannot read {}", trajectory.display()))?,
@@ -161,9 +169,7 @@ fn real_main() -> Result<()> {
     let (mut source, sim): (Box<dyn FrameSource>, Option<SimScout>) =
         match (&cli.sim_scene, &cli.frames) {
             (Some(path), _) => {
-                let text = std::fs::read_to_string(path)
-                    .with_context(|| format!("cannot read scene {}", path.display()))?;
-                let scene = stereonav_sim::Scene::from_toml(&text, &path.display().to_string())?;
+                let scene = load_scene(path)?;
                 (
                     Box::new(SimCamera::new(&scene)?),
                     Some(SimScout::new(&scene, ScoutLimits::default())),

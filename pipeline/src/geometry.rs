@@ -262,6 +262,20 @@ mod tests {
     }
 }
 
+/// The turn from heading `from` to heading `to`, radians in [−π, π).
+pub fn heading_change(from: f64, to: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    (to - from + PI).rem_euclid(TAU) - PI
+}
+
+/// The length of a polyline, metres (0 for fewer than two points).
+pub fn polyline_length(points: &[[f64; 2]]) -> f64 {
+    points
+        .windows(2)
+        .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
+        .sum()
+}
+
 /// The point of the segment `a`–`b` nearest to `p` (all in one planar frame, metres).
 pub fn nearest_on_segment(p: [f64; 2], a: [f64; 2], b: [f64; 2]) -> [f64; 2] {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);

@@ -763,12 +763,9 @@ fn commit_route(
         for p in route.iter_mut() {
             *p = pose.inverse_apply(*p);
         }
-        if let Some(kept) = planner.committed_route(map, [0.0, 0.0], route, plan) {
-            plan.length_m = kept
-                .windows(2)
-                .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
-                .sum();
+        if let Some((kept, length)) = planner.committed_route(map, [0.0, 0.0], route, plan) {
             plan.waypoints_m = kept;
+            plan.length_m = length;
         }
     }
     route.clear();

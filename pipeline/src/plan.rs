@@ -444,11 +444,7 @@ impl Planner {
         } else if let Some(last) = plan.waypoints_m.last_mut() {
             *last = goal;
         }
-        plan.length_m = plan
-            .waypoints_m
-            .windows(2)
-            .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
-            .sum();
+        plan.length_m = crate::geometry::polyline_length(&plan.waypoints_m);
         plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
         Ok(finish(plan, status))
     }
@@ -769,14 +765,15 @@ impl Planner {
     /// The rest of the route the robot was on (`previous`, in this request's frame),
     /// from the point of it nearest to `start`, when it still leads where `plan` leads and
     /// is free of the last request's inflated obstacles, and `plan` is not clearly shorter
-    /// (see [`ROUTE_SWITCH_GAIN`]); `None` when `plan` should be taken.
+    /// (see [`ROUTE_SWITCH_GAIN`]), with its length in metres; `None` when `plan` should be
+    /// taken.
     pub fn committed_route(
         &self,
         grid: &OccupancyGrid,
         start: [f64; 2],
         previous: &[[f64; 2]],
         plan: &Plan,
-    ) -> Option<Vec<[f64; 2]>> {
+    ) -> Option<(Vec<[f64; 2]>, f64)> {
         if !matches!(plan.status, PlanStatus::Found | PlanStatus::TowardGoal) || previous.len() < 2
         {
             return None;
@@ -808,12 +805,9 @@ impl Planner {
                 return None;
             }
         }
-        let length: f64 = route
-            .windows(2)
-            .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
-            .sum();
+        let length = crate::geometry::polyline_length(&route);
         let saving = length - plan.length_m;
-        (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some(route)
+        (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some((route, length))
     }
 
     /// Whether the segment between two cell centres crosses only free cells: a grid

@@ -445,9 +445,14 @@ fn keeps_the_route_it_is_on_unless_another_is_clearly_better() -> TestResult {
         .iter()
         .map(|w| [w[0], 0.05 - w[1]])
         .collect();
-    let kept = p
+    let (kept, length) = p
         .committed_route(&g, start, &mirrored, &plan)
         .ok_or("the mirrored route is kept")?;
+    let walked: f64 = kept
+        .windows(2)
+        .map(|s| (s[1][0] - s[0][0]).hypot(s[1][1] - s[0][1]))
+        .sum();
+    assert!((length - walked).abs() < 1e-9, "{length} vs {walked}");
     let kept_side = kept.iter().map(|w| w[1] - 0.025).sum::<f64>().signum();
     assert_eq!(kept_side, -side, "{kept:?}");
     assert_eq!(kept.last(), Some(&goal));

@@ -322,6 +322,23 @@ impl Solid {
         Some((t_near, axis, p))
     }
 
+    /// The solid's eight corners in the world.
+    fn corners(&self) -> impl Iterator<Item = [f64; 3]> + '_ {
+        (0..8).map(move |k| {
+            let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
+            let l = [
+                sign(1) * self.half[0],
+                sign(2) * self.half[1],
+                sign(4) * self.half[2],
+            ];
+            [
+                self.centre[0] + self.cos_yaw * l[0] - self.sin_yaw * l[1],
+                self.centre[1] + self.sin_yaw * l[0] + self.cos_yaw * l[1],
+                self.centre[2] + l[2],
+            ]
+        })
+    }
+
     /// The image rows (continuous, v) the solid can cover for a camera at `origin` with
     /// camera-to-world rotation `rot`: the span of its projected corners, or every row when
     /// a corner lies at or behind the camera's plane. Rows do not depend on the view of a
@@ -330,26 +347,17 @@ impl Solid {
         /// Corners closer to the camera's plane than this, metres, make the span unbounded.
         const NEAR_PLANE_M: f64 = 1e-3;
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for sx in [-1.0, 1.0] {
-            for sy in [-1.0, 1.0] {
-                for sz in [-1.0, 1.0] {
-                    let l = [sx * self.half[0], sy * self.half[1], sz * self.half[2]];
-                    let d = [
-                        self.centre[0] + self.cos_yaw * l[0] - self.sin_yaw * l[1] - origin[0],
-                        self.centre[1] + self.sin_yaw * l[0] + self.cos_yaw * l[1] - origin[1],
-                        self.centre[2] + l[2] - origin[2],
-                    ];
-                    // Camera frame: rotᵀ · d (y down, z forward).
-                    let y = rot[0][1] * d[0] + rot[1][1] * d[1] + rot[2][1] * d[2];
-                    let z = rot[0][2] * d[0] + rot[1][2] * d[1] + rot[2][2] * d[2];
-                    if z <= NEAR_PLANE_M {
-                        return (f64::NEG_INFINITY, f64::INFINITY);
-                    }
-                    let v = fy * y / z + cy;
-                    lo = lo.min(v);
-                    hi = hi.max(v);
-                }
+        for w in self.corners() {
+            let d = [w[0] - origin[0], w[1] - origin[1], w[2] - origin[2]];
+            // Camera frame: rotᵀ · d (y down, z forward).
+            let y = rot[0][1] * d[0] + rot[1][1] * d[1] + rot[2][1] * d[2];
+            let z = rot[0][2] * d[0] + rot[1][2] * d[1] + rot[2][2] * d[2];
+            if z <= NEAR_PLANE_M {
+                return (f64::NEG_INFINITY, f64::INFINITY);
             }
+            let v = fy * y / z + cy;
+            lo = lo.min(v);
+            hi = hi.max(v);
         }
         (lo, hi)
     }
@@ -357,21 +365,11 @@ impl Solid {
     fn ground_box(&self, to_ground: &dyn Fn([f64; 3]) -> [f64; 3]) -> GroundBox {
         let mut min = [f64::INFINITY; 3];
         let mut max = [f64::NEG_INFINITY; 3];
-        for sx in [-1.0, 1.0] {
-            for sy in [-1.0, 1.0] {
-                for sz in [-1.0, 1.0] {
-                    let l = [sx * self.half[0], sy * self.half[1], sz * self.half[2]];
-                    let w = [
-                        self.centre[0] + self.cos_yaw * l[0] - self.sin_yaw * l[1],
-                        self.centre[1] + self.sin_yaw * l[0] + self.cos_yaw * l[1],
-                        self.centre[2] + l[2],
-                    ];
-                    let g = to_ground(w);
-                    for k in 0..3 {
-                        min[k] = min[k].min(g[k]);
-                        max[k] = max[k].max(g[k]);
-                    }
-                }
+        for w in self.corners() {
+            let g = to_ground(w);
+            for k in 0..3 {
+                min[k] = min[k].min(g[k]);
+                max[k] = max[k].max(g[k]);
             }
         }
         GroundBox { min, max }

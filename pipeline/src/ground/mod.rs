@@ -13,14 +13,14 @@
 //! never becomes the reference; without any reference it is used for its frame only, with
 //! a warning.
 //!
-//! **Sanity check** (paper 2.2.2): a strong estimate that jumps by more than the limits from
-//! the reference (the last accepted estimate, else the nominal mount of camera.json) or
-//! from the anchor (the nominal mount, else the first accepted estimate) is rejected for
-//! its frame: small steps cannot walk the reference away. Strong estimates that keep
-//! disagreeing — `override_frames` frames in a row that agree with the first of them (within
-//! the anchor's tolerance) and,
-//! with odometry, come from views `override_turn_deg` or `override_travel_m` apart —
-//! replace the reference and the anchor (for the nominal mount with a
+//! **Sanity check** (paper 2.2.2): a strong estimate that jumps by more than the jump limits
+//! from the reference (the last accepted estimate, else the nominal mount of camera.json),
+//! or lies beyond the tighter anchor limits from the anchor (the nominal mount, else the
+//! first accepted estimate), is rejected for its frame: small steps cannot walk the
+//! reference away. Strong estimates that keep disagreeing — `override_frames` frames in a
+//! row that agree with the first of them within the anchor limits and, with odometry, come
+//! from views `override_turn_deg` or `override_travel_m` apart — replace the reference and
+//! the anchor (for the nominal mount with a
 //! `nominal_mount_disagrees` warning naming both): the floor is the same plane from every
 //! view, a wall that fills the view is not. Without odometry one frame with overwhelming
 //! support replaces a nominal mount at once (a single pair can say so).
@@ -331,8 +331,6 @@ pub struct GroundCalibrator {
     anchor: Option<Mount>,
     /// Strong estimates in a row that disagree with the reference.
     disagreeing: Option<Disagreement>,
-    /// This frame's odometry pose, when the caller gave one.
-    pose: Option<Pose2>,
     histogram: HistogramFloor,
     search: FloorSearch,
     learned: Vec<f32>,
@@ -365,8 +363,7 @@ impl Disagreement {
     fn add(&mut self, pose: Option<Pose2>) {
         self.seen += 1;
         if let (Some(a), Some(b)) = (self.first_pose, pose) {
-            let turn = (b.theta - a.theta + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                - std::f64::consts::PI;
+            let turn = crate::geometry::heading_change(a.theta, b.theta);
             self.turned_rad = self.turned_rad.max(turn.abs());
             self.travelled_m = self.travelled_m.max((b.x - a.x).hypot(b.y - a.y));
         }
@@ -671,7 +668,6 @@ impl GroundCalibrator {
             last_accepted: None,
             anchor: camera.mount,
             disagreeing: None,
-            pose: None,
             histogram: HistogramFloor::new(&config, camera),
             search: FloorSearch::new(&config, camera),
             learned: vec![-1.0; camera.height as usize],
@@ -711,7 +707,7 @@ impl GroundCalibrator {
         disparity: &DisparityImage,
         pose: Option<Pose2>,
     ) -> Result<GroundEstimate, GroundError> {
-        self.pose = pose.filter(|p| p.is_finite());
+        let pose = pose.filter(|p| p.is_finite());
         if disparity.width() != self.camera.width || disparity.height() != self.camera.height {
             return Err(GroundError::Size {
                 width: disparity.width(),
@@ -772,20 +768,22 @@ impl GroundCalibrator {
                 out.weak_in_use = true;
             }
         } else {
-            self.judge_strong(measured, &support, pixels, &mut out);
+            self.judge_strong(measured, &support, pixels, pose, &mut out);
         }
         out.confirmed =
             !out.weak_in_use && self.last_accepted.is_some() && out.mount == self.last_accepted;
         Ok(out)
     }
 
-    /// The sanity check of a strong estimate against the reference, and the override of a
-    /// reference that strong estimates keep disagreeing with.
+    /// The sanity check of a strong estimate (of a frame taken at `pose`, if known) against
+    /// the reference and the anchor, and the override of a reference that strong estimates
+    /// keep disagreeing with.
     fn judge_strong(
         &mut self,
         measured: Mount,
         support: &FloorSupport,
         pixels: usize,
+        pose: Option<Pose2>,
         out: &mut GroundEstimate,
     ) {
         let Some(reference) = self.reference() else {
@@ -806,16 +804,16 @@ impl GroundCalibrator {
             // same mount within the noise; a wall's foot seen while turning does not (within
             // the jump limits it did, and replaced a 20° mount by 23.7°).
             Some(run) if drift(&self.config, &run.first, &measured).is_none() => {
-                run.add(self.pose);
+                run.add(pose);
                 *run
             }
-            _ => Disagreement::new(measured, self.pose),
+            _ => Disagreement::new(measured, pose),
         };
         self.disagreeing = Some(run);
         let (seen, needed) = (run.seen, self.config.override_frames);
         let nominal_only = self.last_accepted.is_none();
         let replace = (seen >= needed && run.views_differ(&self.config))
-            || (nominal_only && self.pose.is_none() && self.config.overwhelming(support, pixels));
+            || (nominal_only && pose.is_none() && self.config.overwhelming(support, pixels));
         out.notice = Some(if nominal_only {
             CalibrationNotice::NominalDisagrees {
                 nominal: reference,
