@@ -9,7 +9,8 @@
 #
 #   scripts/closed_loop_variants.sh SCENE.toml X,Y [RUNS] [FIRST]   (default 10 runs from 1)
 #
-# Keep the run directory (TRAJ.json and scene of every run) with KEEP=DIR.
+# Keep the run directory (TRAJ.json and scene of every run) with KEEP=DIR; pass the service
+# more arguments with SERVE_ARGS (e.g. SERVE_ARGS="--config my.toml").
 set -euo pipefail
 
 scene=${1:?scene file}
@@ -31,7 +32,7 @@ name=$(basename "$scene" .toml)
 
 for i in $(seq "$first" $((first + runs - 1))); do
     "$bin/stereonav" serve --no-zenoh --grpc-addr 127.0.0.1:$grpc \
-        --http-addr 127.0.0.1:$http >"$work/serve-$i.log" 2>&1 &
+        --http-addr 127.0.0.1:$http ${SERVE_ARGS:-} >"$work/serve-$i.log" 2>&1 &
     svc=$!
     for _ in $(seq 100); do
         (echo >/dev/tcp/127.0.0.1/$grpc) 2>/dev/null && break

@@ -6,6 +6,8 @@
 # summary. Not a test: it takes about 15 s a pair.
 #
 #   scripts/corridor_variants.sh [PAIRS] [FIRST]     (default 40 pairs from 1)
+#
+# More arguments for the service with SERVE_ARGS (e.g. SERVE_ARGS="--config my.toml").
 set -euo pipefail
 
 pairs=${1:-40}
@@ -23,7 +25,7 @@ http=56080
 
 for i in $(seq "$first" $((first + pairs - 1))); do
     "$bin/stereonav" serve --no-zenoh --workers 2 --grpc-addr 127.0.0.1:$grpc \
-        --http-addr 127.0.0.1:$http >"$work/serve.log" 2>&1 &
+        --http-addr 127.0.0.1:$http ${SERVE_ARGS:-} >"$work/serve.log" 2>&1 &
     svc=$!
     for _ in $(seq 50); do
         (echo >/dev/tcp/127.0.0.1/$grpc) 2>/dev/null && break

@@ -7,7 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use stereonav_agent::agent::Outcome;
 use stereonav_agent::transport::ZenohTransport;
-use stereonav_agent::zenoh_session::ZenohEndpoints;
+use stereonav_common::zenoh_link::ZenohEndpoints;
 use stereonav_e2e::{
     ONE_AT_A_TIME, TestError, TestResult, binary, drive_with, free_port, min_clearance, options,
     scene, serve,
@@ -20,9 +20,8 @@ fn zerr(e: zenoh::Error) -> TestError {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn agent_over_zenoh_passes_the_box() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http, zport) = (free_port()?, free_port()?, free_port()?);
-    let endpoint = format!("tcp/127.0.0.1:{zport}");
-    let _svc = serve(grpc, http, &["--zenoh-endpoint", &endpoint])?;
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let _svc = serve(&["--zenoh-endpoint", &endpoint])?;
     // The service's zenoh listener comes up after its gRPC port.
     tokio::time::sleep(Duration::from_millis(500)).await;
     let transport = ZenohTransport {
@@ -91,8 +90,8 @@ fn write_frames(tag: &str, n: usize) -> Result<std::path::PathBuf, TestError> {
 async fn recorded_frames_stream_without_a_base() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let dir = write_frames("stream", 6)?;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let traj_path = dir.join("traj.json");
     let out = tokio::process::Command::new(binary("stereonav-agent")?)
         .args(["--server", &format!("http://127.0.0.1:{grpc}")])
@@ -180,8 +179,8 @@ async fn recorded_frames_drive_a_ros2_base_over_zenoh() -> TestResult {
             }
         }
     });
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let traj_path = dir.join("traj.json");
     let out = tokio::process::Command::new(binary("stereonav-agent")?)
         .args(["--server", &format!("http://127.0.0.1:{grpc}")])

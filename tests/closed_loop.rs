@@ -4,8 +4,8 @@
 use std::time::{Duration, Instant};
 use stereonav_agent::agent::Outcome;
 use stereonav_e2e::{
-    ONE_AT_A_TIME, TestError, TestResult, drive, free_port, min_clearance, min_drop_margin,
-    options, scene, serve,
+    ONE_AT_A_TIME, TestError, TestResult, drive, min_clearance, min_drop_margin, options, scene,
+    serve, serve_on,
 };
 
 /// The Scout's radius, metres.
@@ -14,8 +14,8 @@ const RADIUS_M: f64 = 0.205;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reaches_the_goal_without_collision_in_several_scenes() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     for (name, goal) in [
         ("corridor-box.toml", [3.0, 0.0]),
         ("slalom.toml", [4.0, 0.0]),
@@ -54,8 +54,8 @@ async fn reaches_the_goal_without_collision_in_several_scenes() -> TestResult {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_robots_share_one_service_and_both_arrive() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let (a, b) = (scene("corridor-box.toml")?, scene("slalom.toml")?);
     let (oa, ob) = (
         options("scout-a", [3.0, 0.0]),
@@ -92,8 +92,8 @@ async fn two_robots_share_one_service_and_both_arrive() -> TestResult {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn never_drives_over_the_stair_edge() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let s = scene("stair-ahead.toml")?;
     let mut opts = options("loop-stair", [3.0, 0.0]);
     opts.max_duration = Duration::from_secs(20);
@@ -122,8 +122,8 @@ async fn never_drives_over_the_stair_edge() -> TestResult {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let (grpc, http) = (svc.grpc, svc.http);
     // Open floor: this test is about the outage, not about avoiding obstacles.
     let s = scene("open-floor.toml")?;
     let mut opts = options("loop-kill", [3.0, 0.0]);
@@ -135,7 +135,7 @@ async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult
         drop(svc);
         let killed_at = Instant::now();
         tokio::time::sleep(Duration::from_secs(3)).await;
-        let restarted = serve(grpc, http, &[]).map_err(|e| e.to_string());
+        let restarted = serve_on(grpc, http, &[]).map_err(|e| e.to_string());
         (killed_at, restarted)
     });
     let started = Instant::now();
@@ -187,8 +187,8 @@ async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let dir = std::env::temp_dir().join(format!("stereonav-e2e-ctrlc-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let traj_path = dir.join("traj.json");
@@ -263,8 +263,8 @@ async fn arrives(
     goal: [f64; 2],
     max_s: u64,
 ) -> Result<(stereonav_agent::agent::Trajectory, f64), TestError> {
-    let (grpc, http) = (free_port()?, free_port()?);
-    let _svc = serve(grpc, http, &[])?;
+    let svc = serve(&[])?;
+    let grpc = svc.grpc;
     let s = scene(name)?;
     let mut opts = options(name, goal);
     opts.capture_hz = 5.0;
@@ -283,11 +283,8 @@ async fn arrives(
 }
 
 /// Issue 13, 1: a 0.65 m doorway (12 cm each side of the 0.41 m robot) between two closed
-/// rooms is passed at the defaults.
-// Not yet reliable (issue 13, point 1 is open): 2 of 3 variant runs pass, and one of three
-// suite runs here timed out in front of the doorway with "no path". Run it with
-// `cargo test -p stereonav-e2e --test closed_loop -- --ignored`.
-#[ignore = "issue 13, point 1: the 0.65 m doorway is not passed reliably yet"]
+/// rooms is passed at the defaults. With the memory's free gain below its occupied gain the
+/// door edges grew into the doorway and this timed out in front of it in 1 of 3 runs.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn passes_a_doorway_of_0_65_m() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;

@@ -5,7 +5,7 @@
 use std::net::TcpListener;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use stereonav_agent::agent::{AgentOptions, SimCamera, Trajectory, run};
 use stereonav_agent::base::{ScoutLimits, SimScout};
 use stereonav_agent::transport::Transport;
@@ -37,30 +37,60 @@ pub fn binary(name: &str) -> Result<PathBuf, TestError> {
     Ok(path)
 }
 
+/// A loopback port that was free a moment ago, for a server this code cannot hand a
+/// listener to and that cannot report the port it bound (a Zenoh endpoint, a process
+/// restarted on the same port). Prefer [`serve`], which binds port 0.
 pub fn free_port() -> Result<u16, TestError> {
     Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
-/// A running `stereonav serve`, killed on drop.
+/// A running `stereonav serve`, killed on drop, with the ports it listens on.
 #[derive(Debug)]
-pub struct Service(Child);
+pub struct Service {
+    child: Child,
+    pub grpc: u16,
+    pub http: u16,
+}
 
-impl Drop for Service {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
+impl Service {
+    /// The gRPC URL.
+    pub fn url(&self) -> String {
+        format!("http://127.0.0.1:{}", self.grpc)
+    }
+
+    /// The service's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// The service's exit status, if it has exited.
+    pub fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
+        self.child.try_wait()
     }
 }
 
-/// Starts `stereonav serve` on loopback with gRPC on `grpc`, REST on `http` and `extra`
-/// arguments (default `--no-zenoh`), and waits until gRPC accepts connections.
-pub fn serve(grpc: u16, http: u16, extra: &[&str]) -> Result<Service, TestError> {
+impl Drop for Service {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `stereonav serve` on loopback ports the service picks itself (port 0: no race
+/// with another test for a port), with `extra` arguments (default `--no-zenoh`), and
+/// waits for the line that names the bound addresses.
+pub fn serve(extra: &[&str]) -> Result<Service, TestError> {
+    serve_on(0, 0, extra)
+}
+
+/// [`serve`] on given ports (0: any).
+pub fn serve_on(grpc: u16, http: u16, extra: &[&str]) -> Result<Service, TestError> {
     let extra: Vec<&str> = if extra.is_empty() {
         vec!["--no-zenoh"]
     } else {
         extra.to_vec()
     };
-    let child = Command::new(binary("stereonav")?)
+    let mut child = Command::new(binary("stereonav")?)
         .args(["serve", "--workers", "2"])
         .args([
             "--grpc-addr",
@@ -70,17 +100,43 @@ pub fn serve(grpc: u16, http: u16, extra: &[&str]) -> Result<Service, TestError>
         ])
         .args(extra)
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()?;
-    let svc = Service(child);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while std::net::TcpStream::connect(("127.0.0.1", grpc)).is_err() {
-        if Instant::now() > deadline {
-            return Err("service did not start".into());
+    let stderr = child.stderr.take().ok_or("no stderr")?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    // Reads the service's log for the banner, then keeps draining it so the service never
+    // blocks on a full pipe.
+    std::thread::spawn(move || {
+        use std::io::BufRead as _;
+        let mut sent = false;
+        for line in std::io::BufReader::new(stderr).lines() {
+            let Ok(line) = line else { break };
+            if !sent && let Some(ports) = banner_ports(&line) {
+                let _ = tx.send(ports);
+                sent = true;
+            }
         }
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    });
+    let mut svc = Service {
+        child,
+        grpc: 0,
+        http: 0,
+    };
+    let (g, h) = rx
+        .recv_timeout(Duration::from_secs(30))
+        .map_err(|_| "the service did not report its addresses in 30 s")?;
+    (svc.grpc, svc.http) = (g, h);
     Ok(svc)
+}
+
+/// The ports of `stereonav serve`'s banner, "… gRPC on 127.0.0.1:P, REST on http://127.0.0.1:Q, …".
+fn banner_ports(line: &str) -> Option<(u16, u16)> {
+    let port_after = |marker: &str| -> Option<u16> {
+        let rest = line.split(marker).nth(1)?;
+        let addr = rest.split([',', ' ']).next()?;
+        addr.rsplit(':').next()?.parse().ok()
+    };
+    Some((port_after("gRPC on ")?, port_after("REST on http://")?))
 }
 
 /// A scene of the repository's `scenes/`.

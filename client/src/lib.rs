@@ -4,10 +4,8 @@
 pub mod agent;
 pub mod base;
 pub mod cdr;
-pub mod cli;
 pub mod follow;
 pub mod frames;
 pub mod replay;
 pub mod ros2;
 pub mod transport;
-pub mod zenoh_session;

@@ -7,11 +7,11 @@ use std::path::PathBuf;
 use std::time::Duration;
 use stereonav_agent::agent::{AgentOptions, run};
 use stereonav_agent::base::{Base, NoBase, ScoutLimits, SimScout};
-use stereonav_agent::cli::parse_xy;
 use stereonav_agent::frames::{DirFrames, FrameSource, SimCamera};
 use stereonav_agent::ros2::{Ros2Base, Ros2BaseConfig};
 use stereonav_agent::transport::{GrpcTransport, Transport, ZenohTransport};
-use stereonav_agent::zenoh_session::ZenohEndpoints;
+use stereonav_common::cli::parse_xy;
+use stereonav_common::zenoh_link::ZenohEndpoints;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -55,7 +55,7 @@ struct Cli {
     odom_key: String,
     /// Goal X,Y in the odometry (simulation: the scene's world) frame, metres. Without one
     /// the agent streams frames and keeps the base stopped.
-    #[arg(long, value_parser = parse_xy)]
+    #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
     goal: Option<[f64; 2]>,
     #[arg(long)]
     trajectory_out: Option<PathBuf>,
@@ -144,6 +144,7 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
 }
 
 fn main() {
+    stereonav_common::logging::init();
     if let Err(e) = real_main() {
         eprintln!("error: {e:#}");
         std::process::exit(2);

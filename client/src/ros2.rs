@@ -167,7 +167,7 @@ impl Drop for Ros2Base {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::zenoh_session::ZenohEndpoints;
+    use stereonav_common::zenoh_link::ZenohEndpoints;
 
     fn free_port() -> std::io::Result<u16> {
         Ok(std::net::TcpListener::bind("127.0.0.1:0")?

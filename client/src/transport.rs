@@ -74,7 +74,7 @@ impl Transport for GrpcTransport {
 /// `open` fails while a client cannot reach any endpoint.
 #[derive(Debug, Clone)]
 pub struct ZenohTransport {
-    pub endpoints: crate::zenoh_session::ZenohEndpoints,
+    pub endpoints: stereonav_common::zenoh_link::ZenohEndpoints,
     pub key_prefix: String,
     pub robot_id: String,
 }
@@ -83,24 +83,25 @@ impl Transport for ZenohTransport {
     fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
         Box::pin(async move {
             use prost::Message;
+            let keys =
+                stereonav_common::zenoh_link::RobotKeys::new(&self.key_prefix, &self.robot_id)?;
             let session = self.endpoints.open().await?;
-            let base = format!("{}/{}", self.key_prefix, self.robot_id);
             let publisher = session
-                .declare_publisher(format!("{base}/frames"))
+                .declare_publisher(keys.frames())
                 // A frame that cannot go out now is stale by the next one: drop it.
                 .congestion_control(zenoh::qos::CongestionControl::Drop)
                 .await
-                .map_err(|e| anyhow::anyhow!("zenoh publisher {base}/frames: {e}"))?;
+                .map_err(|e| anyhow::anyhow!("zenoh publisher {}: {e}", keys.frames()))?;
             let results = session
-                .declare_subscriber(format!("{base}/results"))
+                .declare_subscriber(keys.results())
                 .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
                 .await
-                .map_err(|e| anyhow::anyhow!("zenoh subscriber {base}/results: {e}"))?;
+                .map_err(|e| anyhow::anyhow!("zenoh subscriber {}: {e}", keys.results()))?;
             let errors = session
-                .declare_subscriber(format!("{base}/errors"))
+                .declare_subscriber(keys.errors())
                 .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
                 .await
-                .map_err(|e| anyhow::anyhow!("zenoh subscriber {base}/errors: {e}"))?;
+                .map_err(|e| anyhow::anyhow!("zenoh subscriber {}: {e}", keys.errors()))?;
             let (ftx, mut frx) = mpsc::channel::<pb::StereoFrame>(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             tokio::spawn(async move {

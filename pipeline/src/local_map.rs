@@ -9,8 +9,8 @@
 //! `occupied_gain` (up to `max_evidence`), a free one removes `free_gain` (down to 0); a
 //! cell is an obstacle while its evidence is above 0. One sighting is enough to avoid an
 //! obstacle, and a cell seen occupied `n` times needs `n · occupied_gain / free_gain` free
-//! sightings to clear (a false obstacle from stereo noise fades in a few frames, a real one
-//! hidden at the robot's feet is kept). Cells the current frame does not see keep their
+//! sightings to clear (by default as many as it had occupied ones: a false obstacle from
+//! stereo noise fades in a frame or two, a real one hidden at the robot's feet is kept). Cells the current frame does not see keep their
 //! evidence, and out of the current frame's view an obstacle counts only once it has been
 //! seen in `confirm_sightings` frames (net of free sightings): a stereo mismatch of a single
 //! frame that lands behind a box, out of sight from then on, would otherwise never be seen
@@ -23,6 +23,14 @@ use serde::{Deserialize, Serialize};
 
 /// Evidence of a cell never observed.
 const UNSEEN: i8 = -1;
+
+/// The default free gain: as large as the occupied gain, so that a free sighting cancels an
+/// occupied one. With a smaller free gain the edges of a door seen obliquely (occupied in
+/// one frame, free in the next as the view moves) grew into the doorway: a 0.65 m doorway
+/// narrowed to 0.52 m between occupied cell centres in the memory and the 0.41 m robot
+/// stopped passing it (1 in 3 closed-loop runs timed out at the default 1; 6 of 6 passed
+/// at 2, `docs/BENCHMARKS.md`).
+const FREE_GAIN: i8 = 2;
 
 /// Configuration of [`LocalMap`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -89,7 +97,7 @@ impl Default for LocalMapConfig {
             enabled: true,
             size_m: 12.0,
             occupied_gain: 2,
-            free_gain: 1,
+            free_gain: FREE_GAIN,
             max_evidence: 6,
             confirm_sightings: 2,
             max_jump_m: 1.5,
@@ -529,9 +537,12 @@ mod tests {
         assert_eq!(at(v, [0.325, -1.225]), Some(FREE));
         // Never seen: unknown.
         assert_eq!(at(v, [2.0, 2.0]), Some(UNKNOWN));
-        // Seen free four times from the origin (2 × occupied gain 2, free gain 1), the
-        // obstacle clears.
-        for k in 0..4 {
+        // Seen free as often as it was seen occupied, in units of the gains (2 sightings ×
+        // occupied gain 2 / free gain 2 = 2 frames), the obstacle clears.
+        let cfg = LocalMapConfig::default();
+        let needed = 2 * cfg.occupied_gain / cfg.free_gain;
+        assert_eq!(needed, 2);
+        for k in 0..needed {
             assert_eq!(at(m.view(start), obstacle), Some(OCCUPIED), "after {k}");
             m.integrate(start, &frame_with(&[(obstacle, FREE)])?);
         }

@@ -616,16 +616,51 @@ mod tests {
         .0
     }
 
-    /// Runs one frame of the sim's empty floor for `robot`, waiting for its answer.
+    /// A small rectified pair of random texture at a constant 8 px disparity (a wall
+    /// ahead): any frame serves for the session table.
+    fn textured_pair() -> (CameraModel, Vec<u8>, Vec<u8>) {
+        let (w, h, shift) = (160usize, 120usize, 8usize);
+        let mut state = 0x2545_f491_u32;
+        let mut noise = || {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            (state >> 24) as u8
+        };
+        let left: Vec<u8> = (0..w * h).map(|_| noise()).collect();
+        let right: Vec<u8> = (0..w * h)
+            .map(|i| left[(i / w) * w + ((i % w) + shift).min(w - 1)])
+            .collect();
+        let camera = CameraModel {
+            width: w as u32,
+            height: h as u32,
+            fx: 120.0,
+            fy: 120.0,
+            cx: 79.5,
+            cy: 59.5,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: Some(32),
+            mount: Some(stereonav_pipeline::camera::Mount::from_degrees(
+                20.0, 0.45, 0.0,
+            )),
+        };
+        (camera, left, right)
+    }
+
+    /// Runs one frame for `robot`, waiting for its answer.
     fn run(engine: &Engine, robot: &str) -> Result<pb::FrameResult, Box<dyn std::error::Error>> {
-        let scene = stereonav_sim::scenes::empty_floor();
-        let r = stereonav_sim::render(&scene)?;
+        let (camera, left, right) = textured_pair();
+        let image = |px: &[u8]| -> Result<pb::Image, Box<dyn std::error::Error>> {
+            let g = stereonav_pipeline::image::GrayImage::from_u8(camera.width, camera.height, px)?;
+            Ok(stereonav_proto::raw_mono8(&g))
+        };
         let frame = pb::StereoFrame {
             robot_id: robot.into(),
             sequence: 1,
-            camera: Some(pb::Camera::from(&scene.camera_model()?)),
-            left: Some(stereonav_proto::raw_mono8(&r.left)),
-            right: Some(stereonav_proto::raw_mono8(&r.right)),
+            camera: Some(pb::Camera::from(&camera)),
+            left: Some(image(&left)?),
+            right: Some(image(&right)?),
             ..Default::default()
         };
         Ok(engine.submit(frame).blocking_recv()??)

@@ -1,10 +1,7 @@
-//! The Zenoh transport: the same protobuf bytes as gRPC on key expressions.
-//!
-//! - `<prefix>/<robot>/frames`: `StereoFrame`s from the robot (subscribed);
-//! - `<prefix>/<robot>/results`: `FrameResult`s to the robot (published, congestion
-//!   control `Block` so large results are never silently dropped);
-//! - `<prefix>/<robot>/errors`: why a frame got no result (UTF-8 text);
-//! - `<prefix>/<robot>/calibration`: a queryable answering `CalibrationState`.
+//! The Zenoh transport: the same protobuf bytes as gRPC on the key expressions of
+//! [`stereonav_common::zenoh_link`] — frames subscribed, results published (congestion
+//! control `Block` so large results are never silently dropped), errors as text, and a
+//! calibration queryable.
 //!
 //! Peer or client mode with explicit endpoints; multicast scouting is off unless configured.
 
@@ -12,6 +9,7 @@ use crate::sessions::{Engine, FrameError};
 use anyhow::{Context, Result, anyhow};
 use prost::Message;
 use serde::Deserialize;
+use stereonav_common::zenoh_link::{RobotKeys, ZenohEndpoints, check_prefix, robot_of};
 use stereonav_proto::pb;
 
 /// Frames buffered by the subscriber before the engine takes them; the engine keeps at
@@ -47,26 +45,15 @@ impl Default for ZenohConfig {
 impl ZenohConfig {
     /// The zenoh session configuration (the same settings as the agent's).
     pub fn session_config(&self) -> Result<zenoh::Config> {
-        anyhow::ensure!(
-            !self.key_prefix.is_empty() && !self.key_prefix.contains(['*', '$', '?', '#']),
-            "zenoh key_prefix {:?} is not a plain key",
-            self.key_prefix
-        );
-        stereonav_agent::zenoh_session::ZenohEndpoints {
+        check_prefix(&self.key_prefix)?;
+        Ok(ZenohEndpoints {
             mode: self.mode.clone(),
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             multicast_scouting: self.multicast_scouting,
         }
-        .session_config()
+        .session_config()?)
     }
-}
-
-/// The robot id in `<prefix>/<robot>/<leaf>`.
-fn robot_of(key: &str, prefix: &str) -> Option<String> {
-    let rest = key.strip_prefix(prefix)?.strip_prefix('/')?;
-    let (robot, _) = rest.split_once('/')?;
-    (!robot.is_empty()).then(|| robot.to_owned())
 }
 
 /// Serves frames and calibration queries over Zenoh until `stop` turns true.
@@ -113,11 +100,11 @@ pub async fn run(
                     Err(e) => Err(format!("malformed StereoFrame on {key}: {e}")),
                 };
                 let session = session.clone();
-                let prefix = prefix.clone();
+                let Ok(keys) = RobotKeys::new(&prefix, &robot) else { continue };
                 match frame {
                     Err(message) => {
                         engine.metrics().errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let _ = session.put(format!("{prefix}/{robot}/errors"), message).await;
+                        let _ = session.put(keys.errors(), message).await;
                     }
                     Ok(frame) => {
                         let rx = engine.submit(frame);
@@ -125,13 +112,13 @@ pub async fn run(
                             match rx.await {
                                 Ok(Ok(result)) => {
                                     let _ = session
-                                        .put(format!("{prefix}/{robot}/results"), result.encode_to_vec())
+                                        .put(keys.results(), result.encode_to_vec())
                                         .congestion_control(zenoh::qos::CongestionControl::Block)
                                         .await;
                                 }
                                 Ok(Err(FrameError::Dropped { .. })) | Err(_) => {}
                                 Ok(Err(e)) => {
-                                    let _ = session.put(format!("{prefix}/{robot}/errors"), e.to_string()).await;
+                                    let _ = session.put(keys.errors(), e.to_string()).await;
                                 }
                             }
                         });
@@ -160,19 +147,4 @@ pub async fn run(
         .map_err(|e| anyhow!("closing the zenoh session: {e}"))
         .context("zenoh")?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn robot_from_key() {
-        assert_eq!(
-            robot_of("stereonav/scout-1/frames", "stereonav").as_deref(),
-            Some("scout-1")
-        );
-        assert_eq!(robot_of("other/scout-1/frames", "stereonav"), None);
-        assert_eq!(robot_of("stereonav//frames", "stereonav"), None);
-    }
 }

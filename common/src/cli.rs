@@ -1,4 +1,4 @@
-//! Command-line helpers shared by `stereonav` and `stereonav-agent`.
+//! Command-line helpers shared by `stereonav`, `stereonav-agent` and `stereonav-tools`.
 
 /// Parses a point `X,Y` in metres (a goal, a start), both finite.
 pub fn parse_xy(s: &str) -> Result<[f64; 2], String> {

@@ -2,8 +2,8 @@
 //! stair going down), every path the service planned along the way, the robot's true
 //! trajectory with its footprint once a second, start and goal.
 
-use crate::draw::{Canvas, Rgb};
 use stereonav_agent::agent::{Outcome, Trajectory};
+use stereonav_server::draw::{Canvas, Rgb};
 use stereonav_sim::Scene;
 
 /// Pixels per metre.

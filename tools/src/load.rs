@@ -1,4 +1,4 @@
-//! `stereonav load`: N simulated robots streaming frames at R Hz for T seconds to one
+//! `stereonav-tools load` (also `stereonav load`): N simulated robots streaming frames at R Hz for T seconds to one
 //! service over gRPC. Prints capture-to-result latency (p50/p99), the latency added over
 //! running the pipeline in-process, frames dropped, and the service's CPU use when its pid
 //! is given.

@@ -2,52 +2,21 @@
 //! bad input, graceful shutdown.
 
 use std::io::{Read, Write};
-use std::net::{TcpListener, TcpStream};
-use std::process::{Child, Command, Stdio};
+use std::net::TcpStream;
+use std::process::Command;
 use std::time::{Duration, Instant};
+use stereonav_e2e::{Service, TestError, TestResult, binary, free_port, serve};
 use stereonav_pipeline::image::{PngPixels, encode_png};
 use stereonav_proto::pb;
 use stereonav_proto::pb::perception_client::PerceptionClient;
 
-type TestResult = Result<(), Box<dyn std::error::Error>>;
-
-fn free_port() -> Result<u16, std::io::Error> {
-    Ok(TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
-/// The service process; killed when dropped.
-struct Service {
-    child: Child,
-    grpc: u16,
-    http: u16,
-}
-
-impl Drop for Service {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start() -> Result<Service, Box<dyn std::error::Error>> {
+/// The service, ready: `/readyz` answers 200.
+fn start() -> Result<Service, TestError> {
     start_with(&["--no-zenoh"])
 }
 
-fn start_with(extra: &[&str]) -> Result<Service, Box<dyn std::error::Error>> {
-    let (grpc, http) = (free_port()?, free_port()?);
-    let child = Command::new(env!("CARGO_BIN_EXE_stereonav"))
-        .args(["serve", "--workers", "2"])
-        .args(extra)
-        .args([
-            "--grpc-addr",
-            &format!("127.0.0.1:{grpc}"),
-            "--http-addr",
-            &format!("127.0.0.1:{http}"),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()?;
-    let svc = Service { child, grpc, http };
+fn start_with(extra: &[&str]) -> Result<Service, TestError> {
+    let svc = serve(extra)?;
     let deadline = Instant::now() + Duration::from_secs(30);
     while Instant::now() < deadline {
         if let Ok((200, _)) = http_request(svc.http, "GET", "/readyz") {
@@ -59,11 +28,7 @@ fn start_with(extra: &[&str]) -> Result<Service, Box<dyn std::error::Error>> {
 }
 
 /// A minimal HTTP/1.1 request: (status, body).
-fn http_request(
-    port: u16,
-    method: &str,
-    path: &str,
-) -> Result<(u16, String), Box<dyn std::error::Error>> {
+fn http_request(port: u16, method: &str, path: &str) -> Result<(u16, String), TestError> {
     let mut s = TcpStream::connect(("127.0.0.1", port))?;
     s.set_read_timeout(Some(Duration::from_secs(10)))?;
     write!(
@@ -85,7 +50,7 @@ fn room() -> Result<
         stereonav_pipeline::camera::CameraModel,
         stereonav_sim::Rendered,
     ),
-    Box<dyn std::error::Error>,
+    TestError,
 > {
     let scene = stereonav_sim::scenes::room();
     Ok((scene.camera_model()?, stereonav_sim::render(&scene)?))
@@ -110,9 +75,7 @@ fn frame(
     }
 }
 
-async fn client(
-    port: u16,
-) -> Result<PerceptionClient<tonic::transport::Channel>, Box<dyn std::error::Error>> {
+async fn client(port: u16) -> Result<PerceptionClient<tonic::transport::Channel>, TestError> {
     Ok(
         PerceptionClient::connect(format!("http://127.0.0.1:{port}"))
             .await?
@@ -125,7 +88,7 @@ async fn client(
 fn process_cli(
     cam: &stereonav_pipeline::camera::CameraModel,
     r: &stereonav_sim::Rendered,
-) -> Result<serde_json::Value, Box<dyn std::error::Error>> {
+) -> Result<serde_json::Value, TestError> {
     let dir = std::env::temp_dir().join(format!("stereonav-serve-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let (w, h) = (cam.width, cam.height);
@@ -142,7 +105,7 @@ fn process_cli(
         serde_json::to_string(&stereonav_pipeline::camera::CameraJson::from(cam))?,
     )?;
     let p = |f: &str| dir.join(f).display().to_string();
-    let out = Command::new(env!("CARGO_BIN_EXE_stereonav"))
+    let out = Command::new(binary("stereonav")?)
         .args([
             "process",
             "--camera",
@@ -345,7 +308,7 @@ async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
         assert!(Instant::now() < deadline, "the frame never arrived");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    let pid = svc.child.id().to_string();
+    let pid = svc.pid().to_string();
     assert!(
         Command::new("kill")
             .args(["-TERM", &pid])
@@ -356,7 +319,7 @@ async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
     assert_eq!(result.sequence, 1, "the frame in flight is answered");
     let deadline = Instant::now() + Duration::from_secs(10);
     loop {
-        if let Some(code) = svc.child.try_wait()? {
+        if let Some(code) = svc.try_wait()? {
             assert!(code.success(), "{code:?}");
             break;
         }
@@ -486,7 +449,7 @@ async fn zenoh_frames_results_and_calibration_query() -> TestResult {
     Ok(())
 }
 
-fn zerr(e: zenoh::Error) -> Box<dyn std::error::Error> {
+fn zerr(e: zenoh::Error) -> TestError {
     e.to_string().into()
 }
 

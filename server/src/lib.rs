@@ -1,0 +1,16 @@
+//! The stereonav service: per-robot sessions over the perception pipeline
+//! ([`sessions`]), served on gRPC ([`grpc`]), Zenoh ([`zenoh_transport`]) and REST
+//! ([`rest`]) by [`serve::run`]; and the frame picture ([`picture`]) of `stereonav process
+//! --picture` and the demo.
+//!
+//! The `stereonav` binary is this crate's command line. It links neither the robot agent
+//! nor the simulator: the demo and the load generator are `stereonav-tools`.
+
+pub mod draw;
+pub mod files;
+pub mod grpc;
+pub mod picture;
+pub mod rest;
+pub mod serve;
+pub mod sessions;
+pub mod zenoh_transport;

@@ -1,0 +1,308 @@
+//! `stereonav-tools`: stereonav's developer tools, kept out of the service binary (they
+//! link the simulator and the robot agent).
+//!
+//! - `demo`: the pipeline on one rendered frame of a room (demo.png, result.json), then the
+//!   closed loop: the service and a simulated robot on loopback gRPC (run.png, traj.json);
+//! - `load`: N simulated robots streaming to one service.
+//!
+//! `stereonav demo` and `stereonav load` run this binary. Errors exit with status 2.
+
+mod load;
+mod run_picture;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use std::path::{Path, PathBuf};
+use stereonav_common::cli::parse_xy;
+use stereonav_pipeline::image::PngPixels;
+use stereonav_pipeline::{FrameReport, Pipeline, PipelineConfig};
+use stereonav_server::files::{write_canvas, write_json, write_png};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "stereonav-tools",
+    version,
+    about = "stereonav's demo and load generator (also run as `stereonav demo`, `stereonav load`)"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The built-in demo: the pipeline on one frame of a room (demo.png), then the closed
+    /// loop: the service and a simulated robot on loopback gRPC, driving to a goal past
+    /// boxes and a stair going down (run.png, traj.json).
+    Demo {
+        /// Folder for demo.png, run.png, traj.json, the rendered pair and camera.json.
+        #[arg(long, default_value = "out/demo")]
+        out_dir: PathBuf,
+        /// A scene file instead of the built-in ones (used for both parts).
+        #[arg(long)]
+        scene: Option<PathBuf>,
+        /// Goal X,Y of the closed loop in the scene's world frame, metres (needed with
+        /// --scene for the closed loop; without it only the frame is processed).
+        #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
+        goal: Option<[f64; 2]>,
+        /// Skip the closed loop.
+        #[arg(long)]
+        no_loop: bool,
+    },
+    /// Load benchmark: N simulated robots × R Hz for T seconds against one service.
+    Load {
+        /// The service's gRPC address.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        server: String,
+        /// Simulated robots streaming at once (1 to 64).
+        #[arg(long, default_value_t = 1)]
+        robots: usize,
+        /// Frames per second per robot, Hz.
+        #[arg(long, default_value_t = 10.0)]
+        rate: f64,
+        /// How long to stream, seconds.
+        #[arg(long, default_value_t = 10.0)]
+        seconds: f64,
+        /// The service's process id, to report its CPU use.
+        #[arg(long)]
+        server_pid: Option<u32>,
+    },
+}
+
+/// `println!` that returns an error instead of panicking when stdout is closed (`| head`).
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($arg)*)?
+    }};
+}
+
+fn main() {
+    stereonav_common::logging::init();
+    let cli = Cli::parse();
+    if let Err(e) = run(cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(2);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo {
+            out_dir,
+            scene,
+            goal,
+            no_loop,
+        } => demo(&out_dir, scene.as_deref(), goal, no_loop),
+        Command::Load {
+            server,
+            robots,
+            rate,
+            seconds,
+            server_pid,
+        } => load::run(&load::LoadOptions {
+            server,
+            robots,
+            rate_hz: rate,
+            seconds,
+            server_pid,
+        }),
+    }
+}
+
+/// The demo's goal in the robot's ground frame: behind the right-hand box.
+const DEMO_GOAL_M: [f64; 2] = [3.2, -1.0];
+
+/// The closed-loop demo's scene (a room with two boxes and a stair going down) and goal.
+const DEMO_RUN_SCENE: &str = include_str!("../../scenes/demo-run.toml");
+const DEMO_RUN_GOAL_M: [f64; 2] = [4.2, 0.3];
+
+fn demo(
+    out_dir: &Path,
+    scene_path: Option<&Path>,
+    goal: Option<[f64; 2]>,
+    no_loop: bool,
+) -> Result<()> {
+    let scene = match scene_path {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read scene {}", p.display()))?;
+            stereonav_sim::Scene::from_toml(&text, &p.display().to_string())?
+        }
+        None => stereonav_sim::scenes::room(),
+    };
+    let camera = scene.camera_model()?;
+    let rendered = stereonav_sim::render(&scene)?;
+    std::fs::create_dir_all(out_dir)
+        .with_context(|| format!("cannot create {}", out_dir.display()))?;
+    let (w, h) = (camera.width, camera.height);
+    write_png(
+        &out_dir.join("left.png"),
+        w,
+        h,
+        PngPixels::Gray8(&rendered.left.to_u8()),
+    )?;
+    write_png(
+        &out_dir.join("right.png"),
+        w,
+        h,
+        PngPixels::Gray8(&rendered.right.to_u8()),
+    )?;
+    let camera_json =
+        serde_json::to_string_pretty(&stereonav_pipeline::camera::CameraJson::from(&camera))?;
+    std::fs::write(out_dir.join("camera.json"), camera_json + "\n")?;
+    let mut pipeline = Pipeline::new(&camera, &PipelineConfig::default())?;
+    let frame = pipeline.process_to(&rendered.left, &rendered.right, Some(DEMO_GOAL_M))?;
+    let report: FrameReport = frame.report();
+    let picture =
+        stereonav_server::picture::demo_picture(&rendered.left, &frame, camera.disparity_range());
+    let picture_path = out_dir.join("demo.png");
+    write_canvas(&picture_path, &picture)?;
+    write_json(
+        &serde_json::to_value(&report)?,
+        Some(&out_dir.join("result.json")),
+    )?;
+    print_summary(&report, &scene)?;
+    outln!("picture: {}", picture_path.display());
+    if no_loop {
+        return Ok(());
+    }
+    let (run_scene, run_goal) = match (scene_path, goal) {
+        (None, g) => (
+            stereonav_sim::Scene::from_toml(DEMO_RUN_SCENE, "scenes/demo-run.toml")?,
+            g.unwrap_or(DEMO_RUN_GOAL_M),
+        ),
+        (Some(_), Some(g)) => (scene, g),
+        (Some(_), None) => {
+            outln!("closed loop: skipped (give --goal X,Y with --scene)");
+            return Ok(());
+        }
+    };
+    closed_loop_demo(&run_scene, run_goal, out_dir)
+}
+
+/// Starts the service on loopback, drives a simulated Scout to `goal` over real gRPC and
+/// writes run.png and traj.json.
+fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path) -> Result<()> {
+    use stereonav_agent::agent::{AgentOptions, SimCamera, run};
+    use stereonav_agent::base::{ScoutLimits, SimScout};
+    outln!(
+        "closed loop: service and simulated Scout on loopback gRPC, goal ({:.2}, {:.2}) m",
+        goal[0],
+        goal[1]
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    let traj = runtime.block_on(async {
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .context("cannot listen on loopback")?;
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .context("cannot listen on loopback")?;
+        let port = grpc.local_addr()?.port();
+        let mut config = stereonav_server::serve::ServeConfig::default();
+        config.zenoh.enabled = false;
+        let (done_tx, done_rx) = tokio::sync::oneshot::channel::<()>();
+        let service = tokio::spawn(stereonav_server::serve::run(grpc, http, config, async {
+            let _ = done_rx.await;
+        }));
+        let opts = AgentOptions {
+            robot_id: "demo-scout".into(),
+            goal: Some(goal),
+            max_duration: std::time::Duration::from_secs(90),
+            ..Default::default()
+        };
+        let mut base = SimScout::new(scene, ScoutLimits::default());
+        let mut camera = SimCamera::new(scene)?;
+        let transport = stereonav_agent::transport::GrpcTransport {
+            url: format!("http://127.0.0.1:{port}"),
+        };
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            let _ = tokio::signal::ctrl_c().await;
+            let _ = stop_tx.send(true);
+        });
+        let traj = run(&opts, &mut base, &mut camera, &transport, stop_rx).await;
+        let _ = done_tx.send(());
+        service.await.context("the demo service task failed")??;
+        anyhow::Ok(traj)
+    })?;
+    let traj_path = out_dir.join("traj.json");
+    std::fs::write(&traj_path, serde_json::to_string_pretty(&traj)? + "\n")
+        .with_context(|| format!("cannot write {}", traj_path.display()))?;
+    let picture = run_picture::trajectory_picture(scene, &traj, goal);
+    let picture_path = out_dir.join("run.png");
+    write_canvas(&picture_path, &picture)?;
+    let mut latencies: Vec<f64> = traj.results.iter().map(|r| r.latency_ms).collect();
+    latencies.sort_by(f64::total_cmp);
+    let p50 = latencies.get(latencies.len() / 2).copied().unwrap_or(0.0);
+    let end = traj.poses.last().copied().unwrap_or_default();
+    outln!(
+        "outcome: {} after {:.1} s at ({:.2}, {:.2}) m; {} results (latency p50 {:.0} ms), {} paths, {} safety stops",
+        serde_json::to_string(&traj.outcome)?,
+        end[0],
+        end[1],
+        end[2],
+        traj.results.len(),
+        p50,
+        traj.paths.len(),
+        traj.stops.len()
+    );
+    outln!("top-down picture: {}", picture_path.display());
+    outln!("trajectory log: {}", traj_path.display());
+    Ok(())
+}
+
+fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) -> Result<()> {
+    let c = &report.calibration;
+    let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+    outln!(
+        "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} verdict, {} floor pixels); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
+        fmt(c.pitch_deg),
+        fmt(c.height_m),
+        fmt(c.roll_deg),
+        if c.accepted { "accepted" } else { "rejected" },
+        match c.verdict {
+            Some(stereonav_pipeline::ground::Verdict::Strong) => "strong",
+            Some(stereonav_pipeline::ground::Verdict::Weak) => "weak",
+            None => "no",
+        },
+        c.floor_pixels.unwrap_or(0),
+        scene.mount.pitch_deg,
+        scene.mount.height_m,
+        scene.mount.roll_deg
+    );
+    outln!("clusters: {}", report.clusters.len());
+    for k in &report.clusters {
+        outln!(
+            "  #{} {:?}: nearest {:.2} m, centroid ({:.2}, {:.2}, {:.2}) m, x {:.2}..{:.2}, y {:.2}..{:.2}, z {:.2}..{:.2}, {} px",
+            k.id,
+            k.kind,
+            k.nearest_m,
+            k.centroid_m[0],
+            k.centroid_m[1],
+            k.centroid_m[2],
+            k.min_m[0],
+            k.max_m[0],
+            k.min_m[1],
+            k.max_m[1],
+            k.min_m[2],
+            k.max_m[2],
+            k.pixels
+        );
+    }
+    for w in &report.warnings {
+        outln!("warning {}: {}", w.kind, w.message);
+    }
+    outln!(
+        "floor residual: {:.3}% of pixels; total {:.1} ms (stereo {:.1} ms)",
+        100.0 * report.floor_residual_fraction,
+        report.timing_ms.total_ms,
+        report.timing_ms.stereo_ms
+    );
+    Ok(())
+}
