@@ -211,7 +211,14 @@ async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResul
     let (status, metrics) = http_request(svc.http, "GET", "/metrics")?;
     assert_eq!(status, 200);
     assert!(metrics.contains("stereonav_frames_total 3"), "{metrics}");
-    assert!(metrics.contains("stereonav_stage_latency_ms_bucket{stage=\"stereo\""));
+    assert!(
+        metrics.contains("stereonav_stage_latency_seconds_count{stage=\"stereo\"} 3"),
+        "{metrics}"
+    );
+    assert!(
+        metrics.contains("stereonav_robot_frames{robot="),
+        "{metrics}"
+    );
     assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
 
     // gRPC calibration calls.

@@ -28,7 +28,7 @@ pub fn disparity_limit(width: u32) -> u32 {
 /// Errors of the camera model.
 #[derive(Debug, thiserror::Error)]
 pub enum CameraError {
-    #[error("camera file {path} is not valid camera JSON: {source}")]
+    #[error("camera file {path} is not valid camera JSON")]
     Parse {
         path: String,
         source: serde_json::Error,

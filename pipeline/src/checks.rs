@@ -125,7 +125,7 @@ pub enum ChecksError {
         value: f64,
         expected: &'static str,
     },
-    #[error("swap check matcher: {0}")]
+    #[error("swap check matcher")]
     Stereo(#[from] StereoError),
 }
 

@@ -4,12 +4,12 @@
 /// Errors of image decoding and checking.
 #[derive(Debug, thiserror::Error)]
 pub enum ImageError {
-    #[error("cannot read image {path}: {source}")]
+    #[error("cannot read image {path}")]
     Read {
         path: String,
         source: std::io::Error,
     },
-    #[error("cannot decode {what} as PNG: {source}")]
+    #[error("cannot decode {what} as PNG")]
     Decode {
         what: String,
         source: ::image::ImageError,

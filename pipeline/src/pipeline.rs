@@ -24,15 +24,15 @@ use std::time::Instant;
 /// Errors of the pipeline: a stage's error, or input that does not fit the camera.
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
-    #[error("stereo: {0}")]
+    #[error("stereo")]
     Stereo(#[from] StereoError),
-    #[error("ground: {0}")]
+    #[error("ground")]
     Ground(#[from] GroundError),
-    #[error("floor: {0}")]
+    #[error("floor")]
     Floor(#[from] FloorError),
-    #[error("segmentation: {0}")]
+    #[error("segmentation")]
     Segment(#[from] SegmentError),
-    #[error("camera: {0}")]
+    #[error("camera")]
     Camera(#[from] crate::camera::CameraError),
     #[error("{which} image is {width}x{height}, the camera is {expected_width}x{expected_height}")]
     ImageSize {
@@ -42,13 +42,17 @@ pub enum PipelineError {
         expected_width: u32,
         expected_height: u32,
     },
-    #[error("config: {0}")]
-    Config(String),
-    #[error("map: {0}")]
+    #[error("config {what} is not valid pipeline TOML")]
+    Config {
+        what: String,
+        #[source]
+        source: toml::de::Error,
+    },
+    #[error("map")]
     Map(#[from] crate::map::MapError),
-    #[error("planner: {0}")]
+    #[error("planner")]
     Plan(#[from] crate::plan::PlanError),
-    #[error("checks: {0}")]
+    #[error("checks")]
     Checks(#[from] ChecksError),
     #[error(
         "no disparity in the search range 0..{max_disparity} px gives a positive depth with doffs_px = {doffs_px} (d + doffs must be > 0): camera.json's doffs_px is wrong"
@@ -122,7 +126,10 @@ pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result
 impl PipelineConfig {
     /// Parses TOML; `what` names the source in errors.
     pub fn from_toml(text: &str, what: &str) -> Result<Self, PipelineError> {
-        toml::from_str(text).map_err(|e| PipelineError::Config(format!("{what}: {e}")))
+        toml::from_str(text).map_err(|source| PipelineError::Config {
+            what: what.to_owned(),
+            source,
+        })
     }
 }
 
@@ -660,7 +667,7 @@ fn geometry_warnings(
 }
 
 /// `calibration` in RESULT.json.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct CalibrationReport {
     pub pitch_deg: Option<f64>,
     pub height_m: Option<f64>,
@@ -790,13 +797,20 @@ fn round3(p: [f64; 3]) -> [f64; 3] {
 }
 
 impl FrameOutput<'_> {
-    /// The frame's results in the CLI/JSON contract's shape (degrees at this edge).
+    /// The frame's results in the CLI/JSON contract's shape (degrees at this edge), rounded
+    /// as RESULT.json gives them (0.1 mm, 10⁻⁴ degree).
     pub fn report(&self) -> FrameReport {
+        self.values().rounded()
+    }
+
+    /// The frame's results in the contract's shape at full precision (what the service
+    /// sends over gRPC and Zenoh).
+    pub fn values(&self) -> FrameReport {
         let c = &self.calibration;
         let calibration = CalibrationReport {
-            pitch_deg: c.mount.map(|m| round_to(m.pitch_rad.to_degrees(), 4)),
-            height_m: c.mount.map(|m| round_to(m.height_m, 5)),
-            roll_deg: c.mount.map(|m| round_to(m.roll_rad.to_degrees(), 4)),
+            pitch_deg: c.mount.map(|m| m.pitch_rad.to_degrees()),
+            height_m: c.mount.map(|m| m.height_m),
+            roll_deg: c.mount.map(|m| m.roll_rad.to_degrees()),
             accepted: c.accepted(),
             inliers: c.inliers,
             reason: c.rejected.as_ref().map(|r| r.to_string()),
@@ -808,10 +822,10 @@ impl FrameOutput<'_> {
             verdict: c.verdict,
             confirmed: c.confirmed,
             floor_pixels: c.support.map(|f| f.pixels),
-            floor_rows_fraction: c.support.map(|f| round_to(f.rows_fraction, 3)),
-            floor_spread: c.support.map(|f| round_to(f.spread, 3)),
-            floor_noise_px: c.support.map(|f| round_to(f.noise_px, 3)),
-            below_floor_fraction: c.support.map(|f| round_to(f.below_fraction, 4)),
+            floor_rows_fraction: c.support.map(|f| f.rows_fraction),
+            floor_spread: c.support.map(|f| f.spread),
+            floor_noise_px: c.support.map(|f| f.noise_px),
+            below_floor_fraction: c.support.map(|f| f.below_fraction),
         };
         let clusters = self
             .clusters
@@ -819,15 +833,15 @@ impl FrameOutput<'_> {
             .map(|k| ClusterReport {
                 id: k.id,
                 kind: k.kind,
-                centroid_m: round3(k.centroid_m),
-                min_m: round3(k.min_m),
-                max_m: round3(k.max_m),
-                nearest_m: round_to(k.nearest_m, 4),
+                centroid_m: k.centroid_m,
+                min_m: k.min_m,
+                max_m: k.max_m,
+                nearest_m: k.nearest_m,
                 pixels: k.pixels,
                 bbox_px: k.bbox_px,
-                disparity_range: k.disparity_range.map(|d| (d * 100.0).round() / 100.0),
-                unsafe_min_m: k.unsafe_area_m.map(|(a, _)| a.map(|x| round_to(x, 4))),
-                unsafe_max_m: k.unsafe_area_m.map(|(_, b)| b.map(|x| round_to(x, 4))),
+                disparity_range: k.disparity_range,
+                unsafe_min_m: k.unsafe_area_m.map(|(a, _)| a),
+                unsafe_max_m: k.unsafe_area_m.map(|(_, b)| b),
             })
             .collect();
         let warnings = self
@@ -848,5 +862,36 @@ impl FrameOutput<'_> {
             floor_residual_fraction: self.floor_residual_fraction,
             timing_ms: self.timing,
         }
+    }
+}
+
+impl FrameReport {
+    /// The report rounded as RESULT.json gives it.
+    pub fn rounded(mut self) -> Self {
+        self.calibration = self.calibration.rounded();
+        for k in &mut self.clusters {
+            k.centroid_m = round3(k.centroid_m);
+            k.min_m = round3(k.min_m);
+            k.max_m = round3(k.max_m);
+            k.nearest_m = round_to(k.nearest_m, 4);
+            k.disparity_range = k.disparity_range.map(|d| (d * 100.0).round() / 100.0);
+            k.unsafe_min_m = k.unsafe_min_m.map(|p| p.map(|x| round_to(x, 4)));
+            k.unsafe_max_m = k.unsafe_max_m.map(|p| p.map(|x| round_to(x, 4)));
+        }
+        self
+    }
+}
+
+impl CalibrationReport {
+    /// Rounded as RESULT.json gives it: 10⁻⁴ degree, 10 µm, shares to 0.1 % or 0.01 %.
+    pub fn rounded(mut self) -> Self {
+        self.pitch_deg = self.pitch_deg.map(|v| round_to(v, 4));
+        self.height_m = self.height_m.map(|v| round_to(v, 5));
+        self.roll_deg = self.roll_deg.map(|v| round_to(v, 4));
+        self.floor_rows_fraction = self.floor_rows_fraction.map(|v| round_to(v, 3));
+        self.floor_spread = self.floor_spread.map(|v| round_to(v, 3));
+        self.floor_noise_px = self.floor_noise_px.map(|v| round_to(v, 3));
+        self.below_floor_fraction = self.below_floor_fraction.map(|v| round_to(v, 4));
+        self
     }
 }

@@ -36,7 +36,7 @@ pub enum PlanError {
     Point { what: &'static str, x: f64, y: f64 },
     #[error("planning horizon {metres} m must be a positive number of metres")]
     Horizon { metres: f64 },
-    #[error("grid: {0}")]
+    #[error("grid")]
     Grid(#[from] crate::map::MapError),
 }
 

@@ -81,9 +81,9 @@ pub enum ProtoError {
         value: String,
         expected: &'static str,
     },
-    #[error("camera: {0}")]
+    #[error("camera")]
     Camera(#[from] stereonav_pipeline::camera::CameraError),
-    #[error("image: {0}")]
+    #[error("image")]
     Image(#[from] stereonav_pipeline::image::ImageError),
 }
 
@@ -251,6 +251,62 @@ pub fn decode_pose(
                 })
             }
         }
+    }
+}
+
+/// A frame as the service takes it off the wire: every field decoded and checked except the
+/// images, which stay encoded until a worker thread decodes them ([`EncodedPair::decode`]):
+/// PNG decoding is CPU work that does not belong on the async runtime.
+#[derive(Debug)]
+pub struct FrameRequest {
+    pub robot_id: String,
+    pub sequence: u64,
+    pub capture_time_ns: i64,
+    /// The camera, when the frame carries one (a session's first frame must).
+    pub camera: Option<CameraModel>,
+    /// Goal in the frame's ground frame, metres.
+    pub goal: Option<[f64; 2]>,
+    /// Odometry pose at capture.
+    pub odom: Option<stereonav_pipeline::geometry::Pose2>,
+    /// Forget the obstacles remembered in the camera's blind zone before this frame.
+    pub forget_blind_zone: bool,
+    pub images: EncodedPair,
+}
+
+/// The two images of a frame as they came (raw or PNG).
+#[derive(Debug)]
+pub struct EncodedPair {
+    left: Option<pb::Image>,
+    right: Option<pb::Image>,
+}
+
+impl EncodedPair {
+    /// Decodes both images to grey.
+    pub fn decode(&self) -> Result<(GrayImage, GrayImage), ProtoError> {
+        Ok((
+            decode_image(self.left.as_ref(), "left")?,
+            decode_image(self.right.as_ref(), "right")?,
+        ))
+    }
+}
+
+impl TryFrom<pb::StereoFrame> for FrameRequest {
+    type Error = ProtoError;
+
+    fn try_from(f: pb::StereoFrame) -> Result<Self, ProtoError> {
+        Ok(FrameRequest {
+            camera: f.camera.as_ref().map(CameraModel::try_from).transpose()?,
+            goal: decode_goal(f.goal.as_ref())?,
+            odom: decode_pose(f.odom_pose.as_ref())?,
+            robot_id: f.robot_id,
+            sequence: f.sequence,
+            capture_time_ns: f.capture_time_ns,
+            forget_blind_zone: f.forget_blind_zone,
+            images: EncodedPair {
+                left: f.left,
+                right: f.right,
+            },
+        })
     }
 }
 

@@ -1,9 +1,10 @@
 //! The gRPC adapter: `stereonav.v1.Perception` over the session engine.
 
-use crate::sessions::{Engine, FrameError, SessionInfo};
+use crate::sessions::{Engine, FrameAnswer, FrameError, SessionInfo};
 use std::pin::Pin;
-use stereonav_proto::pb;
 use stereonav_proto::pb::perception_server::Perception;
+use stereonav_proto::{FrameRequest, pb};
+use tokio::sync::oneshot;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
@@ -23,12 +24,13 @@ impl PerceptionService {
 }
 
 fn status(e: FrameError) -> Status {
+    let message = crate::error_chain(&e);
     match e {
-        FrameError::Invalid(m) => Status::invalid_argument(m),
-        FrameError::Dropped { .. } => Status::aborted(e.to_string()),
-        FrameError::TooManySessions { .. } => Status::resource_exhausted(e.to_string()),
-        FrameError::ShuttingDown => Status::unavailable(e.to_string()),
-        FrameError::Pipeline(m) => Status::internal(m),
+        _ if e.is_bad_input() => Status::invalid_argument(message),
+        FrameError::Dropped { .. } => Status::aborted(message),
+        FrameError::TooManySessions { .. } => Status::resource_exhausted(message),
+        FrameError::ShuttingDown => Status::unavailable(message),
+        _ => Status::internal(message),
     }
 }
 
@@ -36,16 +38,38 @@ fn status(e: FrameError) -> Status {
 pub fn calibration_state(s: &SessionInfo) -> pb::CalibrationState {
     pb::CalibrationState {
         robot_id: s.robot_id.clone(),
-        current: s.current.clone(),
+        current: s.current.as_ref().map(stereonav_proto::calibration),
         source: s.source.to_owned(),
         history: s
             .history
             .iter()
             .map(|e| pb::CalibrationEvent {
                 time_ns: e.time_ns,
-                calibration: Some(e.calibration.clone()),
+                calibration: Some(stereonav_proto::calibration(&e.calibration)),
             })
             .collect(),
+    }
+}
+
+/// A frame's answer on the wire.
+pub fn frame_result(a: &FrameAnswer) -> pb::FrameResult {
+    pb::FrameResult {
+        robot_id: a.robot_id.clone(),
+        sequence: a.sequence,
+        capture_time_ns: a.capture_time_ns,
+        dropped_frames: a.dropped_frames,
+        ..pb::FrameResult::from(&a.report)
+    }
+}
+
+/// Decodes a wire frame and queues it; a frame that does not decode is refused at once.
+pub fn submit(
+    engine: &Engine,
+    frame: pb::StereoFrame,
+) -> oneshot::Receiver<Result<FrameAnswer, FrameError>> {
+    match FrameRequest::try_from(frame) {
+        Ok(f) => engine.submit(f),
+        Err(e) => engine.refuse(e.into()),
     }
 }
 
@@ -73,7 +97,7 @@ impl Perception for PerceptionService {
                 tokio::spawn(async move {
                     while let Some(pending) = rrx.recv().await {
                         let sent = match pending.await {
-                            Ok(Ok(result)) => tx.send(Ok(result)).await,
+                            Ok(Ok(answer)) => tx.send(Ok(frame_result(&answer))).await,
                             // Replaced by a newer frame: counted, not an error for the robot.
                             Ok(Err(FrameError::Dropped { .. })) => Ok(()),
                             Ok(Err(e)) => tx.send(Err(status(e))).await,
@@ -88,7 +112,7 @@ impl Perception for PerceptionService {
             while let Some(frame) = frames.next().await {
                 match frame {
                     Ok(frame) => {
-                        if rtx.send(engine.submit(frame)).await.is_err() {
+                        if rtx.send(submit(&engine, frame)).await.is_err() {
                             break;
                         }
                     }
@@ -109,9 +133,9 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::StereoFrame>,
     ) -> Result<Response<pb::FrameResult>, Status> {
-        let rx = self.engine.submit(request.into_inner());
+        let rx = submit(&self.engine, request.into_inner());
         match rx.await {
-            Ok(Ok(r)) => Ok(Response::new(r)),
+            Ok(Ok(answer)) => Ok(Response::new(frame_result(&answer))),
             Ok(Err(e)) => Err(status(e)),
             Err(_) => Err(Status::unavailable("the service is shutting down")),
         }

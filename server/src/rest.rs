@@ -9,6 +9,7 @@ use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use serde_json::{Value, json};
+use stereonav_pipeline::pipeline::CalibrationReport;
 
 /// The REST routes over `engine`.
 pub fn router(engine: Engine) -> Router {
@@ -30,23 +31,10 @@ async fn readyz(State(engine): State<Engine>) -> Response {
     }
 }
 
-fn calibration_json(c: &stereonav_proto::pb::Calibration) -> Value {
-    let mount = c.has_mount;
-    json!({
-        "pitch_deg": mount.then_some(c.pitch_deg),
-        "height_m": mount.then_some(c.height_m),
-        "roll_deg": mount.then_some(c.roll_deg),
-        "accepted": c.accepted,
-        "inliers": c.inliers,
-        "reason": (!c.reason.is_empty()).then(|| c.reason.clone()),
-        "verdict": (!c.verdict.is_empty()).then(|| c.verdict.clone()),
-        "confirmed": c.confirmed,
-        "floor_pixels": (c.floor_pixels > 0).then_some(c.floor_pixels),
-        "floor_rows_fraction": (c.floor_pixels > 0).then_some(c.floor_rows_fraction),
-        "floor_spread": (c.floor_pixels > 0).then_some(c.floor_spread),
-        "floor_noise_px": (c.floor_pixels > 0).then_some(c.floor_noise_px),
-        "below_floor_fraction": (c.floor_pixels > 0).then_some(c.below_floor_fraction),
-    })
+/// A calibration as RESULT.json's `calibration` gives it (the same keys, rounding and
+/// units).
+fn calibration_json(c: &CalibrationReport) -> Value {
+    serde_json::to_value(c.clone().rounded()).unwrap_or(Value::Null)
 }
 
 fn robot_json(s: &SessionInfo) -> Value {
@@ -101,6 +89,121 @@ async fn reset(State(engine): State<Engine>, Path(id): Path<String>) -> Response
 }
 
 async fn metrics(State(engine): State<Engine>) -> Response {
-    let text = engine.metrics().render(engine.session_count());
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], text).into_response()
+    let text = engine.metrics().render(&engine.robot_samples());
+    ([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sessions::{EngineConfig, testing};
+    use axum::body::Body;
+    use axum::http::Request;
+    use http_body_util::BodyExt as _;
+    use std::time::Duration;
+    use stereonav_pipeline::PipelineConfig;
+    use tower::ServiceExt as _;
+
+    type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+    fn engine() -> Engine {
+        Engine::start(EngineConfig {
+            workers: 1,
+            max_sessions: 4,
+            session_idle: Duration::from_secs(60),
+            max_image_pixels: 1 << 22,
+            pipeline: PipelineConfig::default(),
+        })
+        .0
+    }
+
+    /// One request through the router, no socket: (status, content type, body).
+    async fn call(
+        engine: &Engine,
+        method: &str,
+        uri: &str,
+    ) -> Result<(StatusCode, String, String), Box<dyn std::error::Error>> {
+        let request = Request::builder()
+            .method(method)
+            .uri(uri)
+            .body(Body::empty())?;
+        let response = router(engine.clone()).oneshot(request).await?;
+        let status = response.status();
+        let content_type = response
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or_default()
+            .to_owned();
+        let body = response.into_body().collect().await?.to_bytes();
+        Ok((status, content_type, String::from_utf8(body.to_vec())?))
+    }
+
+    #[tokio::test]
+    async fn health_and_readiness_follow_the_engine() -> TestResult {
+        let e = engine();
+        assert_eq!(call(&e, "GET", "/healthz").await?.0, StatusCode::OK);
+        assert_eq!(call(&e, "GET", "/readyz").await?.0, StatusCode::OK);
+        e.shutdown();
+        let (status, _, body) = call(&e, "GET", "/readyz").await?;
+        assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(body, "shutting down\n");
+        Ok(())
+    }
+
+    #[tokio::test]
+    async fn an_unknown_robot_is_404_with_a_json_error() -> TestResult {
+        let e = engine();
+        let (status, content_type, body) = call(&e, "GET", "/v1/robots/ghost/calibration").await?;
+        assert_eq!(status, StatusCode::NOT_FOUND);
+        assert_eq!(content_type, "application/json");
+        let v: Value = serde_json::from_str(&body)?;
+        assert_eq!(v["error"], "no session for robot \"ghost\"");
+        let (status, _, _) = call(&e, "POST", "/v1/robots/ghost/calibration/reset").await?;
+        assert_eq!(status, StatusCode::NOT_FOUND);
+        // GET on the reset route is not allowed.
+        let (status, _, _) = call(&e, "GET", "/v1/robots/ghost/calibration/reset").await?;
+        assert_eq!(status, StatusCode::METHOD_NOT_ALLOWED);
+        Ok(())
+    }
+
+    #[tokio::test]
+    async fn a_robot_reports_its_calibration_as_result_json_does_and_in_metrics() -> TestResult {
+        let e = engine();
+        for seq in 1..=2 {
+            e.submit(testing::frame("scout-1", seq)?).await??;
+        }
+        let (status, _, body) = call(&e, "GET", "/v1/robots").await?;
+        assert_eq!(status, StatusCode::OK);
+        let v: Value = serde_json::from_str(&body)?;
+        let robot = &v["robots"][0];
+        assert_eq!(robot["robot_id"], "scout-1");
+        assert_eq!(robot["frames"], 2);
+        assert_eq!(robot["last_sequence"], 2);
+        // The calibration has RESULT.json's keys (the nominal mount is in use).
+        let c = &robot["calibration"];
+        assert!(c["accepted"].is_boolean(), "{c}");
+        assert!(c["confirmed"].is_boolean(), "{c}");
+        assert!(c.get("inliers").is_some(), "{c}");
+        let (_, _, body) = call(&e, "GET", "/v1/robots/scout-1/calibration").await?;
+        let v: Value = serde_json::from_str(&body)?;
+        assert_eq!(v["source"], "nominal");
+        assert_eq!(v["history"].as_array().map(Vec::len), Some(2));
+        let (_, _, body) = call(&e, "POST", "/v1/robots/scout-1/calibration/reset").await?;
+        let v: Value = serde_json::from_str(&body)?;
+        assert_eq!(v["history"][2]["calibration"]["reason"], "reset");
+        let (status, content_type, text) = call(&e, "GET", "/metrics").await?;
+        assert_eq!(status, StatusCode::OK);
+        assert!(
+            content_type.starts_with("application/openmetrics-text"),
+            "{content_type}"
+        );
+        assert!(text.contains("stereonav_frames_total 2"), "{text}");
+        assert!(
+            text.contains("stereonav_robot_frames{robot=\"scout-1\"} 2"),
+            "{text}"
+        );
+        assert!(text.contains("stereonav_sessions 1"), "{text}");
+        Ok(())
+    }
 }

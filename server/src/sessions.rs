@@ -13,31 +13,29 @@
 //! table would fill up once and refuse every new robot until a restart.
 
 use std::collections::{HashMap, VecDeque};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
+use stereonav_pipeline::pipeline::{CalibrationReport, FrameReport};
 use stereonav_pipeline::{Pipeline, PipelineConfig};
-use stereonav_proto::{ProtoError, decode_goal, decode_image, decode_pose, pb};
+use stereonav_proto::{FrameRequest, ProtoError};
 use tokio::sync::oneshot;
+
+pub use crate::metrics::Metrics;
+use crate::metrics::{RobotSample, STAGES};
 
 /// Calibration events kept per session.
 const HISTORY_LEN: usize = 50;
-/// Stages whose latency is kept as a histogram.
-pub const STAGES: [&str; 7] = [
-    "stereo", "ground", "floor", "segment", "map", "plan", "total",
-];
-/// Histogram bucket bounds, milliseconds.
-pub const BUCKETS_MS: [f64; 11] = [
-    1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0, 5000.0,
-];
-
 /// Why a frame got no result.
 #[derive(Debug, thiserror::Error)]
 pub enum FrameError {
+    #[error("malformed frame")]
+    Wire(#[from] ProtoError),
     #[error("{0}")]
     Invalid(String),
+    #[error("the camera or the service's pipeline configuration cannot be used")]
+    Setup(#[source] stereonav_pipeline::pipeline::PipelineError),
     #[error("frame {sequence} was replaced by a newer frame before it was processed")]
     Dropped { sequence: u64 },
     #[error(
@@ -46,13 +44,14 @@ pub enum FrameError {
     TooManySessions { count: usize, idle_s: f64 },
     #[error("the service is shutting down")]
     ShuttingDown,
-    #[error("pipeline: {0}")]
-    Pipeline(String),
+    #[error("pipeline")]
+    Pipeline(#[source] stereonav_pipeline::pipeline::PipelineError),
 }
 
-impl From<ProtoError> for FrameError {
-    fn from(e: ProtoError) -> Self {
-        FrameError::Invalid(e.to_string())
+impl FrameError {
+    /// Whether the robot sent something wrong (rather than the service failing).
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, Self::Wire(_) | Self::Invalid(_) | Self::Setup(_))
     }
 }
 
@@ -72,7 +71,18 @@ pub struct EngineConfig {
 #[derive(Debug, Clone)]
 pub struct CalibrationEvent {
     pub time_ns: i64,
-    pub calibration: pb::Calibration,
+    pub calibration: CalibrationReport,
+}
+
+/// A frame's answer: the pipeline's results at full precision, for one robot's frame.
+#[derive(Debug, Clone)]
+pub struct FrameAnswer {
+    pub robot_id: String,
+    pub sequence: u64,
+    pub capture_time_ns: i64,
+    /// The robot's frames dropped so far.
+    pub dropped_frames: u64,
+    pub report: FrameReport,
 }
 
 /// What REST and gRPC report about a session.
@@ -85,14 +95,17 @@ pub struct SessionInfo {
     pub last_sequence: Option<u64>,
     pub last_frame_age_s: Option<f64>,
     pub rate_hz: f64,
-    pub current: Option<pb::Calibration>,
+    pub current: Option<CalibrationReport>,
     pub source: &'static str,
     pub history: Vec<CalibrationEvent>,
 }
 
+/// Where a frame's answer goes.
+type Reply = oneshot::Sender<Result<FrameAnswer, FrameError>>;
+
 struct Job {
-    frame: pb::StereoFrame,
-    reply: oneshot::Sender<Result<pb::FrameResult, FrameError>>,
+    frame: FrameRequest,
+    reply: Reply,
 }
 
 #[derive(Default)]
@@ -117,7 +130,7 @@ struct Stats {
     last_frame: Option<Instant>,
     /// Exponential moving average of the frame rate.
     rate_hz: f64,
-    current: Option<pb::Calibration>,
+    current: Option<CalibrationReport>,
     estimated: bool,
     nominal: bool,
     history: VecDeque<CalibrationEvent>,
@@ -130,102 +143,10 @@ struct Session {
     stats: Mutex<Stats>,
 }
 
-/// Cumulative bucket counts, count and sum (ms) of one stage.
-type Histogram = ([u64; BUCKETS_MS.len()], u64, f64);
-
-/// Service-wide counters and latency histograms (Prometheus `/metrics`).
-#[derive(Debug, Default)]
-pub struct Metrics {
-    pub frames: AtomicU64,
-    pub errors: AtomicU64,
-    pub dropped: AtomicU64,
-    /// Idle sessions removed to make room for a new robot.
-    pub evicted: AtomicU64,
-    histograms: Mutex<HashMap<&'static str, Histogram>>,
-}
-
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A poisoned lock means a worker panicked mid-frame; its data is still consistent
     // enough to report and to carry on with.
     m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
-impl Metrics {
-    fn observe(&self, stage: &'static str, ms: f64) {
-        let mut h = lock(&self.histograms);
-        let e = h.entry(stage).or_insert(([0; BUCKETS_MS.len()], 0, 0.0));
-        for (i, b) in BUCKETS_MS.iter().enumerate() {
-            if ms <= *b {
-                e.0[i] += 1;
-            }
-        }
-        e.1 += 1;
-        e.2 += ms;
-    }
-
-    /// Prometheus text exposition.
-    pub fn render(&self, sessions: usize) -> String {
-        use std::fmt::Write as _;
-        let mut s = String::new();
-        let counters = [
-            (
-                "stereonav_frames_total",
-                "Frames processed.",
-                self.frames.load(Ordering::Relaxed),
-            ),
-            (
-                "stereonav_errors_total",
-                "Frames rejected as invalid or failed.",
-                self.errors.load(Ordering::Relaxed),
-            ),
-            (
-                "stereonav_dropped_frames_total",
-                "Frames replaced by newer ones before processing.",
-                self.dropped.load(Ordering::Relaxed),
-            ),
-            (
-                "stereonav_sessions_evicted_total",
-                "Idle robot sessions removed to make room for a new robot.",
-                self.evicted.load(Ordering::Relaxed),
-            ),
-        ];
-        for (name, help, v) in counters {
-            let _ = writeln!(s, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
-        }
-        let _ = writeln!(
-            s,
-            "# HELP stereonav_sessions Robot sessions.\n# TYPE stereonav_sessions gauge\nstereonav_sessions {sessions}"
-        );
-        let _ = writeln!(
-            s,
-            "# HELP stereonav_stage_latency_ms Pipeline stage latency.\n# TYPE stereonav_stage_latency_ms histogram"
-        );
-        let h = lock(&self.histograms);
-        for stage in STAGES {
-            let Some((buckets, count, sum)) = h.get(stage) else {
-                continue;
-            };
-            for (b, c) in BUCKETS_MS.iter().zip(buckets) {
-                let _ = writeln!(
-                    s,
-                    "stereonav_stage_latency_ms_bucket{{stage=\"{stage}\",le=\"{b}\"}} {c}"
-                );
-            }
-            let _ = writeln!(
-                s,
-                "stereonav_stage_latency_ms_bucket{{stage=\"{stage}\",le=\"+Inf\"}} {count}"
-            );
-            let _ = writeln!(
-                s,
-                "stereonav_stage_latency_ms_sum{{stage=\"{stage}\"}} {sum}"
-            );
-            let _ = writeln!(
-                s,
-                "stereonav_stage_latency_ms_count{{stage=\"{stage}\"}} {count}"
-            );
-        }
-        s
-    }
 }
 
 struct Inner {
@@ -302,23 +223,25 @@ impl Engine {
     /// Queues a frame; the result (or why there is none) arrives on the returned channel.
     pub fn submit(
         &self,
-        frame: pb::StereoFrame,
-    ) -> oneshot::Receiver<Result<pb::FrameResult, FrameError>> {
+        frame: FrameRequest,
+    ) -> oneshot::Receiver<Result<FrameAnswer, FrameError>> {
         let (reply, rx) = oneshot::channel();
-        if let Err(e) = self.enqueue(frame, reply) {
-            self.inner.metrics.errors.fetch_add(1, Ordering::Relaxed);
-            let (reply, rx2) = oneshot::channel();
-            let _ = reply.send(Err(e));
-            return rx2;
+        match self.enqueue(frame, reply) {
+            Ok(()) => rx,
+            Err(e) => self.refuse(e),
         }
+    }
+
+    /// Counts a frame that cannot be taken (it did not decode, say) and answers it at once.
+    pub fn refuse(&self, e: FrameError) -> oneshot::Receiver<Result<FrameAnswer, FrameError>> {
+        self.inner.metrics.frame_failed();
+        tracing::warn!(error = %crate::error_chain(&e), "frame rejected");
+        let (reply, rx) = oneshot::channel();
+        let _ = reply.send(Err(e));
         rx
     }
 
-    fn enqueue(
-        &self,
-        frame: pb::StereoFrame,
-        reply: oneshot::Sender<Result<pb::FrameResult, FrameError>>,
-    ) -> Result<(), FrameError> {
+    fn enqueue(&self, frame: FrameRequest, reply: Reply) -> Result<(), FrameError> {
         if frame.robot_id.is_empty() || frame.robot_id.len() > 128 {
             return Err(FrameError::Invalid(
                 "robot_id must be 1 to 128 characters".into(),
@@ -356,7 +279,7 @@ impl Engine {
         let mut w = lock(&session.waiting);
         w.last_frame = Some(Instant::now());
         if let Some(old) = w.job.replace(Job { frame, reply }) {
-            self.inner.metrics.dropped.fetch_add(1, Ordering::Relaxed);
+            self.inner.metrics.frame_dropped();
             lock(&session.stats).dropped += 1;
             let sequence = old.frame.sequence;
             let _ = old.reply.send(Err(FrameError::Dropped { sequence }));
@@ -389,7 +312,7 @@ impl Engine {
             return false;
         };
         sessions.remove(&id);
-        self.inner.metrics.evicted.fetch_add(1, Ordering::Relaxed);
+        self.inner.metrics.session_evicted();
         tracing::info!(
             robot = %id,
             idle_s = last.elapsed().as_secs_f64(),
@@ -406,9 +329,10 @@ impl Engine {
                 let job = lock(&session.waiting).job.take();
                 let Some(job) = job else { break };
                 let result = self.run_frame(&session, &job.frame);
-                if result.is_err() {
-                    self.inner.metrics.errors.fetch_add(1, Ordering::Relaxed);
+                if let Err(e) = &result {
+                    self.inner.metrics.frame_failed();
                     lock(&session.stats).errors += 1;
+                    tracing::warn!(robot = %session.id, sequence = job.frame.sequence, error = %crate::error_chain(e), "frame rejected");
                 }
                 let _ = job.reply.send(result);
             }
@@ -428,11 +352,10 @@ impl Engine {
     fn run_frame(
         &self,
         session: &Session,
-        frame: &pb::StereoFrame,
-    ) -> Result<pb::FrameResult, FrameError> {
+        frame: &FrameRequest,
+    ) -> Result<FrameAnswer, FrameError> {
         let limit = self.inner.config.max_image_pixels;
-        let left = decode_image(frame.left.as_ref(), "left")?;
-        let right = decode_image(frame.right.as_ref(), "right")?;
+        let (left, right) = frame.images.decode()?;
         for (what, img) in [("left", &left), ("right", &right)] {
             let px = u64::from(img.width()) * u64::from(img.height());
             if px > limit {
@@ -450,17 +373,15 @@ impl Engine {
                 right.height()
             )));
         }
-        let goal = decode_goal(frame.goal.as_ref())?;
-        let odom = decode_pose(frame.odom_pose.as_ref())?;
+        let (goal, odom) = (frame.goal, frame.odom);
         let mut work = lock(&session.work);
-        if let Some(cam) = frame.camera.as_ref() {
-            let cam = CameraModel::try_from(cam)?;
-            if work.camera.as_ref() != Some(&cam) {
-                let pipeline = Pipeline::new(&cam, &self.inner.config.pipeline)
-                    .map_err(|e| FrameError::Invalid(e.to_string()))?;
-                work.pipeline = Some(pipeline);
-                work.camera = Some(cam);
-            }
+        if let Some(cam) = frame.camera.as_ref()
+            && work.camera.as_ref() != Some(cam)
+        {
+            let pipeline =
+                Pipeline::new(cam, &self.inner.config.pipeline).map_err(FrameError::Setup)?;
+            work.pipeline = Some(pipeline);
+            work.camera = Some(cam.clone());
         }
         let Work { camera, pipeline } = &mut *work;
         let (Some(camera), Some(pipeline)) = (camera.as_ref(), pipeline.as_mut()) else {
@@ -477,18 +398,12 @@ impl Engine {
         }
         let out = pipeline
             .process_at(&left, &right, goal, odom)
-            .map_err(|e| FrameError::Pipeline(e.to_string()))?;
-        let report = out.report();
-        let mut result = pb::FrameResult::from(&report);
-        result.robot_id = session.id.clone();
-        result.sequence = frame.sequence;
-        result.capture_time_ns = frame.capture_time_ns;
+            .map_err(FrameError::Pipeline)?;
+        let report = out.values();
         let nominal = camera.mount.is_some();
         drop(work);
-        let m = &self.inner.metrics;
-        m.frames.fetch_add(1, Ordering::Relaxed);
         let t = &report.timing_ms;
-        for (stage, ms) in STAGES.iter().zip([
+        let stage_ms = [
             t.stereo_ms,
             t.ground_ms,
             t.floor_ms,
@@ -496,9 +411,13 @@ impl Engine {
             t.map_ms,
             t.plan_ms,
             t.total_ms,
-        ]) {
-            m.observe(stage, ms);
-        }
+        ];
+        let stage_seconds: Vec<(&'static str, f64)> = STAGES
+            .iter()
+            .zip(stage_ms)
+            .map(|(&stage, ms)| (stage, ms / 1000.0))
+            .collect();
+        self.inner.metrics.frame_processed(&stage_seconds);
         let mut st = lock(&session.stats);
         st.frames += 1;
         let now = Instant::now();
@@ -513,19 +432,23 @@ impl Engine {
         st.last_frame = Some(now);
         st.last_sequence = Some(frame.sequence);
         st.nominal = nominal;
-        if let Some(c) = &result.calibration {
-            st.estimated |= c.accepted;
-            st.current = Some(c.clone());
-            st.history.push_back(CalibrationEvent {
-                time_ns: now_ns(),
-                calibration: c.clone(),
-            });
-            while st.history.len() > HISTORY_LEN {
-                st.history.pop_front();
-            }
+        let c = &report.calibration;
+        st.estimated |= c.accepted;
+        st.current = Some(c.clone());
+        st.history.push_back(CalibrationEvent {
+            time_ns: now_ns(),
+            calibration: c.clone(),
+        });
+        while st.history.len() > HISTORY_LEN {
+            st.history.pop_front();
         }
-        result.dropped_frames = st.dropped;
-        Ok(result)
+        Ok(FrameAnswer {
+            robot_id: session.id.clone(),
+            sequence: frame.sequence,
+            capture_time_ns: frame.capture_time_ns,
+            dropped_frames: st.dropped,
+            report,
+        })
     }
 
     /// Every session's report.
@@ -534,6 +457,28 @@ impl Engine {
         let mut out: Vec<SessionInfo> = list.iter().map(|s| info(s)).collect();
         out.sort_by(|a, b| a.robot_id.cmp(&b.robot_id));
         out
+    }
+
+    /// Every session as the metrics report it.
+    pub fn robot_samples(&self) -> Vec<RobotSample> {
+        self.sessions()
+            .into_iter()
+            .map(|s| RobotSample {
+                mount: s.current.as_ref().and_then(|c| {
+                    Some([
+                        c.pitch_deg?.to_radians(),
+                        c.height_m?,
+                        c.roll_deg?.to_radians(),
+                    ])
+                }),
+                robot_id: s.robot_id,
+                frames: s.frames,
+                dropped: s.dropped,
+                errors: s.errors,
+                rate_hz: s.rate_hz,
+                last_frame_age_s: s.last_frame_age_s,
+            })
+            .collect()
     }
 
     /// One session's report, `None` for an unknown robot.
@@ -554,8 +499,8 @@ impl Engine {
             st.current = None;
             st.history.push_back(CalibrationEvent {
                 time_ns: now_ns(),
-                calibration: pb::Calibration {
-                    reason: "reset".into(),
+                calibration: CalibrationReport {
+                    reason: Some("reset".into()),
                     ..Default::default()
                 },
             });
@@ -616,8 +561,62 @@ mod tests {
         .0
     }
 
+    fn run(engine: &Engine, robot: &str) -> Result<FrameAnswer, Box<dyn std::error::Error>> {
+        Ok(engine.submit(testing::frame(robot, 1)?).blocking_recv()??)
+    }
+
+    fn robots(engine: &Engine) -> Vec<String> {
+        engine.sessions().into_iter().map(|s| s.robot_id).collect()
+    }
+
+    #[test]
+    fn a_full_table_refuses_a_new_robot_while_every_session_is_recent() -> TestResult {
+        let e = engine(2, Duration::from_secs(3600));
+        run(&e, "a")?;
+        run(&e, "b")?;
+        match run(&e, "c") {
+            Err(err) => assert!(
+                err.to_string().contains("too many robot sessions (2)"),
+                "{err}"
+            ),
+            Ok(r) => return Err(format!("a third robot was served: {r:?}").into()),
+        }
+        assert_eq!(robots(&e), ["a", "b"]);
+        // The known robots keep being served.
+        assert_eq!(run(&e, "a")?.robot_id, "a");
+        assert_eq!(e.metrics().evicted(), 0);
+        Ok(())
+    }
+
+    #[test]
+    fn a_new_robot_takes_the_place_of_the_session_idle_longest() -> TestResult {
+        let e = engine(2, Duration::ZERO);
+        run(&e, "a")?;
+        run(&e, "b")?;
+        assert_eq!(run(&e, "c")?.robot_id, "c");
+        assert_eq!(robots(&e), ["b", "c"]);
+        // "a" comes back: "b" has been idle longest now.
+        assert_eq!(run(&e, "a")?.robot_id, "a");
+        assert_eq!(robots(&e), ["a", "c"]);
+        assert_eq!(e.metrics().evicted(), 2);
+        assert!(
+            e.metrics()
+                .render(&e.robot_samples())
+                .contains("stereonav_sessions_evicted_total 2")
+        );
+        Ok(())
+    }
+}
+
+/// Frames for the crate's unit tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    use stereonav_pipeline::camera::{CameraModel, Mount};
+    use stereonav_pipeline::image::GrayImage;
+    use stereonav_proto::{FrameRequest, pb};
+
     /// A small rectified pair of random texture at a constant 8 px disparity (a wall
-    /// ahead): any frame serves for the session table.
+    /// ahead): any frame serves for the session table and the REST routes.
     fn textured_pair() -> (CameraModel, Vec<u8>, Vec<u8>) {
         let (w, h, shift) = (160usize, 120usize, 8usize);
         let mut state = 0x2545_f491_u32;
@@ -641,70 +640,29 @@ mod tests {
             baseline_m: 0.075,
             doffs_px: 0.0,
             max_disparity: Some(32),
-            mount: Some(stereonav_pipeline::camera::Mount::from_degrees(
-                20.0, 0.45, 0.0,
-            )),
+            mount: Some(Mount::from_degrees(20.0, 0.45, 0.0)),
         };
         (camera, left, right)
     }
 
-    /// Runs one frame for `robot`, waiting for its answer.
-    fn run(engine: &Engine, robot: &str) -> Result<pb::FrameResult, Box<dyn std::error::Error>> {
+    /// Frame `sequence` of `robot`, as the service takes it off the wire.
+    pub(crate) fn frame(
+        robot: &str,
+        sequence: u64,
+    ) -> Result<FrameRequest, Box<dyn std::error::Error>> {
         let (camera, left, right) = textured_pair();
         let image = |px: &[u8]| -> Result<pb::Image, Box<dyn std::error::Error>> {
-            let g = stereonav_pipeline::image::GrayImage::from_u8(camera.width, camera.height, px)?;
+            let g = GrayImage::from_u8(camera.width, camera.height, px)?;
             Ok(stereonav_proto::raw_mono8(&g))
         };
         let frame = pb::StereoFrame {
             robot_id: robot.into(),
-            sequence: 1,
+            sequence,
             camera: Some(pb::Camera::from(&camera)),
             left: Some(image(&left)?),
             right: Some(image(&right)?),
             ..Default::default()
         };
-        Ok(engine.submit(frame).blocking_recv()??)
-    }
-
-    fn robots(engine: &Engine) -> Vec<String> {
-        engine.sessions().into_iter().map(|s| s.robot_id).collect()
-    }
-
-    #[test]
-    fn a_full_table_refuses_a_new_robot_while_every_session_is_recent() -> TestResult {
-        let e = engine(2, Duration::from_secs(3600));
-        run(&e, "a")?;
-        run(&e, "b")?;
-        match run(&e, "c") {
-            Err(err) => assert!(
-                err.to_string().contains("too many robot sessions (2)"),
-                "{err}"
-            ),
-            Ok(r) => return Err(format!("a third robot was served: {r:?}").into()),
-        }
-        assert_eq!(robots(&e), ["a", "b"]);
-        // The known robots keep being served.
-        assert_eq!(run(&e, "a")?.robot_id, "a");
-        assert_eq!(e.metrics().evicted.load(Ordering::Relaxed), 0);
-        Ok(())
-    }
-
-    #[test]
-    fn a_new_robot_takes_the_place_of_the_session_idle_longest() -> TestResult {
-        let e = engine(2, Duration::ZERO);
-        run(&e, "a")?;
-        run(&e, "b")?;
-        assert_eq!(run(&e, "c")?.robot_id, "c");
-        assert_eq!(robots(&e), ["b", "c"]);
-        // "a" comes back: "b" has been idle longest now.
-        assert_eq!(run(&e, "a")?.robot_id, "a");
-        assert_eq!(robots(&e), ["a", "c"]);
-        assert_eq!(e.metrics().evicted.load(Ordering::Relaxed), 2);
-        assert!(
-            e.metrics()
-                .render(e.session_count())
-                .contains("stereonav_sessions_evicted_total 2")
-        );
-        Ok(())
+        Ok(FrameRequest::try_from(frame)?)
     }
 }

@@ -103,22 +103,22 @@ pub async fn run(
                 let Ok(keys) = RobotKeys::new(&prefix, &robot) else { continue };
                 match frame {
                     Err(message) => {
-                        engine.metrics().errors.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        engine.metrics().frame_failed();
                         let _ = session.put(keys.errors(), message).await;
                     }
                     Ok(frame) => {
-                        let rx = engine.submit(frame);
+                        let rx = crate::grpc::submit(&engine, frame);
                         tokio::spawn(async move {
                             match rx.await {
-                                Ok(Ok(result)) => {
+                                Ok(Ok(answer)) => {
                                     let _ = session
-                                        .put(keys.results(), result.encode_to_vec())
+                                        .put(keys.results(), crate::grpc::frame_result(&answer).encode_to_vec())
                                         .congestion_control(zenoh::qos::CongestionControl::Block)
                                         .await;
                                 }
                                 Ok(Err(FrameError::Dropped { .. })) | Err(_) => {}
                                 Ok(Err(e)) => {
-                                    let _ = session.put(keys.errors(), e.to_string()).await;
+                                    let _ = session.put(keys.errors(), crate::error_chain(&e)).await;
                                 }
                             }
                         });

@@ -26,7 +26,7 @@ pub enum SimError {
         value: f64,
         expected: &'static str,
     },
-    #[error("scene camera: {0}")]
+    #[error("scene camera")]
     Camera(#[from] stereonav_pipeline::camera::CameraError),
 }
 
