@@ -87,7 +87,7 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
         .args(pair_args(&dir, "left.png", "right.png"))
         .arg("--labels")
         .arg(dir.join("labels.png"))
-        .args(["--goal", "3.2,-1.0"])
+        .args(["--goal", "3.2,-1.0", "--json"])
         .output()?;
     assert!(
         out.status.success(),

@@ -116,6 +116,7 @@ fn process_cli(
             &p("right.png"),
             "--goal",
             "3.2,-1.0",
+            "--json",
         ])
         .output()?;
     assert!(

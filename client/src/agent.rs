@@ -172,6 +172,24 @@ fn obstacle_ahead(
 }
 
 /// Runs the robot to the goal over `transport`, with frames from `source`.
+/// How often the loop logs where the robot is.
+const PROGRESS_EVERY: Duration = Duration::from_secs(3);
+
+/// One progress line: time, odometry pose, distance to the goal, the last result's path.
+fn log_progress(t: f64, odom: Pose2, goal: Option<[f64; 2]>, traj: &Trajectory) {
+    let to_goal = goal.map(|g| (odom.x - g[0]).hypot(odom.y - g[1]));
+    let path = traj.results.last().map(|r| r.path_status.clone());
+    tracing::info!(
+        t = format!("{t:.1}"),
+        x = format!("{:.2}", odom.x),
+        y = format!("{:.2}", odom.y),
+        to_goal_m = to_goal.map(|d| format!("{d:.2}")),
+        path,
+        results = traj.results.len(),
+        "driving"
+    );
+}
+
 pub async fn run(
     opts: &AgentOptions,
     base: &mut dyn Base,
@@ -203,6 +221,7 @@ pub async fn run(
     let control_dt = 1.0 / opts.control_hz;
     let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
     let mut next_capture = Instant::now();
+    let mut next_progress = Instant::now() + PROGRESS_EVERY;
     let mut control = tokio::time::interval(Duration::from_secs_f64(control_dt));
     control.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let outcome = loop {
@@ -221,10 +240,12 @@ pub async fn run(
         if link.is_none() && now >= next_connect {
             match transport.open().await {
                 Ok(l) => {
+                    tracing::info!(robot = %opts.robot_id, "connected to the service");
                     link = Some(l);
                     backoff = Duration::from_millis(200);
                 }
-                Err(_) => {
+                Err(e) => {
+                    tracing::warn!(robot = %opts.robot_id, error = %format!("{e:#}"), retry_in_s = backoff.as_secs_f64(), "cannot reach the service");
                     next_connect = now + backoff;
                     backoff = (backoff * 2).min(Duration::from_secs(3));
                 }
@@ -289,6 +310,7 @@ pub async fn run(
             }
         }
         if dropped {
+            tracing::warn!(robot = %opts.robot_id, "lost the link to the service; stopped, reconnecting");
             link = None;
             next_connect = now + backoff;
         }
@@ -357,6 +379,10 @@ pub async fn run(
         {
             base.stop();
             break Outcome::Reached;
+        }
+        if Instant::now() >= next_progress {
+            next_progress += PROGRESS_EVERY;
+            log_progress(t(Instant::now()), odom, opts.goal, &traj);
         }
         // Safety.
         let (v, _) = base.speeds();
@@ -428,6 +454,7 @@ pub async fn run(
                 }
                 // A new look-around (not one resumed after a stale result).
                 None if looked_rad == 0.0 => {
+                    tracing::info!(t = now_t, "held without a way: turning in place to look");
                     traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned()));
                     look_from.get_or_insert([odom.x, odom.y]);
                 }
@@ -437,6 +464,10 @@ pub async fn run(
             if looked_rad >= LOOK_AROUND_RAD {
                 looked_rad = 0.0;
                 forget_pending = true;
+                tracing::info!(
+                    t = now_t,
+                    "turned all round: asking the service to forget the blind zone"
+                );
                 traj.recoveries.push((now_t, FORGET_BLIND_ZONE.to_owned()));
             }
         } else {
@@ -445,6 +476,7 @@ pub async fn run(
         match stop_reason {
             Some(why) => {
                 if why != last_stop_reason {
+                    tracing::debug!(t = now_t, why, "stopped");
                     traj.stops.push((now_t, why.to_owned()));
                     last_stop_reason = why.to_owned();
                 }

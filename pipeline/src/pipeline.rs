@@ -124,6 +124,17 @@ pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result
 }
 
 impl PipelineConfig {
+    /// The planner's configuration with the radii derived from `[robot]`: the robot's
+    /// radius plus its clearance, and plus the smaller clearance as the tight radius.
+    pub fn planner_config(&self) -> crate::plan::PlannerConfig {
+        let half = self.robot.diameter_m / 2.0;
+        crate::plan::PlannerConfig {
+            robot_radius_m: half + self.robot.clearance_m,
+            tight_radius_m: Some(half + self.robot.min_clearance_m.min(self.robot.clearance_m)),
+            ..self.planner.clone()
+        }
+    }
+
     /// Parses TOML; `what` names the source in errors.
     pub fn from_toml(text: &str, what: &str) -> Result<Self, PipelineError> {
         toml::from_str(text).map_err(|source| PipelineError::Config {
@@ -216,12 +227,7 @@ impl Pipeline {
         floor_cfg.robot_height_m = config.robot.height_m;
         let mut seg_cfg = config.segment.clone();
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
-        let mut plan_cfg = config.planner.clone();
-        plan_cfg.robot_radius_m = config.robot.diameter_m / 2.0 + config.robot.clearance_m;
-        plan_cfg.tight_radius_m = Some(
-            config.robot.diameter_m / 2.0
-                + config.robot.min_clearance_m.min(config.robot.clearance_m),
-        );
+        let plan_cfg = config.planner_config();
         Ok(Self {
             swap_check: SwapCheck::new(
                 camera.width,

@@ -109,9 +109,14 @@ impl Perception for PerceptionService {
                     }
                 })
             };
+            let mut robot: Option<String> = None;
             while let Some(frame) = frames.next().await {
                 match frame {
                     Ok(frame) => {
+                        if robot.is_none() {
+                            tracing::info!(robot = %frame.robot_id, "robot connected (gRPC stream)");
+                            robot = Some(frame.robot_id.clone());
+                        }
                         if rtx.send(submit(&engine, frame)).await.is_err() {
                             break;
                         }
@@ -124,6 +129,9 @@ impl Perception for PerceptionService {
             }
             drop(rtx);
             let _ = forward.await;
+            if let Some(robot) = robot {
+                tracing::info!(%robot, "robot disconnected (gRPC stream closed)");
+            }
         });
         let out = tokio_stream::wrappers::ReceiverStream::new(rx);
         Ok(Response::new(Box::pin(out)))

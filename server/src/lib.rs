@@ -14,6 +14,7 @@ pub mod picture;
 pub mod rest;
 pub mod serve;
 pub mod sessions;
+pub mod summary;
 pub mod zenoh_transport;
 
 /// An error and its sources, each once, joined by ": " (what a client is told; logs and

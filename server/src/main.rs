@@ -44,16 +44,19 @@ struct PairArgs {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Run the whole pipeline on one pair and print RESULT.json.
+    /// Run the whole pipeline on one pair: print a summary (or RESULT.json with --json).
     Process {
         #[command(flatten)]
         pair: PairArgs,
         /// Goal X,Y in the ground frame, metres: plan from the robot (the origin) to it.
         #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
         goal: Option<[f64; 2]>,
-        /// Write RESULT.json here instead of stdout.
+        /// Write RESULT.json here (indented).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Print RESULT.json on stdout (one line) instead of the summary.
+        #[arg(long)]
+        json: bool,
         /// Write the per-pixel labels as a 16-bit PNG.
         #[arg(long)]
         labels: Option<PathBuf>,
@@ -68,11 +71,13 @@ enum Command {
     Disparity {
         #[command(flatten)]
         pair: PairArgs,
+        /// The disparity PNG to write.
         #[arg(long)]
         out: PathBuf,
         /// Recompute the disparity N times (for timing from outside).
         #[arg(long, default_value_t = 1)]
         repeat: u32,
+        /// Pipeline configuration, TOML.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -80,8 +85,10 @@ enum Command {
     Bench {
         #[command(flatten)]
         pair: PairArgs,
+        /// Frames to time (after one warm-up frame).
         #[arg(short = 'n', default_value_t = 20)]
         n: u32,
+        /// Pipeline configuration, TOML.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -106,8 +113,10 @@ enum Command {
         #[arg(long)]
         no_zenoh: bool,
     },
-    /// Plan a path on an occupancy grid (GRID.json) and print PATH.json.
+    /// Plan a path on an occupancy grid (GRID.json, or the map of a RESULT.json) and print
+    /// PATH.json.
     Plan {
+        /// GRID.json, or a RESULT.json with a map.
         #[arg(long)]
         grid: PathBuf,
         /// Start X,Y in the grid's frame, metres.
@@ -116,9 +125,14 @@ enum Command {
         /// Goal X,Y in the grid's frame, metres.
         #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
         goal: [f64; 2],
-        /// Robot radius, metres (default 0.205, the Nomad Scout).
+        /// The radius kept from obstacles, metres (default: as `process`, the robot's radius
+        /// plus its clearance from `[robot]`; 0.325 for the Nomad Scout).
         #[arg(long)]
         robot_radius: Option<f64>,
+        /// Pipeline configuration, TOML (its `[robot]` and `[planner]`).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write PATH.json here instead of stdout.
         #[arg(long)]
         out: Option<PathBuf>,
     },
@@ -159,16 +173,20 @@ fn run(cli: Cli) -> Result<()> {
             pair,
             goal,
             out,
+            json,
             labels,
             config,
             picture,
         } => process(
             &pair,
             goal,
-            out.as_deref(),
-            labels.as_deref(),
+            &ProcessOutputs {
+                out,
+                json,
+                labels,
+                picture,
+            },
             config.as_deref(),
-            picture.as_deref(),
         ),
         Command::Disparity {
             pair,
@@ -200,8 +218,15 @@ fn run(cli: Cli) -> Result<()> {
             start,
             goal,
             robot_radius,
+            config,
             out,
-        } => plan(&grid, start, goal, robot_radius, out.as_deref()),
+        } => plan(
+            &grid,
+            [start, goal],
+            robot_radius,
+            config.as_deref(),
+            out.as_deref(),
+        ),
         Command::External(args) => run_tool(&args),
     }
 }
@@ -272,20 +297,27 @@ fn load_pair(pair: &PairArgs) -> Result<(CameraModel, GrayImage, GrayImage)> {
     Ok((camera, left, right))
 }
 
+/// What `process` writes.
+#[derive(Debug)]
+struct ProcessOutputs {
+    out: Option<PathBuf>,
+    json: bool,
+    labels: Option<PathBuf>,
+    picture: Option<PathBuf>,
+}
+
 fn process(
     pair: &PairArgs,
     goal: Option<[f64; 2]>,
-    out: Option<&Path>,
-    labels: Option<&Path>,
+    outputs: &ProcessOutputs,
     config: Option<&Path>,
-    picture_path: Option<&Path>,
 ) -> Result<()> {
     let config = load_config(config)?;
     let (camera, left, right) = load_pair(pair)?;
     let mut pipeline = Pipeline::new(&camera, &config)?;
     let frame = pipeline.process_to(&left, &right, goal)?;
     let report = frame.report();
-    if let Some(path) = labels {
+    if let Some(path) = &outputs.labels {
         write_png(
             path,
             camera.width,
@@ -293,33 +325,58 @@ fn process(
             PngPixels::Gray16(frame.labels),
         )?;
     }
-    if let Some(path) = picture_path {
+    if let Some(path) = &outputs.picture {
         let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config));
         write_png(path, p.width, p.height, PngPixels::Rgb8(&p.pixels))?;
     }
-    Ok(write_json(&serde_json::to_value(&report)?, out)?)
+    let value = serde_json::to_value(&report)?;
+    if let Some(path) = &outputs.out {
+        write_json(&value, Some(path))?;
+    }
+    if outputs.json {
+        outln!("{}", serde_json::to_string(&value)?);
+    } else {
+        outln!("{}", stereonav_server::summary::frame_summary(&report));
+    }
+    Ok(())
+}
+
+/// Reads a GRID.json, or the `map` of a RESULT.json.
+fn load_grid(path: &Path) -> Result<OccupancyGrid> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read grid {}", path.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))?;
+    let grid_text = match value.get("map") {
+        Some(map) => map.to_string(),
+        None if value.get("clusters").is_some() => {
+            bail!("{} is a RESULT.json without a map", path.display())
+        }
+        None => text,
+    };
+    OccupancyGrid::from_json(&grid_text)
+        .with_context(|| format!("{} is not a valid grid", path.display()))
 }
 
 fn plan(
     grid_path: &Path,
-    start: [f64; 2],
-    goal: [f64; 2],
+    [start, goal]: [[f64; 2]; 2],
     robot_radius: Option<f64>,
+    config: Option<&Path>,
     out: Option<&Path>,
 ) -> Result<()> {
-    let text = std::fs::read_to_string(grid_path)
-        .with_context(|| format!("cannot read grid {}", grid_path.display()))?;
-    let grid = OccupancyGrid::from_json(&text)
-        .with_context(|| format!("{} is not a valid grid", grid_path.display()))?;
+    let grid = load_grid(grid_path)?;
+    // The radii of `process` (robot plus clearance, and the tight radius for narrow gaps).
     // The command plans exactly the request: a goal outside the grid is `goal_outside`, one
     // that cannot be reached `goal_blocked` or `no_path`.
     let mut config = PlannerConfig {
         toward_outside_goal: false,
         toward_unreachable_goal: false,
-        ..Default::default()
+        ..load_config(config)?.planner_config()
     };
     if let Some(r) = robot_radius {
         config.robot_radius_m = r;
+        config.tight_radius_m = config.tight_radius_m.map(|t| t.min(r));
     }
     let mut planner = Planner::new(config)?;
     let plan = planner.plan(&grid, start, goal)?;

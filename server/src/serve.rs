@@ -191,7 +191,7 @@ pub async fn run(
         config.workers
     );
     shutdown.await;
-    eprintln!("stereonav serve: shutting down");
+    tracing::info!("shutting down: finishing the frames in flight");
     engine.shutdown();
     health_reporter
         .set_not_serving::<PerceptionServer<PerceptionService>>()
@@ -203,11 +203,11 @@ pub async fn run(
         if let Some(t) = zenoh_task
             && let Ok(Err(e)) = t.await
         {
-            eprintln!("stereonav serve: zenoh: {e:#}");
+            tracing::error!(error = %format!("{e:#}"), "zenoh transport failed");
         }
     };
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
-        eprintln!("stereonav serve: streams still open after {SHUTDOWN_GRACE:?}, exiting");
+        tracing::warn!(grace = ?SHUTDOWN_GRACE, "streams still open after the grace period, exiting");
     }
     drop(engine);
     // Workers exit once the engine's queue is closed and their frame is done; wait for

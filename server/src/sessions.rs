@@ -270,6 +270,7 @@ impl Engine {
                     stats: Mutex::new(Stats::default()),
                 });
                 sessions.insert(frame.robot_id.clone(), s.clone());
+                tracing::info!(robot = %frame.robot_id, sessions = sessions.len(), "new robot session");
                 s
             }
         };
@@ -433,6 +434,7 @@ impl Engine {
         st.last_sequence = Some(frame.sequence);
         st.nominal = nominal;
         let c = &report.calibration;
+        log_calibration(&session.id, st.current.as_ref(), &report);
         st.estimated |= c.accepted;
         st.current = Some(c.clone());
         st.history.push_back(CalibrationEvent {
@@ -506,6 +508,34 @@ impl Engine {
             });
         }
         Some(info(&s))
+    }
+}
+
+/// Logs what an operator needs of a frame's calibration: accepted after none or a rejection,
+/// rejected after an accepted one (each cause once, not every frame), and the mount replaced.
+fn log_calibration(robot: &str, previous: Option<&CalibrationReport>, report: &FrameReport) {
+    let c = &report.calibration;
+    let was_accepted = previous.is_some_and(|p| p.accepted);
+    let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+    if c.accepted && !was_accepted {
+        tracing::info!(
+            robot,
+            pitch_deg = fmt(c.pitch_deg),
+            height_m = fmt(c.height_m),
+            roll_deg = fmt(c.roll_deg),
+            "calibration accepted"
+        );
+    } else if !c.accepted && was_accepted {
+        tracing::info!(
+            robot,
+            reason = c.reason.as_deref().unwrap_or("-"),
+            "calibration rejected"
+        );
+    }
+    for w in &report.warnings {
+        if w.kind == "calibration_replaced" || w.kind == "nominal_mount_disagrees" {
+            tracing::info!(robot, kind = %w.kind, "{}", w.message);
+        }
     }
 }
 

@@ -75,9 +75,11 @@ pub async fn run(
         .declare_queryable(format!("{prefix}/*/calibration"))
         .await
         .map_err(|e| anyhow!("zenoh queryable: {e}"))?;
-    eprintln!(
-        "stereonav serve: zenoh {} on {:?}, keys {prefix}/<robot>/frames|results|calibration",
-        config.mode, config.listen
+    tracing::info!(
+        mode = %config.mode,
+        listen = ?config.listen,
+        connect = ?config.connect,
+        "zenoh up, keys {prefix}/<robot>/frames|results|errors|calibration"
     );
     loop {
         tokio::select! {
@@ -141,6 +143,7 @@ pub async fn run(
             }
         }
     }
+    tracing::info!("zenoh down");
     session
         .close()
         .await

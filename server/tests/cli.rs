@@ -242,3 +242,59 @@ fn plan_answers_path_json_and_process_plans_to_the_goal() -> TestResult {
     assert!(String::from_utf8(out.stderr)?.contains("bad.json"));
     Ok(())
 }
+
+#[test]
+fn process_prints_a_summary_or_json_and_plan_reads_its_map() -> TestResult {
+    let oak = shared("oakd-indoor");
+    let dir = tmp("summary")?;
+    let result_path = dir.join("result.json");
+    let out = bin()
+        .arg("process")
+        .args(pair_args(&oak, "cycles_left.png", "cycles_right.png"))
+        // A goal behind and to the left: negative numbers are taken as they are.
+        .args(["--goal", "-1,0.5", "--out"])
+        .arg(&result_path)
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout)?;
+    assert!(text.starts_with("calibration: pitch "), "{text}");
+    assert!(text.contains("clusters: "), "{text}");
+    assert!(text.contains("path: "), "{text}");
+    assert!(
+        text.lines().count() < 30,
+        "a summary, not RESULT.json: {text}"
+    );
+    let result: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&result_path)?)?;
+    assert!(result["map"]["width"].as_u64().is_some_and(|w| w > 10));
+    // --json: RESULT.json on one line, the same clusters.
+    let out = bin()
+        .arg("process")
+        .args(pair_args(&oak, "cycles_left.png", "cycles_right.png"))
+        .arg("--json")
+        .output()?;
+    let text = String::from_utf8(out.stdout)?;
+    assert_eq!(text.trim_end().lines().count(), 1);
+    let again: serde_json::Value = serde_json::from_str(&text)?;
+    assert_eq!(again["clusters"], result["clusters"]);
+    // RESULT.json's rounding at the edge: no float noise in the numbers.
+    let pitch = again["calibration"]["pitch_deg"].to_string();
+    assert!(pitch.len() <= 9, "{pitch}");
+    // `plan` reads the map of the RESULT.json.
+    let out = bin()
+        .args(["plan", "--grid"])
+        .arg(&result_path)
+        .args(["--start", "0,0", "--goal", "1.5,0"])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    assert!(plan["status"].is_string(), "{plan}");
+    Ok(())
+}

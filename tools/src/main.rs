@@ -187,7 +187,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
     use stereonav_agent::agent::{AgentOptions, SimCamera, run};
     use stereonav_agent::base::{ScoutLimits, SimScout};
     outln!(
-        "closed loop: service and simulated Scout on loopback gRPC, goal ({:.2}, {:.2}) m",
+        "closed loop: service and simulated Scout on loopback gRPC, goal ({:.2}, {:.2}) m (progress on stderr)",
         goal[0],
         goal[1]
     );
@@ -257,52 +257,14 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
     Ok(())
 }
 
+/// The frame's summary, and the scene's true mount to compare the calibration with.
 fn print_summary(report: &FrameReport, scene: &stereonav_sim::Scene) -> Result<()> {
-    let c = &report.calibration;
-    let fmt = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:.2}"));
+    outln!("{}", stereonav_server::summary::frame_summary(report));
     outln!(
-        "calibration: pitch {} deg, height {} m, roll {} deg, {} ({} verdict, {} floor pixels); true: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
-        fmt(c.pitch_deg),
-        fmt(c.height_m),
-        fmt(c.roll_deg),
-        if c.accepted { "accepted" } else { "rejected" },
-        match c.verdict {
-            Some(stereonav_pipeline::ground::Verdict::Strong) => "strong",
-            Some(stereonav_pipeline::ground::Verdict::Weak) => "weak",
-            None => "no",
-        },
-        c.floor_pixels.unwrap_or(0),
+        "true mount: pitch {:.2} deg, height {:.2} m, roll {:.2} deg",
         scene.mount.pitch_deg,
         scene.mount.height_m,
         scene.mount.roll_deg
-    );
-    outln!("clusters: {}", report.clusters.len());
-    for k in &report.clusters {
-        outln!(
-            "  #{} {:?}: nearest {:.2} m, centroid ({:.2}, {:.2}, {:.2}) m, x {:.2}..{:.2}, y {:.2}..{:.2}, z {:.2}..{:.2}, {} px",
-            k.id,
-            k.kind,
-            k.nearest_m,
-            k.centroid_m[0],
-            k.centroid_m[1],
-            k.centroid_m[2],
-            k.min_m[0],
-            k.max_m[0],
-            k.min_m[1],
-            k.max_m[1],
-            k.min_m[2],
-            k.max_m[2],
-            k.pixels
-        );
-    }
-    for w in &report.warnings {
-        outln!("warning {}: {}", w.kind, w.message);
-    }
-    outln!(
-        "floor residual: {:.3}% of pixels; total {:.1} ms (stereo {:.1} ms)",
-        100.0 * report.floor_residual_fraction,
-        report.timing_ms.total_ms,
-        report.timing_ms.stereo_ms
     );
     Ok(())
 }
