@@ -18,7 +18,8 @@ pub type TestResult = Result<(), TestError>;
 pub static ONE_AT_A_TIME: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 /// A workspace binary next to this test's build (`target/<profile>/NAME`). `cargo test
-/// --workspace` builds them (the server and agent crates have integration tests).
+/// --workspace` builds them (the server, agent and tools crates have integration tests; a
+/// crate without one would not get its binary built).
 pub fn binary(name: &str) -> Result<PathBuf, TestError> {
     let exe = std::env::current_exe()?;
     // target/<profile>/deps/<test> → target/<profile>/<name>
