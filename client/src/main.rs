@@ -146,8 +146,7 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
 fn main() {
     stereonav_common::logging::init();
     if let Err(e) = real_main() {
-        eprintln!("error: {e:#}");
-        std::process::exit(2);
+        stereonav_common::cli::exit_on_error(e.as_ref());
     }
 }
 

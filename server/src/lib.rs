@@ -17,19 +17,4 @@ pub mod sessions;
 pub mod summary;
 pub mod zenoh_transport;
 
-/// An error and its sources, each once, joined by ": " (what a client is told; logs and
-/// the command line print the chain the same way).
-pub fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut source = e.source();
-    while let Some(s) = source {
-        let part = s.to_string();
-        // An error that already prints its source (a library's) is not repeated.
-        if !text.ends_with(&part) {
-            text.push_str(": ");
-            text.push_str(&part);
-        }
-        source = s.source();
-    }
-    text
-}
+pub use stereonav_common::cli::error_chain;

@@ -142,28 +142,12 @@ enum Command {
     External(Vec<OsString>),
 }
 
-/// `println!` that returns an error instead of panicking when stdout is closed (`| head`).
-macro_rules! outln {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        writeln!(std::io::stdout().lock(), $($arg)*)?
-    }};
-}
+use stereonav_common::outln;
 
 fn main() {
     stereonav_common::logging::init();
-    let cli = Cli::parse();
-    if let Err(e) = run(cli) {
-        // A reader that went away (`stereonav bench ... | head`) is not an error.
-        let broken_pipe = e
-            .chain()
-            .filter_map(|c| c.downcast_ref::<std::io::Error>())
-            .any(|io| io.kind() == std::io::ErrorKind::BrokenPipe);
-        if broken_pipe {
-            return;
-        }
-        eprintln!("error: {e:#}");
-        std::process::exit(2);
+    if let Err(e) = run(Cli::parse()) {
+        stereonav_common::cli::exit_on_error(e.as_ref());
     }
 }
 

@@ -69,20 +69,12 @@ enum Command {
     },
 }
 
-/// `println!` that returns an error instead of panicking when stdout is closed (`| head`).
-macro_rules! outln {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        writeln!(std::io::stdout().lock(), $($arg)*)?
-    }};
-}
+use stereonav_common::outln;
 
 fn main() {
     stereonav_common::logging::init();
-    let cli = Cli::parse();
-    if let Err(e) = run(cli) {
-        eprintln!("error: {e:#}");
-        std::process::exit(2);
+    if let Err(e) = run(Cli::parse()) {
+        stereonav_common::cli::exit_on_error(e.as_ref());
     }
 }
 
