@@ -12,7 +12,10 @@ use crate::transport::{Link, Transport};
 use serde::Serialize;
 use std::collections::VecDeque;
 use std::time::{Duration, Instant};
-use stereonav_proto::pb;
+use stereonav_pipeline::map::{OCCUPIED_THRESHOLD, OccupancyGrid};
+use stereonav_pipeline::pipeline::CalibrationReport;
+use stereonav_pipeline::plan::PlanStatus;
+use stereonav_proto::FrameRequest;
 
 /// Options of one run.
 #[derive(Debug, Clone)]
@@ -133,10 +136,15 @@ fn now_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
+/// The mount a result's calibration used: `[pitch_deg, height_m, roll_deg]`.
+fn mount_of(c: &CalibrationReport) -> Option<[f64; 3]> {
+    Some([c.pitch_deg?, c.height_m?, c.roll_deg?])
+}
+
 /// Whether an occupied cell of the latest map lies in the corridor the robot sweeps over
 /// `distance` ahead (the map is in the ground frame of its frame, taken at `map_pose`).
 fn obstacle_ahead(
-    map: &pb::OccupancyGrid,
+    map: &OccupancyGrid,
     map_pose: Pose2,
     pose: Pose2,
     distance: f64,
@@ -144,9 +152,7 @@ fn obstacle_ahead(
 ) -> bool {
     /// Corridor sampling step, metres: finer than the map's cells.
     const STEP_M: f64 = 0.025;
-    let Some(origin) = map.origin_m.as_ref() else {
-        return false;
-    };
+    let origin = map.origin_m;
     let res = map.resolution_m;
     if res <= 0.0 || map.data.len() != map.width as usize * map.height as usize {
         return false;
@@ -154,13 +160,13 @@ fn obstacle_ahead(
     let occupied = |world: [f64; 2]| {
         let g = map_pose.inverse_apply(world);
         let (c, r) = (
-            ((g[0] - origin.x) / res).floor(),
-            ((g[1] - origin.y) / res).floor(),
+            ((g[0] - origin[0]) / res).floor(),
+            ((g[1] - origin[1]) / res).floor(),
         );
         if c < 0.0 || r < 0.0 || c >= f64::from(map.width) || r >= f64::from(map.height) {
             return false;
         }
-        (map.data[r as usize * map.width as usize + c as usize] as i8) >= 50
+        map.data[r as usize * map.width as usize + c as usize] >= OCCUPIED_THRESHOLD
     };
     let (nx, ny) = (
         (distance / STEP_M).ceil() as i32,
@@ -206,7 +212,7 @@ pub async fn run(
     let mut captures: VecDeque<(u64, Pose2, Instant)> = VecDeque::new();
     let mut seq = 0u64;
     let mut plan: Vec<[f64; 2]> = Vec::new();
-    let mut latest_map: Option<(pb::OccupancyGrid, Pose2)> = None;
+    let mut latest_map: Option<(OccupancyGrid, Pose2)> = None;
     let mut last_result: Option<Instant> = None;
     let mut last_stop_reason = String::new();
     let mut no_path_since: Option<Instant> = None;
@@ -266,35 +272,24 @@ pub async fn run(
                             t: t(arrived),
                             sequence: r.sequence,
                             latency_ms: (arrived - captured).as_secs_f64() * 1e3,
-                            path_status: r.path.as_ref().map_or("none".into(), |p| {
-                                format!(
-                                    "{:?}",
-                                    pb::PathStatus::try_from(p.status)
-                                        .unwrap_or(pb::PathStatus::Unspecified)
-                                )
-                            }),
-                            mount: r
-                                .calibration
+                            path_status: r
+                                .report
+                                .path
                                 .as_ref()
-                                .filter(|c| c.has_mount)
-                                .map(|c| [c.pitch_deg, c.height_m, c.roll_deg]),
-                            trusted: r.path.as_ref().is_some_and(|p| p.trusted),
+                                .map_or("none".into(), |p| format!("{:?}", p.status)),
+                            mount: mount_of(&r.report.calibration),
+                            trusted: r.report.path.as_ref().is_some_and(|p| p.trusted),
                         });
                         last_result = Some(arrived);
-                        latest_map = r.map.take().map(|m| (m, pose));
+                        latest_map = r.report.map.take().map(|m| (m, pose));
                         // A path planned on a frame whose perception the service does not
                         // trust (weak calibration, swapped images, ...) is not driven on.
-                        untrusted_path = r.path.as_ref().is_some_and(|p| !p.trusted);
-                        if let Some(p) = r.path.as_ref().filter(|p| {
+                        untrusted_path = r.report.path.as_ref().is_some_and(|p| !p.trusted);
+                        if let Some(p) = r.report.path.as_ref().filter(|p| {
                             p.trusted
-                                && (p.status == pb::PathStatus::Found as i32
-                                    || p.status == pb::PathStatus::TowardGoal as i32)
+                                && matches!(p.status, PlanStatus::Found | PlanStatus::TowardGoal)
                         }) {
-                            plan = p
-                                .waypoints_m
-                                .iter()
-                                .map(|w| pose.apply([w.x, w.y]))
-                                .collect();
+                            plan = p.waypoints_m.iter().map(|&w| pose.apply(w)).collect();
                             traj.paths.push(plan.clone());
                         } else {
                             plan.clear();
@@ -333,17 +328,16 @@ pub async fn run(
                 // covers a source that keeps failing.
                 Err(_) => None,
             };
-            if let Some((left, right)) = captured {
+            if let Some(images) = captured {
                 seq += 1;
-                let frame = pb::StereoFrame {
+                let frame = FrameRequest {
                     robot_id: opts.robot_id.clone(),
                     sequence: seq,
                     capture_time_ns: now_ns(),
-                    camera: Some(pb::Camera::from(source.camera())),
-                    left: Some(left),
-                    right: Some(right),
-                    goal: goal_local.map(|g| pb::Point2 { x: g[0], y: g[1] }),
-                    odom_pose: Some(stereonav_proto::encode_pose(odom)),
+                    camera: Some(source.camera().clone()),
+                    images,
+                    goal: goal_local,
+                    odom: Some(odom),
                     forget_blind_zone: std::mem::take(&mut forget_pending),
                 };
                 traj.captures.push(CaptureLog {
@@ -567,6 +561,9 @@ mod tests {
     use std::future::Future;
     use std::pin::Pin;
     use stereonav_pipeline::camera::CameraModel;
+    use stereonav_pipeline::pipeline::{FrameReport, StageTiming};
+    use stereonav_pipeline::plan::{Plan, PlanTiming};
+    use stereonav_proto::FrameAnswer;
     use tokio::sync::mpsc;
 
     /// A service that answers every frame "goal blocked", the even ones `late`; with
@@ -578,17 +575,44 @@ mod tests {
 
     /// A 1 m square map (5 cm cells, the robot at its centre) with a row of occupied cells
     /// across x = 0.25 m.
-    fn wall_ahead_map() -> pb::OccupancyGrid {
-        let mut data = vec![0u8; 20 * 20];
+    fn wall_ahead_map() -> OccupancyGrid {
+        let mut data = vec![0i8; 20 * 20];
         for r in 0..20 {
             data[r * 20 + 15] = 100;
         }
-        pb::OccupancyGrid {
+        OccupancyGrid {
             resolution_m: 0.05,
-            origin_m: Some(pb::Point2 { x: -0.5, y: -0.5 }),
+            origin_m: [-0.5, -0.5],
             width: 20,
             height: 20,
             data,
+        }
+    }
+
+    /// An answer "goal blocked" to frame `sequence`, with `map`.
+    fn goal_blocked(sequence: u64, map: Option<OccupancyGrid>) -> FrameAnswer {
+        FrameAnswer {
+            robot_id: "test".into(),
+            sequence,
+            capture_time_ns: 0,
+            dropped_frames: 0,
+            report: FrameReport {
+                calibration: CalibrationReport::default(),
+                map,
+                path: Some(Plan {
+                    status: PlanStatus::GoalBlocked,
+                    waypoints_m: Vec::new(),
+                    length_m: 0.0,
+                    lee_length_cells: None,
+                    iterations: 0,
+                    trusted: true,
+                    timing_ms: PlanTiming::default(),
+                }),
+                clusters: Vec::new(),
+                warnings: Vec::new(),
+                floor_residual_fraction: 0.0,
+                timing_ms: StageTiming::default(),
+            },
         }
     }
 
@@ -596,23 +620,14 @@ mod tests {
         fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
             let (late, wall_ahead) = (self.late, self.wall_ahead);
             Box::pin(async move {
-                let (frames, mut incoming) = mpsc::channel::<pb::StereoFrame>(1);
+                let (frames, mut incoming) = mpsc::channel::<FrameRequest>(1);
                 let (answers, results) = mpsc::channel(4);
                 tokio::spawn(async move {
                     while let Some(f) = incoming.recv().await {
                         if f.sequence.is_multiple_of(2) {
                             tokio::time::sleep(late).await;
                         }
-                        let r = pb::FrameResult {
-                            sequence: f.sequence,
-                            path: Some(pb::Path {
-                                status: pb::PathStatus::GoalBlocked as i32,
-                                trusted: true,
-                                ..Default::default()
-                            }),
-                            map: wall_ahead.then(wall_ahead_map),
-                            ..Default::default()
-                        };
+                        let r = goal_blocked(f.sequence, wall_ahead.then(wall_ahead_map));
                         if answers.send(Ok(r)).await.is_err() {
                             break;
                         }
@@ -651,10 +666,9 @@ mod tests {
         fn capture(
             &mut self,
             _truth: Option<Pose2>,
-        ) -> anyhow::Result<Option<(pb::Image, pb::Image)>> {
+        ) -> anyhow::Result<Option<stereonav_proto::EncodedPair>> {
             let img = stereonav_pipeline::image::GrayImage::from_vec(32, 24, vec![0; 32 * 24])?;
-            let wire = stereonav_proto::raw_mono8(&img);
-            Ok(Some((wire.clone(), wire)))
+            Ok(Some(stereonav_proto::EncodedPair::mono8(&img, &img)))
         }
     }
 

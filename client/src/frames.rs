@@ -7,14 +7,14 @@ use crate::base::Pose2;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use stereonav_pipeline::camera::CameraModel;
-use stereonav_proto::pb;
+use stereonav_proto::EncodedPair;
 
 /// A source of rectified stereo pairs.
 pub trait FrameSource: Send {
     fn camera(&self) -> &CameraModel;
-    /// The next pair as wire images, `None` when the source has no more. `truth` is a
+    /// The next pair, encoded for the wire; `None` when the source has no more. `truth` is a
     /// simulated robot's true pose (`None` on a real robot).
-    fn capture(&mut self, truth: Option<Pose2>) -> Result<Option<(pb::Image, pb::Image)>>;
+    fn capture(&mut self, truth: Option<Pose2>) -> Result<Option<EncodedPair>>;
 }
 
 /// Renders the `sim` scene from the robot's true pose every frame.
@@ -41,7 +41,7 @@ impl FrameSource for SimCamera {
         &self.camera
     }
 
-    fn capture(&mut self, truth: Option<Pose2>) -> Result<Option<(pb::Image, pb::Image)>> {
+    fn capture(&mut self, truth: Option<Pose2>) -> Result<Option<EncodedPair>> {
         let Some(pose) = truth else {
             bail!("the simulated camera needs the simulated base's true pose");
         };
@@ -54,10 +54,7 @@ impl FrameSource for SimCamera {
             .retain(|b| b.visible_frames.is_none_or(|n| frames < n));
         self.frames = self.frames.saturating_add(1);
         let (left, right) = stereonav_sim::render_views(&self.scene)?;
-        Ok(Some((
-            stereonav_proto::raw_mono8(&left),
-            stereonav_proto::raw_mono8(&right),
-        )))
+        Ok(Some(EncodedPair::mono8(&left, &right)))
     }
 }
 
@@ -146,19 +143,14 @@ impl FrameSource for DirFrames {
         &self.camera
     }
 
-    fn capture(&mut self, _truth: Option<Pose2>) -> Result<Option<(pb::Image, pb::Image)>> {
+    fn capture(&mut self, _truth: Option<Pose2>) -> Result<Option<EncodedPair>> {
         let Some((_, left, right)) = self.pairs.get(self.next) else {
             return Ok(None);
         };
         self.next += 1;
-        let read = |p: &PathBuf| {
-            std::fs::read(p)
-                .with_context(|| format!("cannot read {}", p.display()))
-                .map(|png| pb::Image {
-                    data: Some(pb::image::Data::Png(png)),
-                })
-        };
-        Ok(Some((read(left)?, read(right)?)))
+        let read =
+            |p: &PathBuf| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+        Ok(Some(EncodedPair::png(read(left)?, read(right)?)))
     }
 }
 

@@ -12,7 +12,8 @@ use crate::transport::Transport;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::time::Duration;
-use stereonav_proto::pb;
+use stereonav_pipeline::ground::Verdict;
+use stereonav_proto::{FrameAnswer, FrameRequest};
 
 /// How long one frame's result may take.
 const RESULT_WAIT: Duration = Duration::from_secs(30);
@@ -59,7 +60,7 @@ pub async fn replay(
                 capture.sequence
             );
         };
-        let Some((left, right)) = source.capture(Some(Pose2 { x, y, theta }))? else {
+        let Some(images) = source.capture(Some(Pose2 { x, y, theta }))? else {
             bail!("the frame source ran out at frame {}", capture.sequence);
         };
         let [ox, oy, otheta] = capture.odom;
@@ -68,15 +69,14 @@ pub async fn replay(
             y: oy,
             theta: otheta,
         };
-        let frame = pb::StereoFrame {
+        let frame = FrameRequest {
             robot_id: robot_id.to_owned(),
             sequence: capture.sequence,
             capture_time_ns: (capture.t * 1e9) as i64,
-            camera: Some(pb::Camera::from(source.camera())),
-            left: Some(left),
-            right: Some(right),
-            goal: capture.goal.map(|g| pb::Point2 { x: g[0], y: g[1] }),
-            odom_pose: Some(stereonav_proto::encode_pose(odom)),
+            camera: Some(source.camera().clone()),
+            images,
+            goal: capture.goal,
+            odom: Some(odom),
             forget_blind_zone: capture.forget_blind_zone,
         };
         link.frames
@@ -104,35 +104,39 @@ pub async fn replay(
     Ok(())
 }
 
-fn line(capture: &CaptureLog, odom: Pose2, r: &pb::FrameResult) -> ReplayLine {
-    let cal = r.calibration.clone().unwrap_or_default();
-    let path = r.path.clone().unwrap_or_default();
+fn line(capture: &CaptureLog, odom: Pose2, answer: &FrameAnswer) -> ReplayLine {
+    let r = &answer.report;
+    let cal = &r.calibration;
+    let path = r.path.as_ref();
     ReplayLine {
         sequence: capture.sequence,
         t: capture.t,
         truth: capture.truth,
-        pitch_deg: cal.pitch_deg,
-        height_m: cal.height_m,
-        roll_deg: cal.roll_deg,
+        pitch_deg: cal.pitch_deg.unwrap_or(0.0),
+        height_m: cal.height_m.unwrap_or(0.0),
+        roll_deg: cal.roll_deg.unwrap_or(0.0),
         calibration_accepted: cal.accepted,
-        verdict: cal.verdict,
-        calibration_reason: cal.reason,
-        path_status: format!(
-            "{:?}",
-            pb::PathStatus::try_from(path.status).unwrap_or(pb::PathStatus::Unspecified)
-        ),
-        path_trusted: path.trusted,
-        path_length_m: path.length_m,
-        path_m: path
-            .waypoints_m
-            .iter()
-            .map(|w| odom.apply([w.x, w.y]))
-            .collect(),
+        verdict: cal
+            .verdict
+            .map_or("", |v| match v {
+                Verdict::Strong => "strong",
+                Verdict::Weak => "weak",
+            })
+            .to_owned(),
+        calibration_reason: cal.reason.clone().unwrap_or_default(),
+        path_status: path.map_or("Unspecified".to_owned(), |p| format!("{:?}", p.status)),
+        path_trusted: path.is_some_and(|p| p.trusted),
+        path_length_m: path.map_or(0.0, |p| p.length_m),
+        path_m: path.map_or_else(Vec::new, |p| {
+            p.waypoints_m.iter().map(|&w| odom.apply(w)).collect()
+        }),
         warnings: r.warnings.iter().map(|w| w.kind.clone()).collect(),
-        occupied_cells: r
-            .map
-            .as_ref()
-            .map_or(0, |m| m.data.iter().filter(|&&v| (v as i8) >= 50).count()),
+        occupied_cells: r.map.as_ref().map_or(0, |m| {
+            m.data
+                .iter()
+                .filter(|&&v| v >= stereonav_pipeline::map::OCCUPIED_THRESHOLD)
+                .count()
+        }),
         clusters: r.clusters.len(),
     }
 }

@@ -3,16 +3,27 @@
 
 use std::future::Future;
 use std::pin::Pin;
-use stereonav_proto::pb;
 use stereonav_proto::pb::perception_client::PerceptionClient;
+use stereonav_proto::{FrameAnswer, FrameRequest, pb};
 use tokio::sync::mpsc;
+use tokio_stream::StreamExt as _;
 
 /// An open link: frames out (one waits at most), results in. The results channel closes
 /// when the connection drops.
 #[derive(Debug)]
 pub struct Link {
-    pub frames: mpsc::Sender<pb::StereoFrame>,
-    pub results: mpsc::Receiver<Result<pb::FrameResult, String>>,
+    pub frames: mpsc::Sender<FrameRequest>,
+    pub results: mpsc::Receiver<Result<FrameAnswer, String>>,
+}
+
+/// A wire result as the agent takes it: a result that does not decode is a rejection.
+fn answer(r: &pb::FrameResult) -> Result<FrameAnswer, String> {
+    FrameAnswer::try_from(r).map_err(|e| {
+        format!(
+            "malformed FrameResult: {}",
+            stereonav_common::cli::error_chain(&e)
+        )
+    })
 }
 
 /// A way to open a [`Link`] to the service.
@@ -38,15 +49,14 @@ impl Transport for GrpcTransport {
                 .max_encoding_message_size(64 << 20);
             let (ftx, frx) = mpsc::channel(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
-            let mut stream = client
-                .stream(tokio_stream::wrappers::ReceiverStream::new(frx))
-                .await?
-                .into_inner();
+            let frames =
+                tokio_stream::wrappers::ReceiverStream::new(frx).map(pb::StereoFrame::from);
+            let mut stream = client.stream(frames).await?.into_inner();
             tokio::spawn(async move {
                 loop {
                     match stream.message().await {
                         Ok(Some(r)) => {
-                            if rtx.send(Ok(r)).await.is_err() {
+                            if rtx.send(answer(&r)).await.is_err() {
                                 break;
                             }
                         }
@@ -102,7 +112,7 @@ impl Transport for ZenohTransport {
                 .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh subscriber {}: {e}", keys.errors()))?;
-            let (ftx, mut frx) = mpsc::channel::<pb::StereoFrame>(1);
+            let (ftx, mut frx) = mpsc::channel::<FrameRequest>(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             tokio::spawn(async move {
                 loop {
@@ -110,13 +120,14 @@ impl Transport for ZenohTransport {
                         frame = frx.recv() => {
                             // The agent dropped the link: close the session.
                             let Some(frame) = frame else { break };
-                            let _ = publisher.put(frame.encode_to_vec()).await;
+                            let _ = publisher.put(pb::StereoFrame::from(frame).encode_to_vec()).await;
                         }
                         sample = results.recv_async() => {
                             let Ok(sample) = sample else { break };
                             let bytes = sample.payload().to_bytes();
                             let r = pb::FrameResult::decode(bytes.as_ref())
-                                .map_err(|e| format!("malformed FrameResult: {e}"));
+                                .map_err(|e| format!("malformed FrameResult: {e}"))
+                                .and_then(|r| answer(&r));
                             if rtx.send(r).await.is_err() {
                                 break;
                             }

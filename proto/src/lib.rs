@@ -8,6 +8,9 @@ use stereonav_pipeline::pipeline::{ClusterReport, FrameReport};
 use stereonav_pipeline::plan::{Plan, PlanStatus};
 use stereonav_pipeline::segment::ClusterKind;
 
+mod answer;
+pub use answer::FrameAnswer;
+
 /// The generated messages and services.
 #[allow(clippy::all, missing_debug_implementations)]
 pub mod pb {
@@ -281,12 +284,47 @@ pub struct EncodedPair {
 }
 
 impl EncodedPair {
+    /// A pair of grey images, sent as raw mono8 (their high bytes).
+    pub fn mono8(left: &GrayImage, right: &GrayImage) -> Self {
+        Self {
+            left: Some(raw_mono8(left)),
+            right: Some(raw_mono8(right)),
+        }
+    }
+
+    /// A pair of PNG files' bytes, sent as they are.
+    pub fn png(left: Vec<u8>, right: Vec<u8>) -> Self {
+        let image = |png| pb::Image {
+            data: Some(pb::image::Data::Png(png)),
+        };
+        Self {
+            left: Some(image(left)),
+            right: Some(image(right)),
+        }
+    }
+
     /// Decodes both images to grey.
     pub fn decode(&self) -> Result<(GrayImage, GrayImage), ProtoError> {
         Ok((
             decode_image(self.left.as_ref(), "left")?,
             decode_image(self.right.as_ref(), "right")?,
         ))
+    }
+}
+
+impl From<FrameRequest> for pb::StereoFrame {
+    fn from(f: FrameRequest) -> Self {
+        pb::StereoFrame {
+            robot_id: f.robot_id,
+            sequence: f.sequence,
+            capture_time_ns: f.capture_time_ns,
+            camera: f.camera.as_ref().map(pb::Camera::from),
+            left: f.images.left,
+            right: f.images.right,
+            goal: f.goal.map(|g| pb::Point2 { x: g[0], y: g[1] }),
+            odom_pose: f.odom.map(encode_pose),
+            forget_blind_zone: f.forget_blind_zone,
+        }
     }
 }
 

@@ -53,13 +53,7 @@ pub fn calibration_state(s: &SessionInfo) -> pb::CalibrationState {
 
 /// A frame's answer on the wire.
 pub fn frame_result(a: &FrameAnswer) -> pb::FrameResult {
-    pb::FrameResult {
-        robot_id: a.robot_id.clone(),
-        sequence: a.sequence,
-        capture_time_ns: a.capture_time_ns,
-        dropped_frames: a.dropped_frames,
-        ..pb::FrameResult::from(&a.report)
-    }
+    pb::FrameResult::from(a)
 }
 
 /// Decodes a wire frame and queues it; a frame that does not decode is refused at once.

@@ -19,6 +19,7 @@ use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
 use stereonav_pipeline::pipeline::{CalibrationReport, FrameReport};
 use stereonav_pipeline::{Pipeline, PipelineConfig};
+pub use stereonav_proto::FrameAnswer;
 use stereonav_proto::{FrameRequest, ProtoError};
 use tokio::sync::oneshot;
 
@@ -72,17 +73,6 @@ pub struct EngineConfig {
 pub struct CalibrationEvent {
     pub time_ns: i64,
     pub calibration: CalibrationReport,
-}
-
-/// A frame's answer: the pipeline's results at full precision, for one robot's frame.
-#[derive(Debug, Clone)]
-pub struct FrameAnswer {
-    pub robot_id: String,
-    pub sequence: u64,
-    pub capture_time_ns: i64,
-    /// The robot's frames dropped so far.
-    pub dropped_frames: u64,
-    pub report: FrameReport,
 }
 
 /// What REST and gRPC report about a session.
