@@ -29,6 +29,7 @@ struct Cli {
     /// Key prefix of the service's Zenoh keys.
     #[arg(long, default_value = "stereonav")]
     zenoh_prefix: String,
+    /// This robot's id: its session on the service (one per robot).
     #[arg(long, default_value = "scout")]
     robot_id: String,
     /// A directory of numbered pairs left_NNNNNN.png / right_NNNNNN.png with camera.json.
@@ -49,14 +50,17 @@ struct Cli {
     /// streams); --sim-scene simulates the base.
     #[arg(long, conflicts_with = "sim_scene")]
     ros2_base: Option<String>,
+    /// Zenoh key of the ROS 2 base's velocity commands (a namespaced robot: ns/cmd_vel).
     #[arg(long, default_value = "cmd_vel")]
     cmd_vel_key: String,
+    /// Zenoh key of the ROS 2 base's odometry.
     #[arg(long, default_value = "odom")]
     odom_key: String,
     /// Goal X,Y in the odometry (simulation: the scene's world) frame, metres. Without one
     /// the agent streams frames and keeps the base stopped.
     #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
     goal: Option<[f64; 2]>,
+    /// Write the run's record (TRAJ.json) here.
     #[arg(long)]
     trajectory_out: Option<PathBuf>,
     /// Camera frames per second.
@@ -144,10 +148,7 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
 }
 
 fn main() {
-    stereonav_common::logging::init();
-    if let Err(e) = real_main() {
-        stereonav_common::cli::exit_on_error(e.as_ref());
-    }
+    stereonav_common::cli::run_binary(real_main);
 }
 
 fn real_main() -> Result<()> {

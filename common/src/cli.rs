@@ -25,6 +25,15 @@ pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
     text
 }
 
+/// A binary's `main`: installs the logging, runs `run` and ends on its error as
+/// [`exit_on_error`] does.
+pub fn run_binary<E: AsRef<dyn std::error::Error + 'static>>(run: impl FnOnce() -> Result<(), E>) {
+    crate::logging::init();
+    if let Err(e) = run() {
+        exit_on_error(e.as_ref());
+    }
+}
+
 /// Ends a binary on an error: "error: …" with each cause once on stderr and exit status 2,
 /// or quietly when stdout's reader went away (`stereonav bench … | head`).
 pub fn exit_on_error(e: &(dyn std::error::Error + 'static)) -> ! {

@@ -43,17 +43,8 @@ fn astar(blocked: &[bool], n: usize, start: (usize, usize), goal: (usize, usize)
         &start,
         |&(c, r)| {
             let mut out = Vec::with_capacity(8);
-            for (dc, dr) in [
-                (-1i64, -1i64),
-                (0, -1),
-                (1, -1),
-                (-1, 0),
-                (1, 0),
-                (-1, 1),
-                (0, 1),
-                (1, 1),
-            ] {
-                let (nc, nr) = (c as i64 + dc, r as i64 + dr);
+            for (dc, dr) in stereonav_pipeline::plan::NEIGHBOURS {
+                let (nc, nr) = (c as i64 + i64::from(dc), r as i64 + i64::from(dr));
                 if nc < 0 || nr < 0 || nc >= n as i64 || nr >= n as i64 {
                     continue;
                 }

@@ -146,8 +146,8 @@ const ROUTE_NEAR_M: f64 = 0.35;
 
 /// Unreached cell in a wavefront.
 const UNREACHED: u32 = u32::MAX;
-/// The 8 neighbours (dc, dr).
-const NEIGHBOURS: [(i32, i32); 8] = [
+/// The 8 neighbours (dc, dr) of a cell.
+pub const NEIGHBOURS: [(i32, i32); 8] = [
     (-1, -1),
     (0, -1),
     (1, -1),

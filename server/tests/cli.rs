@@ -23,6 +23,15 @@ fn tmp(name: &str) -> Result<PathBuf, std::io::Error> {
     Ok(dir)
 }
 
+/// Asserts that a command exited 0, showing its stderr if not.
+fn succeeded(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 fn pair_args(dir: &Path, left: &str, right: &str) -> Vec<String> {
     vec![
         "--camera".into(),
@@ -38,11 +47,7 @@ fn pair_args(dir: &Path, left: &str, right: &str) -> Vec<String> {
 fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
     let dir = tmp("demo")?;
     let out = bin().args(["demo", "--out-dir"]).arg(&dir).output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let text = String::from_utf8(out.stdout)?;
     // The room's camera is pitched 20° down: the re-calibration finds it within 0.1°.
     let pitch: f64 = text
@@ -98,11 +103,7 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
         .arg(dir.join("labels.png"))
         .args(["--goal", "3.2,-1.0", "--json"])
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let again: serde_json::Value = serde_json::from_slice(&out.stdout)?;
     assert_eq!(
         again["clusters"].as_array().map(Vec::len),
@@ -148,11 +149,7 @@ fn disparity_writes_kitti_png_on_the_motorcycle_pair() -> TestResult {
         .arg(&out_png)
         .args(["--repeat", "2"])
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let img = stereonav_pipeline::image::decode_png(&std::fs::read(&out_png)?, "disp")?;
     assert_eq!((img.width(), img.height()), (741, 500));
     let valid = img.pixels().iter().filter(|&&p| p > 0).count();
@@ -269,11 +266,7 @@ fn bench_prints_per_stage_statistics() -> TestResult {
         ))
         .args(["-n", "2"])
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let text = String::from_utf8(out.stdout)?;
     for stage in ["stereo", "census", "ground", "floor", "segment", "total"] {
         assert!(text.contains(stage), "{stage} missing in {text}");
@@ -306,11 +299,7 @@ fn plan_answers_path_json_and_process_plans_to_the_goal() -> TestResult {
             "0.1",
         ])
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout)?;
     assert_eq!(plan["status"], "found");
     let pts = plan["waypoints_m"].as_array().ok_or("waypoints")?;
@@ -356,11 +345,7 @@ fn process_prints_a_summary_or_json_and_plan_reads_its_map() -> TestResult {
         .args(["--goal", "-1,0.5", "--out"])
         .arg(&result_path)
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let text = String::from_utf8(out.stdout)?;
     assert!(text.starts_with("calibration: pitch "), "{text}");
     assert!(text.contains("clusters: "), "{text}");
@@ -390,11 +375,7 @@ fn process_prints_a_summary_or_json_and_plan_reads_its_map() -> TestResult {
         .arg(&result_path)
         .args(["--start", "0,0", "--goal", "1.5,0"])
         .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    succeeded(&out);
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout)?;
     assert!(plan["status"].is_string(), "{plan}");
     Ok(())

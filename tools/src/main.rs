@@ -72,10 +72,7 @@ enum Command {
 use stereonav_common::outln;
 
 fn main() {
-    stereonav_common::logging::init();
-    if let Err(e) = run(Cli::parse()) {
-        stereonav_common::cli::exit_on_error(e.as_ref());
-    }
+    stereonav_common::cli::run_binary(|| run(Cli::parse()));
 }
 
 fn run(cli: Cli) -> Result<()> {
