@@ -326,13 +326,11 @@ async fn a_phantom_at_its_feet_does_not_hold_it() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let (traj, _) = arrives("phantom-pocket.toml", [3.0, 0.0], 150).await?;
     assert!(
-        traj.stops
-            .iter()
-            .any(|s| s.1 == "obstacle inside the stopping distance"),
+        traj.stopped_for("obstacle inside the stopping distance"),
         "{:?}",
         traj.stops
     );
-    let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
+    let taken = traj.recoveries_taken();
     assert!(taken.contains(&"turn_to_look"), "{taken:?}");
     Ok(())
 }

@@ -95,6 +95,18 @@ pub struct Trajectory {
     pub outcome: Option<Outcome>,
 }
 
+impl Trajectory {
+    /// Whether the robot was ever stopped for `why`.
+    pub fn stopped_for(&self, why: &str) -> bool {
+        self.stops.iter().any(|s| s.1 == why)
+    }
+
+    /// The ways out taken, in order.
+    pub fn recoveries_taken(&self) -> Vec<&str> {
+        self.recoveries.iter().map(|r| r.1.as_str()).collect()
+    }
+}
+
 /// One frame sent (TRAJ.json `captures`).
 #[derive(Debug, Clone, PartialEq, Serialize, serde::Deserialize)]
 pub struct CaptureLog {
@@ -742,13 +754,11 @@ mod tests {
         let (_stop, stop_rx) = tokio::sync::watch::channel(false);
         let traj = run(&opts, &mut base, &mut source, &service, stop_rx).await;
         assert!(
-            traj.stops
-                .iter()
-                .any(|s| s.1 == "obstacle inside the stopping distance"),
+            traj.stopped_for("obstacle inside the stopping distance"),
             "{:?}",
             traj.stops
         );
-        let taken: Vec<&str> = traj.recoveries.iter().map(|r| r.1.as_str()).collect();
+        let taken = traj.recoveries_taken();
         assert_eq!(taken.first(), Some(&TURN_TO_LOOK), "{taken:?}");
         assert!(taken.contains(&FORGET_BLIND_ZONE), "{taken:?}");
         // Always the same way (the goal is to the left), never forwards.

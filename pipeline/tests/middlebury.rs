@@ -14,6 +14,48 @@ fn data_dir() -> PathBuf {
 /// OpenCV StereoSGBM's bad-2 on this pair, measured on this machine kind (shared notes).
 const SGBM_BAD2: f64 = 0.19;
 
+/// Pixels with ground truth, those more than 2 px off or missing, the missing ones, and
+/// the largest true disparity.
+struct Bad2 {
+    total: usize,
+    bad: usize,
+    missing: usize,
+    gt_max: f32,
+}
+
+/// Middlebury's bad-2 against a ground truth ×256 (0: unknown), missing pixels bad.
+fn bad2_of(
+    disp: &stereonav_pipeline::stereo::DisparityImage,
+    gt: &stereonav_pipeline::image::GrayImage,
+) -> Bad2 {
+    let mut b = Bad2 {
+        total: 0,
+        bad: 0,
+        missing: 0,
+        gt_max: 0.0,
+    };
+    for v in 0..gt.height() {
+        for u in 0..gt.width() {
+            let g = gt.get(u, v);
+            if g == 0 {
+                continue;
+            }
+            b.total += 1;
+            let g = f32::from(g) / 256.0;
+            b.gt_max = b.gt_max.max(g);
+            match disp.get(u, v) {
+                Some(d) if (d - g).abs() <= 2.0 => {}
+                Some(_) => b.bad += 1,
+                None => {
+                    b.bad += 1;
+                    b.missing += 1;
+                }
+            }
+        }
+    }
+    b
+}
+
 #[test]
 fn motorcycle_bad2_beats_sgbm() -> TestResult {
     let dir = data_dir();
@@ -30,25 +72,12 @@ fn motorcycle_bad2_beats_sgbm() -> TestResult {
     let t = std::time::Instant::now();
     let disp = matcher.disparity_from_stereo(&left, &right)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
-    let (mut total, mut bad, mut missing) = (0usize, 0usize, 0usize);
-    for v in 0..cam.height {
-        for u in 0..cam.width {
-            let g = gt.get(u, v);
-            if g == 0 {
-                continue;
-            }
-            total += 1;
-            let g = f32::from(g) / 256.0;
-            match disp.get(u, v) {
-                Some(d) if (d - g).abs() <= 2.0 => {}
-                Some(_) => bad += 1,
-                None => {
-                    bad += 1;
-                    missing += 1;
-                }
-            }
-        }
-    }
+    let Bad2 {
+        total,
+        bad,
+        missing,
+        ..
+    } = bad2_of(disp, &gt);
     let bad2 = bad as f64 / total as f64;
     println!(
         "motorcycle: bad-2 {:.2}% (missing {:.2}%), valid {:.1}%, {ms:.1} ms",
@@ -146,26 +175,12 @@ fn motorcycle_settings_sweep() -> TestResult {
         let t = std::time::Instant::now();
         let disp = m.disparity_from_stereo(&left, &right)?.clone();
         let ms = t.elapsed().as_secs_f64() * 1e3;
-        let (mut total, mut bad, mut missing, mut gtmax) = (0usize, 0usize, 0usize, 0f32);
-        for v in 0..500 {
-            for u in 0..741 {
-                let g = gt.get(u, v);
-                if g == 0 {
-                    continue;
-                }
-                total += 1;
-                let g = f32::from(g) / 256.0;
-                gtmax = gtmax.max(g);
-                match disp.get(u, v) {
-                    Some(d) if (d - g).abs() <= 2.0 => {}
-                    Some(_) => bad += 1,
-                    None => {
-                        bad += 1;
-                        missing += 1;
-                    }
-                }
-            }
-        }
+        let Bad2 {
+            total,
+            bad,
+            missing,
+            gt_max: gtmax,
+        } = bad2_of(&disp, &gt);
         println!(
             "{name:12}: bad-2 {:.2}% missing {:.2}% gtmax {gtmax:.1} {ms:.1} ms",
             100.0 * bad as f64 / total as f64,
