@@ -344,14 +344,7 @@ impl Planner {
             None
         };
         let (sc, sr) = ((si % w) as u32, (si / w) as u32);
-        wavefront(
-            &self.blocked,
-            w,
-            h,
-            si,
-            &mut self.from_start,
-            &mut self.queue,
-        );
+        self.start_wavefront(w, h, si);
         // The goal cell; for a goal outside the map (or, if so configured, one that cannot be
         // reached) the reachable cell nearest to it.
         let inside = goal_cell.map(|(gc, gr)| gr as usize * w + gc as usize);
@@ -360,25 +353,9 @@ impl Planner {
         if let (Some(gi), Some(tight)) = (inside, self.config.tight_radius_m)
             && !reachable(self, gi)
         {
-            self.obstacles(grid, tight, start, horizon_m);
-            wavefront(
-                &self.blocked,
-                w,
-                h,
-                si,
-                &mut self.from_start,
-                &mut self.queue,
-            );
+            self.reach_from(grid, tight, (start, horizon_m), si);
             if !reachable(self, gi) {
-                self.obstacles(grid, self.config.robot_radius_m, start, horizon_m);
-                wavefront(
-                    &self.blocked,
-                    w,
-                    h,
-                    si,
-                    &mut self.from_start,
-                    &mut self.queue,
-                );
+                self.reach_from(grid, self.config.robot_radius_m, (start, horizon_m), si);
             }
         }
         let (gi, goal, status) = match inside {
@@ -430,23 +407,36 @@ impl Planner {
             cells.insert(0, from);
         }
         let t4 = std::time::Instant::now();
-        let waypoints = self.shortcut(&cells, w, h);
-        plan.waypoints_m = waypoints
-            .iter()
-            .map(|&(c, r)| grid.centre_of(c, r))
-            .collect();
-        // Exact start and goal at the ends (both lie in their free cells).
-        if let Some(first) = plan.waypoints_m.first_mut() {
-            *first = start;
-        }
-        if plan.waypoints_m.len() == 1 {
-            plan.waypoints_m.push(goal);
-        } else if let Some(last) = plan.waypoints_m.last_mut() {
-            *last = goal;
-        }
+        plan.waypoints_m = self.waypoints(grid, &cells, start, goal);
         plan.length_m = crate::geometry::polyline_length(&plan.waypoints_m);
         plan.timing_ms.path_ms = ms(t4, std::time::Instant::now());
         Ok(finish(plan, status))
+    }
+
+    /// The path's waypoints, metres: the cell path shortened by line-of-sight cuts, with the
+    /// exact start and goal at its ends (both lie in their free cells).
+    fn waypoints(
+        &self,
+        grid: &OccupancyGrid,
+        cells: &[(u32, u32)],
+        start: [f64; 2],
+        goal: [f64; 2],
+    ) -> Vec<[f64; 2]> {
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        let mut waypoints: Vec<[f64; 2]> = self
+            .shortcut(cells, w, h)
+            .iter()
+            .map(|&(c, r)| grid.centre_of(c, r))
+            .collect();
+        if let Some(first) = waypoints.first_mut() {
+            *first = start;
+        }
+        if waypoints.len() == 1 {
+            waypoints.push(goal);
+        } else if let Some(last) = waypoints.last_mut() {
+            *last = goal;
+        }
+        waypoints
     }
 
     /// The cell reachable from the start (by the last start wavefront) nearest to `goal`,
@@ -506,6 +496,31 @@ impl Planner {
             }
         }
         None
+    }
+
+    /// Lee's wavefront from the start cell `si` over the cells not blocked now.
+    fn start_wavefront(&mut self, w: usize, h: usize, si: usize) {
+        wavefront(
+            &self.blocked,
+            w,
+            h,
+            si,
+            &mut self.from_start,
+            &mut self.queue,
+        );
+    }
+
+    /// The obstacles inflated by `radius_m` (within the horizon around the start, as
+    /// [`Self::obstacles`]), then the start wavefront over what is left free.
+    fn reach_from(
+        &mut self,
+        grid: &OccupancyGrid,
+        radius_m: f64,
+        (start, horizon_m): ([f64; 2], Option<f64>),
+        si: usize,
+    ) {
+        self.obstacles(grid, radius_m, start, horizon_m);
+        self.start_wavefront(grid.width as usize, grid.height as usize, si);
     }
 
     /// Marks cells within the robot radius of an obstacle (and unknown cells, if so
