@@ -127,13 +127,13 @@ fn process_cli(
     Ok(serde_json::from_slice(&out.stdout)?)
 }
 
-#[tokio::test]
-async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResult {
-    let svc = start()?;
-    let (cam, r) = room()?;
-    let expected = process_cli(&cam, &r)?;
-    let mut c = client(svc.grpc).await?;
-    // Three frames on a stream; sent one at a time so that none is replaced.
+/// Streams frames 1–3 of the room for `scout-1`, one at a time so that none is replaced,
+/// and returns their results.
+async fn three_frames(
+    c: &mut PerceptionClient<tonic::transport::Channel>,
+    cam: &stereonav_pipeline::camera::CameraModel,
+    r: &stereonav_sim::Rendered,
+) -> Result<Vec<pb::FrameResult>, TestError> {
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     let mut results = c
         .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
@@ -141,10 +141,19 @@ async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResul
         .into_inner();
     let mut got = Vec::new();
     for seq in 1..=3u64 {
-        tx.send(frame("scout-1", seq, &cam, &r)).await?;
+        tx.send(frame("scout-1", seq, cam, r)).await?;
         got.push(results.message().await?.ok_or("stream ended")?);
     }
-    drop(tx);
+    Ok(got)
+}
+
+#[tokio::test]
+async fn a_grpc_stream_answers_as_stereonav_process_does() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let expected = process_cli(&cam, &r)?;
+    let mut c = client(svc.grpc).await?;
+    let got = three_frames(&mut c, &cam, &r).await?;
     assert_eq!(
         got.iter().map(|g| g.sequence).collect::<Vec<_>>(),
         vec![1, 2, 3]
@@ -182,8 +191,15 @@ async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResul
     );
     let map = first.map.as_ref().ok_or("map")?;
     assert_eq!(map.data.len(), (map.width * map.height) as usize);
+    Ok(())
+}
 
-    // REST.
+#[tokio::test]
+async fn rest_reports_the_session_its_calibration_and_metrics() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    three_frames(&mut c, &cam, &r).await?;
     let (status, body) = http_request(svc.http, "GET", "/v1/robots")?;
     assert_eq!(status, 200);
     let robots: serde_json::Value = serde_json::from_str(&body)?;
@@ -221,19 +237,27 @@ async fn grpc_stream_matches_process_and_rest_reports_the_session() -> TestResul
         "{metrics}"
     );
     assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
+    Ok(())
+}
 
-    // gRPC calibration calls.
-    let state = c
-        .get_calibration(pb::CalibrationRequest {
-            robot_id: "scout-1".into(),
-        })
-        .await?
-        .into_inner();
+#[tokio::test]
+async fn grpc_calibration_calls_follow_the_session() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    three_frames(&mut c, &cam, &r).await?;
+    let request = |robot: &str| pb::CalibrationRequest {
+        robot_id: robot.into(),
+    };
+    let state = c.get_calibration(request("scout-1")).await?.into_inner();
+    assert_eq!(state.source, "estimated");
+    assert_eq!(state.history.len(), 3);
+    let state = c.reset_calibration(request("scout-1")).await?.into_inner();
+    assert_eq!(state.source, "nominal");
+    let state = c.get_calibration(request("scout-1")).await?.into_inner();
     assert_eq!(state.source, "nominal");
     let err = c
-        .reset_calibration(pb::CalibrationRequest {
-            robot_id: "ghost".into(),
-        })
+        .reset_calibration(request("ghost"))
         .await
         .expect_err("unknown robot");
     assert_eq!(err.code(), tonic::Code::NotFound);

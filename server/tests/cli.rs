@@ -162,7 +162,7 @@ fn disparity_writes_kitti_png_on_the_motorcycle_pair() -> TestResult {
 }
 
 #[test]
-fn bad_inputs_exit_2_with_a_message_naming_the_file() -> TestResult {
+fn images_that_do_not_fit_the_camera_or_each_other_exit_2() -> TestResult {
     let moto = shared("middlebury-motorcycle");
     let oak = shared("oakd-indoor");
     // Images that do not match the camera.
@@ -187,6 +187,11 @@ fn bad_inputs_exit_2_with_a_message_naming_the_file() -> TestResult {
         .output()?;
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8(out.stderr)?.contains("one size"));
+    Ok(())
+}
+
+#[test]
+fn missing_files_non_png_and_absurd_cameras_exit_2_naming_the_file() -> TestResult {
     // A missing file and a file that is no PNG.
     let dir = tmp("bad")?;
     std::fs::write(
@@ -211,6 +216,13 @@ fn bad_inputs_exit_2_with_a_message_naming_the_file() -> TestResult {
         .output()?;
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8(out.stderr)?.contains("fx"));
+    Ok(())
+}
+
+#[test]
+fn impossible_geometry_and_derived_config_fields_exit_2() -> TestResult {
+    let oak = shared("oakd-indoor");
+    let dir = tmp("geometry")?;
     // Impossible geometry: with doffs -100 no disparity of the 64 searched has a depth.
     let camera: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(oak.join("camera.json"))?)?;
