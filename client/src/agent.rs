@@ -127,8 +127,42 @@ pub struct CaptureLog {
 pub const TURN_TO_LOOK: &str = "turn_to_look";
 pub const FORGET_BLIND_ZONE: &str = "forget_blind_zone";
 
-/// The stop reason for a path planned on a frame the service does not trust.
-const UNTRUSTED_PATH: &str = "path untrusted (perception warnings)";
+/// Why the robot is stopped at a control tick (TRAJ.json `stops` gives [`Self::as_str`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StopReason {
+    NoOdometry,
+    NoConnection,
+    NoFreshResult,
+    /// Forward motion only: the robot may still turn in place.
+    ObstacleAhead,
+    NoGoal,
+    /// A path planned on a frame the service does not trust.
+    UntrustedPath,
+    NoPath,
+}
+
+impl StopReason {
+    /// The words of TRAJ.json `stops` (a contract: scripts and tests read them).
+    fn as_str(self) -> &'static str {
+        match self {
+            Self::NoOdometry => "no odometry from the base",
+            Self::NoConnection => "no connection to the service",
+            Self::NoFreshResult => "no fresh result",
+            Self::ObstacleAhead => "obstacle inside the stopping distance",
+            Self::NoGoal => "no goal",
+            Self::UntrustedPath => "path untrusted (perception warnings)",
+            Self::NoPath => "no path",
+        }
+    }
+
+    /// Whether the look-around may get the robot out (not a stale link or odometry).
+    fn recoverable(self) -> bool {
+        matches!(
+            self,
+            Self::NoPath | Self::UntrustedPath | Self::ObstacleAhead
+        )
+    }
+}
 
 /// Without a path for this long, the robot turns in place to look around.
 const NO_PATH_RECOVERY: Duration = Duration::from_secs(3);
@@ -395,29 +429,29 @@ pub async fn run(
         let stopping = v * v / (2.0 * base.max_linear_accel()) + 0.15;
         let radius = base.radius_m();
         let stop_reason = if !base.odometry_fresh() {
-            Some("no odometry from the base")
+            Some(StopReason::NoOdometry)
         } else if link.is_none() {
-            Some("no connection to the service")
+            Some(StopReason::NoConnection)
         } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
-            Some("no fresh result")
+            Some(StopReason::NoFreshResult)
         } else if latest_map.as_ref().is_some_and(|(m, at)| {
             // The corridor is the footprint's sweep: the planner keeps its clearance (less
             // in a tight gap, see `robot.min_clearance_m`), this only catches what the path
             // would hit.
             obstacle_ahead(m, *at, odom, stopping + radius, radius)
         }) {
-            Some("obstacle inside the stopping distance")
+            Some(StopReason::ObstacleAhead)
         } else if opts.goal.is_none() {
-            Some("no goal")
+            Some(StopReason::NoGoal)
         } else if plan.is_empty() && untrusted_path {
-            Some(UNTRUSTED_PATH)
+            Some(StopReason::UntrustedPath)
         } else if plan.is_empty() {
-            Some("no path")
+            Some(StopReason::NoPath)
         } else {
             None
         };
         let now_t = t(Instant::now());
-        let blocked_ahead = stop_reason == Some("obstacle inside the stopping distance");
+        let blocked_ahead = stop_reason == Some(StopReason::ObstacleAhead);
         // How long the robot has been without a path it can drive on (none, or one it is
         // blocked on): only driving restarts it, other stops in between (a late result) do
         // not.
@@ -450,9 +484,8 @@ pub async fn run(
             // base's rate: about 5 s).
             BLOCKED_WITH_PATH_RECOVERY
         };
-        let recovering = held
-            && no_path_for > wait
-            && matches!(stop_reason, Some(why) if why == "no path" || why == UNTRUSTED_PATH || blocked_ahead);
+        let recovering =
+            held && no_path_for > wait && stop_reason.is_some_and(StopReason::recoverable);
         if recovering {
             match look_heading {
                 Some(h) => {
@@ -480,7 +513,8 @@ pub async fn run(
             look_heading = None;
         }
         match stop_reason {
-            Some(why) => {
+            Some(reason) => {
+                let why = reason.as_str();
                 if why != last_stop_reason {
                     tracing::debug!(t = now_t, why, "stopped");
                     traj.stops.push((now_t, why.to_owned()));
