@@ -223,7 +223,6 @@ fn obstacle_ahead(
     })
 }
 
-/// Runs the robot to the goal over `transport`, with frames from `source`.
 /// How often the loop logs where the robot is.
 const PROGRESS_EVERY: Duration = Duration::from_secs(3);
 
@@ -242,6 +241,7 @@ fn log_progress(t: f64, odom: Pose2, goal: Option<[f64; 2]>, traj: &Trajectory) 
     );
 }
 
+/// Runs the robot to the goal over `transport`, with frames from `source`.
 pub async fn run(
     opts: &AgentOptions,
     base: &mut dyn Base,

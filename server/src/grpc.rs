@@ -51,11 +51,6 @@ pub fn calibration_state(s: &SessionInfo) -> pb::CalibrationState {
     }
 }
 
-/// A frame's answer on the wire.
-pub fn frame_result(a: &FrameAnswer) -> pb::FrameResult {
-    pb::FrameResult::from(a)
-}
-
 /// Decodes a wire frame and queues it; a frame that does not decode is refused at once.
 pub fn submit(
     engine: &Engine,
@@ -91,7 +86,7 @@ impl Perception for PerceptionService {
                 tokio::spawn(async move {
                     while let Some(pending) = rrx.recv().await {
                         let sent = match pending.await {
-                            Ok(Ok(answer)) => tx.send(Ok(frame_result(&answer))).await,
+                            Ok(Ok(answer)) => tx.send(Ok(pb::FrameResult::from(&answer))).await,
                             // Replaced by a newer frame: counted, not an error for the robot.
                             Ok(Err(FrameError::Dropped { .. })) => Ok(()),
                             Ok(Err(e)) => tx.send(Err(status(e))).await,
@@ -137,7 +132,7 @@ impl Perception for PerceptionService {
     ) -> Result<Response<pb::FrameResult>, Status> {
         let rx = submit(&self.engine, request.into_inner());
         match rx.await {
-            Ok(Ok(answer)) => Ok(Response::new(frame_result(&answer))),
+            Ok(Ok(answer)) => Ok(Response::new(pb::FrameResult::from(&answer))),
             Ok(Err(e)) => Err(status(e)),
             Err(_) => Err(Status::unavailable("the service is shutting down")),
         }

@@ -15,7 +15,7 @@ use stereonav_pipeline::image::{GrayImage, PngPixels, decode_png};
 use stereonav_pipeline::map::OccupancyGrid;
 use stereonav_pipeline::plan::{Planner, PlannerConfig};
 use stereonav_pipeline::{Pipeline, PipelineConfig};
-use stereonav_server::files::{write_json, write_png};
+use stereonav_server::files::{write_canvas, write_json, write_png};
 use stereonav_server::{picture, serve};
 
 #[derive(Debug, Parser)]
@@ -308,7 +308,7 @@ fn process(
     }
     if let Some(path) = &outputs.picture {
         let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config));
-        write_png(path, p.width, p.height, PngPixels::Rgb8(&p.pixels))?;
+        write_canvas(path, &p)?;
     }
     let value = serde_json::to_value(&report)?;
     if let Some(path) = &outputs.out {

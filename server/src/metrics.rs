@@ -15,11 +15,7 @@ use prometheus_client::metrics::histogram::Histogram;
 use prometheus_client::metrics::info::Info;
 use prometheus_client::registry::{Registry, Unit};
 use std::sync::atomic::AtomicU64;
-
-/// Stages whose latency is kept as a histogram.
-pub const STAGES: [&str; 7] = [
-    "stereo", "ground", "floor", "segment", "map", "plan", "total",
-];
+use stereonav_pipeline::pipeline::StageTiming;
 
 /// Histogram bucket bounds, seconds: 1 ms to 5 s (a frame takes 5–200 ms).
 const LATENCY_BUCKETS_S: [f64; 11] = [
@@ -180,12 +176,22 @@ impl Metrics {
         Metrics { registry, ..m }
     }
 
-    pub fn frame_processed(&self, stage_seconds: &[(&'static str, f64)]) {
+    /// A frame processed, with its stages' times (kept as histograms in seconds).
+    pub fn frame_processed(&self, t: &StageTiming) {
         self.frames.inc();
-        for &(stage, s) in stage_seconds {
+        let stages = [
+            ("stereo", t.stereo_ms),
+            ("ground", t.ground_ms),
+            ("floor", t.floor_ms),
+            ("segment", t.segment_ms),
+            ("map", t.map_ms),
+            ("plan", t.plan_ms),
+            ("total", t.total_ms),
+        ];
+        for (stage, ms) in stages {
             self.stage_latency
                 .get_or_create(&[("stage", stage)])
-                .observe(s);
+                .observe(ms / 1000.0);
         }
     }
 
@@ -254,7 +260,11 @@ mod tests {
     #[test]
     fn renders_counters_latency_in_seconds_build_info_and_robots() {
         let m = Metrics::new();
-        m.frame_processed(&[("stereo", 0.012), ("total", 0.030)]);
+        m.frame_processed(&StageTiming {
+            stereo_ms: 12.0,
+            total_ms: 30.0,
+            ..Default::default()
+        });
         m.frame_dropped();
         m.session_evicted();
         let robot = RobotSample {

@@ -24,7 +24,7 @@ use stereonav_proto::{FrameRequest, ProtoError};
 use tokio::sync::oneshot;
 
 pub use crate::metrics::Metrics;
-use crate::metrics::{RobotSample, STAGES};
+use crate::metrics::RobotSample;
 
 /// Calibration events kept per session.
 const HISTORY_LEN: usize = 50;
@@ -393,22 +393,7 @@ impl Engine {
         let report = out.values();
         let nominal = camera.mount.is_some();
         drop(work);
-        let t = &report.timing_ms;
-        let stage_ms = [
-            t.stereo_ms,
-            t.ground_ms,
-            t.floor_ms,
-            t.segment_ms,
-            t.map_ms,
-            t.plan_ms,
-            t.total_ms,
-        ];
-        let stage_seconds: Vec<(&'static str, f64)> = STAGES
-            .iter()
-            .zip(stage_ms)
-            .map(|(&stage, ms)| (stage, ms / 1000.0))
-            .collect();
-        self.inner.metrics.frame_processed(&stage_seconds);
+        self.inner.metrics.frame_processed(&report.timing_ms);
         let mut st = lock(&session.stats);
         st.frames += 1;
         let now = Instant::now();
@@ -633,7 +618,7 @@ mod tests {
 pub(crate) mod testing {
     use stereonav_pipeline::camera::{CameraModel, Mount};
     use stereonav_pipeline::image::GrayImage;
-    use stereonav_proto::{FrameRequest, pb};
+    use stereonav_proto::{EncodedPair, FrameRequest};
 
     /// A small rectified pair of random texture at a constant 8 px disparity (a wall
     /// ahead): any frame serves for the session table and the REST routes.
@@ -671,18 +656,16 @@ pub(crate) mod testing {
         sequence: u64,
     ) -> Result<FrameRequest, Box<dyn std::error::Error>> {
         let (camera, left, right) = textured_pair();
-        let image = |px: &[u8]| -> Result<pb::Image, Box<dyn std::error::Error>> {
-            let g = GrayImage::from_u8(camera.width, camera.height, px)?;
-            Ok(stereonav_proto::raw_mono8(&g))
-        };
-        let frame = pb::StereoFrame {
+        let image = |px: &[u8]| GrayImage::from_u8(camera.width, camera.height, px);
+        Ok(FrameRequest {
             robot_id: robot.into(),
             sequence,
-            camera: Some(pb::Camera::from(&camera)),
-            left: Some(image(&left)?),
-            right: Some(image(&right)?),
-            ..Default::default()
-        };
-        Ok(FrameRequest::try_from(frame)?)
+            capture_time_ns: 0,
+            images: EncodedPair::mono8(&image(&left)?, &image(&right)?),
+            camera: Some(camera),
+            goal: None,
+            odom: None,
+            forget_blind_zone: false,
+        })
     }
 }

@@ -114,7 +114,7 @@ pub async fn run(
                             match rx.await {
                                 Ok(Ok(answer)) => {
                                     let _ = session
-                                        .put(keys.results(), crate::grpc::frame_result(&answer).encode_to_vec())
+                                        .put(keys.results(), pb::FrameResult::from(&answer).encode_to_vec())
                                         .congestion_control(zenoh::qos::CongestionControl::Block)
                                         .await;
                                 }
