@@ -62,8 +62,8 @@ pub fn write_png(
 pub fn write_canvas(path: &Path, canvas: &Canvas) -> Result<(), OutputError> {
     write_png(
         path,
-        canvas.width,
-        canvas.height,
-        PngPixels::Rgb8(&canvas.pixels),
+        canvas.width(),
+        canvas.height(),
+        PngPixels::Rgb8(&canvas.to_rgb()),
     )
 }

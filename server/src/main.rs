@@ -307,7 +307,7 @@ fn process(
         )?;
     }
     if let Some(path) = &outputs.picture {
-        let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config));
+        let p = picture::demo_picture(&left, &frame, pipeline_range(&camera, &config), goal)?;
         write_canvas(path, &p)?;
     }
     let value = serde_json::to_value(&report)?;

@@ -1,207 +1,522 @@
-//! The demo picture: left image, disparity, floor suppressed, clusters with distances.
+//! The frame picture of `stereonav process --picture` and the demo: the left image, the
+//! disparity, the floor suppressed (eq. 6), the clusters with their distances, and, when
+//! the frame has a map, the map and the diffusion field (eq. 8–10) with the path, seen from
+//! above. Each panel has a title above it and a colour key (or colour bar) below it.
 
-use crate::draw::{Canvas, colormap, palette};
+use crate::draw::{
+    Area, Canvas, DrawError, LabelPlacer, Rgb, Swatch, colormap, colour_bar, colour_key,
+    label_area, palette, scale_bar, text_size,
+};
 use stereonav_pipeline::FrameOutput;
 use stereonav_pipeline::floor::PixelClass;
 use stereonav_pipeline::image::GrayImage;
-use stereonav_pipeline::segment::ClusterKind;
+use stereonav_pipeline::map::{OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
+use stereonav_pipeline::plan::PlanStatus;
+use stereonav_pipeline::segment::{ClusterKind, label::CLUSTER_BASE};
 
-const TITLE: [u8; 3] = [255, 255, 255];
+/// Height of the strip above each panel that holds its title, pixels.
+const TITLE_H: u32 = 20;
+/// Height of the strip below each image panel that holds its key: two lines of key text.
+const KEY_H: u32 = 36;
+/// Width of the column beside the map panels that holds their keys, pixels.
+const KEY_COLUMN_W: u32 = 140;
+/// Gap between the map and the edge of its column or its key, pixels.
+const GAP: u32 = 8;
+const TITLE_PX: f32 = 14.0;
+const KEY_PX: f32 = 12.0;
+const LABEL_PX: f32 = 12.0;
+/// A key width narrower than any entry: the map keys list one entry per line.
+const ONE_PER_LINE: f32 = 1.0;
 
-/// Panels: left | disparity | map / floor suppressed | clusters | diffusion field and path.
-/// The map columns appear when the frame has a map.
-pub fn demo_picture(left: &GrayImage, frame: &FrameOutput<'_>, max_disparity: u32) -> Canvas {
+const BACKGROUND: Rgb = [0, 0, 0];
+const TITLE: Rgb = [255, 255, 255];
+const KEY_TEXT: Rgb = [215, 215, 215];
+const NO_DATA: Rgb = [0, 0, 0];
+const DROP: Rgb = [255, 0, 255];
+const FLOOR: Rgb = [20, 40, 20];
+const IGNORED: Rgb = [45, 45, 45];
+const TEXTURE_GAP: Rgb = [255, 255, 0];
+const OCCUPIED: Rgb = [20, 20, 20];
+const INFLATED: Rgb = [200, 120, 120];
+const UNKNOWN_CELL: Rgb = [110, 110, 110];
+const FREE: Rgb = [235, 235, 235];
+const ROBOT: Rgb = [0, 110, 255];
+const PATH: Rgb = [0, 170, 0];
+const GOAL: Rgb = [230, 30, 30];
+/// The robot's arrow on the map: from this far behind the robot to this far ahead, metres.
+const ROBOT_ARROW_M: [f64; 2] = [-0.15, 0.3];
+
+/// The picture of one frame. `goal` is the goal the frame was planned to (ground frame,
+/// metres), marked on the map; `max_disparity` is the colour bar's top, pixels.
+pub fn demo_picture(
+    left: &GrayImage,
+    frame: &FrameOutput<'_>,
+    max_disparity: u32,
+    goal: Option<[f64; 2]>,
+) -> Result<Canvas, DrawError> {
     let (w, h) = (left.width(), left.height());
-    let columns = if frame.map.is_some() { 3 } else { 2 };
-    let mut canvas = Canvas::new(columns * w, 2 * h, [0, 0, 0]);
-    if frame.map.is_some() {
-        map_panels(&mut canvas, frame, 2 * w, h);
-    }
+    let cell_h = TITLE_H + h + KEY_H;
+    let map_layout = frame.map.map(|map| MapLayout::new(map, 2 * w, h));
+    let width = 2 * w + map_layout.as_ref().map_or(0, MapLayout::column_width);
+    let mut canvas = Canvas::new(width, 2 * cell_h, BACKGROUND)?;
     let grey: Vec<u8> = left.to_u8().iter().flat_map(|&g| [g, g, g]).collect();
-    canvas.blit(0, 0, w, h, &grey);
-    let dmax = f64::from(max_disparity.max(1));
-    let disp: Vec<u8> = frame
-        .disparity
+    let panel = |column: u32, row: u32| [column * w, row * cell_h];
+    left_panel(&mut canvas, panel(0, 0), [w, h], &grey);
+    disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
+    suppressed_panel(&mut canvas, panel(0, 1), frame, max_disparity);
+    clusters_panel(&mut canvas, panel(1, 1), [w, h], frame, &grey);
+    if let (Some(layout), Some(map)) = (&map_layout, frame.map) {
+        map_panel(&mut canvas, layout, [0, 0], map, frame, goal);
+        field_panel(&mut canvas, layout, [0, cell_h], map, frame, goal);
+    }
+    Ok(canvas)
+}
+
+fn title(canvas: &mut Canvas, [x, y]: [u32; 2], text: &str) {
+    canvas.text([x as f32 + 6.0, y as f32 + 2.0], text, TITLE_PX, TITLE);
+}
+
+/// The top-left corner of a panel's key strip.
+fn key_corner([x, y]: [u32; 2], h: u32) -> [f32; 2] {
+    [x as f32 + 6.0, (y + TITLE_H + h) as f32 + 4.0]
+}
+
+fn left_panel(canvas: &mut Canvas, at: [u32; 2], [w, h]: [u32; 2], grey: &[u8]) {
+    title(canvas, at, "Left image");
+    canvas.blit(
+        i64::from(at[0]),
+        i64::from(at[1] + TITLE_H),
+        [w, h],
+        grey,
+        1,
+    );
+    canvas.text(
+        key_corner(at, h),
+        &format!("rectified, {w}×{h} px"),
+        KEY_PX,
+        KEY_TEXT,
+    );
+}
+
+fn disparity_colour(d: f32, dmax: f64) -> Rgb {
+    if d < 0.0 {
+        NO_DATA
+    } else {
+        colormap(f64::from(d) / dmax)
+    }
+}
+
+fn disparity_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, max: u32) {
+    let disparity = frame.disparity;
+    let (w, h) = (disparity.width(), disparity.height());
+    let dmax = f64::from(max.max(1));
+    let rgb: Vec<u8> = disparity
         .values()
         .iter()
-        .flat_map(|&d| {
-            if d < 0.0 {
-                [0, 0, 0]
-            } else {
-                colormap(f64::from(d) / dmax)
-            }
-        })
+        .flat_map(|&d| disparity_colour(d, dmax))
         .collect();
-    canvas.blit(w, 0, w, h, &disp);
-    // Floor suppressed: what remains after removing region III (and I), coloured by
-    // disparity; negative obstacles in magenta.
-    let suppressed: Vec<u8> = match frame.classes {
+    title(canvas, at, "Disparity");
+    canvas.blit(
+        i64::from(at[0]),
+        i64::from(at[1] + TITLE_H),
+        [w, h],
+        &rgb,
+        1,
+    );
+    let [x, y] = key_corner(at, h);
+    let bar_w = (w as f32 * 0.55).max(40.0);
+    let bar = Area::new(x, y, bar_w, 8.0);
+    colour_bar(
+        canvas,
+        bar,
+        colormap,
+        ["0 px", &format!("{max} px")],
+        KEY_PX,
+        KEY_TEXT,
+    );
+    colour_key(
+        canvas,
+        [x + bar_w + 12.0, y],
+        w as f32 - bar_w - 24.0,
+        &[(Swatch::Fill(NO_DATA), "no match")],
+        KEY_PX,
+        KEY_TEXT,
+    );
+}
+
+fn suppressed_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, max: u32) {
+    let disparity = frame.disparity;
+    let (w, h) = (disparity.width(), disparity.height());
+    let dmax = f64::from(max.max(1));
+    // What remains after removing the floor (region III) and what lies beyond it (I),
+    // coloured by disparity; negative obstacles (drops) in magenta.
+    let rgb: Vec<u8> = match frame.classes {
         Some(classes) => classes
             .iter()
-            .zip(frame.disparity.values())
+            .zip(disparity.values())
             .flat_map(|(c, &d)| match c {
-                PixelClass::Positive => colormap(f64::from(d) / dmax),
-                PixelClass::Negative => [255, 0, 255],
-                PixelClass::Floor => [20, 40, 20],
-                PixelClass::Ignored => [45, 45, 45],
-                PixelClass::NoData => [0, 0, 0],
+                PixelClass::Positive => disparity_colour(d, dmax),
+                PixelClass::Negative => DROP,
+                PixelClass::Floor => FLOOR,
+                PixelClass::Ignored => IGNORED,
+                PixelClass::NoData => NO_DATA,
             })
             .collect(),
         None => vec![0; (w * h * 3) as usize],
     };
-    canvas.blit(0, h, w, h, &suppressed);
-    let dim: Vec<u8> = grey.iter().map(|&g| g / 2).collect();
-    canvas.blit(w, h, w, h, &dim);
-    for (i, (&l, _)) in frame.labels.iter().zip(0..).enumerate() {
-        if l >= stereonav_pipeline::segment::label::CLUSTER_BASE {
-            let c = palette(usize::from(
-                l - stereonav_pipeline::segment::label::CLUSTER_BASE,
-            ));
-            let (x, y) = (i as u32 % w, i as u32 / w);
-            let base = i * 3;
-            let mix = |a: u8, b: u8| ((u16::from(a) + u16::from(b)) / 2) as u8;
-            canvas.set(
-                i64::from(w + x),
-                i64::from(h + y),
-                [
-                    mix(grey[base], c[0]),
-                    mix(grey[base + 1], c[1]),
-                    mix(grey[base + 2], c[2]),
-                ],
-            );
-        }
+    title(canvas, at, "Floor suppressed");
+    canvas.blit(
+        i64::from(at[0]),
+        i64::from(at[1] + TITLE_H),
+        [w, h],
+        &rgb,
+        1,
+    );
+    if frame.classes.is_none() {
+        let image = Area::new(at[0] as f32, (at[1] + TITLE_H) as f32, w as f32, h as f32);
+        canvas.centred_text(image, "no floor found", TITLE_PX, TITLE);
     }
-    for k in frame.clusters {
-        let c = palette(k.id as usize);
-        let [u0, v0, u1, v1] = k.bbox_px.map(i64::from);
-        let (ox, oy) = (i64::from(w), i64::from(h));
-        canvas.rect(ox + u0, oy + v0, ox + u1, oy + v1, c, 2);
-        let label = match k.kind {
-            ClusterKind::Positive => format!("{:.2}M", k.nearest_m),
-            ClusterKind::Negative => format!("DROP {:.2}M", k.nearest_m),
-        };
-        canvas.text(
-            ox + u0 + 3,
-            oy + (v0 + 3).min(v1 - 12).max(v0),
-            &label,
-            c,
-            2,
-        );
-    }
-    for g in frame.gaps {
-        let [u0, v0, u1, v1] = g.bbox_px.map(i64::from);
-        let (ox, oy) = (i64::from(w), i64::from(h));
-        canvas.rect(ox + u0, oy + v0, ox + u1, oy + v1, [255, 255, 0], 2);
-        canvas.text(ox + u0 + 3, oy + v1 - 18, "TEXTURE GAP", [255, 255, 0], 2);
-    }
-    canvas.text(6, 6, "LEFT", TITLE, 2);
-    canvas.text(i64::from(w) + 6, 6, "DISPARITY", TITLE, 2);
-    canvas.text(6, i64::from(h) + 6, "FLOOR SUPPRESSED", TITLE, 2);
-    canvas.text(i64::from(w) + 6, i64::from(h) + 6, "CLUSTERS", TITLE, 2);
-    canvas
+    colour_key(
+        canvas,
+        key_corner(at, h),
+        w as f32 - 12.0,
+        &[
+            (Swatch::Fill(colormap(0.3)), "obstacle (by disparity)"),
+            (Swatch::Fill(DROP), "drop"),
+            (Swatch::Fill(FLOOR), "floor"),
+            (Swatch::Fill(IGNORED), "ignored"),
+            (Swatch::Fill(NO_DATA), "no data"),
+        ],
+        KEY_PX,
+        KEY_TEXT,
+    );
 }
 
-/// The map (top) and the diffusion field with the path (bottom) in the third column: x
-/// forward is up, y left is left, as seen from above.
-fn map_panels(canvas: &mut Canvas, frame: &FrameOutput<'_>, x0: u32, panel_h: u32) {
-    use stereonav_pipeline::map::{OCCUPIED_THRESHOLD, UNKNOWN};
-    let Some(map) = frame.map else { return };
-    let (cw, ch) = (map.width, map.height);
-    let scale = (panel_h / cw.max(ch)).max(1);
-    let (ox, oy) = (i64::from(x0) + 20, 30i64);
-    // Panel pixel of the centre of ground point (x, y).
-    let to_px = |x: f64, y: f64| -> (i64, i64) {
+fn clusters_panel(
+    canvas: &mut Canvas,
+    at: [u32; 2],
+    [w, h]: [u32; 2],
+    frame: &FrameOutput<'_>,
+    grey: &[u8],
+) {
+    // The image dimmed, each cluster's pixels tinted with its colour.
+    let rgb: Vec<u8> = grey
+        .chunks_exact(3)
+        .zip(frame.labels)
+        .flat_map(|(g, &l)| {
+            let mix = |a: u8, b: u8| ((u16::from(a) + u16::from(b)) / 2) as u8;
+            if l >= CLUSTER_BASE {
+                let c = palette(usize::from(l - CLUSTER_BASE));
+                [mix(g[0], c[0]), mix(g[1], c[1]), mix(g[2], c[2])]
+            } else {
+                [g[0] / 2, g[1] / 2, g[2] / 2]
+            }
+        })
+        .collect();
+    title(canvas, at, "Clusters");
+    let (ox, oy) = (at[0] as f32, (at[1] + TITLE_H) as f32);
+    canvas.blit(ox as i64, oy as i64, [w, h], &rgb, 1);
+    let mut boxes = Vec::new();
+    for k in frame.clusters {
+        let [u0, v0, u1, v1] = k.bbox_px.map(|v| v as f32);
+        let text = match k.kind {
+            ClusterKind::Positive => format!("{:.2} m", k.nearest_m),
+            ClusterKind::Negative => format!("drop {:.2} m", k.nearest_m),
+        };
+        let area = Area::new(ox + u0, oy + v0, u1 - u0 + 1.0, v1 - v0 + 1.0);
+        boxes.push((area, palette(k.id as usize), text, k.nearest_m));
+    }
+    for g in frame.gaps {
+        let [u0, v0, u1, v1] = g.bbox_px.map(|v| v as f32);
+        let area = Area::new(ox + u0, oy + v0, u1 - u0 + 1.0, v1 - v0 + 1.0);
+        boxes.push((area, TEXTURE_GAP, "texture gap".to_owned(), f64::INFINITY));
+    }
+    for (area, colour, _, _) in &boxes {
+        canvas.stroke_rect(*area, *colour, 2.0);
+    }
+    // The nearest obstacles get the best places for their labels.
+    boxes.sort_by(|a, b| a.3.total_cmp(&b.3));
+    let mut placer = LabelPlacer::new(Area::new(ox, oy, w as f32, h as f32));
+    for (area, colour, text, _) in &boxes {
+        let size = label_area([0.0, 0.0], text, LABEL_PX);
+        let size = [size.w, size.h];
+        if let Some(p) = placer.place(size, &LabelPlacer::around(*area, size)) {
+            canvas.label(p, text, LABEL_PX, *colour, BACKGROUND);
+        }
+    }
+    colour_key(
+        canvas,
+        key_corner(at, h),
+        w as f32 - 12.0,
+        &[
+            (Swatch::Outline(palette(0)), "obstacle: nearest distance"),
+            (Swatch::Outline(TEXTURE_GAP), "texture gap"),
+        ],
+        KEY_PX,
+        KEY_TEXT,
+    );
+}
+
+/// Where the map panels go: the map's cells `scale` pixels square, x forward up and y left
+/// to the left (seen from above), the key column to its right.
+#[derive(Debug, Clone, Copy)]
+struct MapLayout {
+    x0: u32,
+    scale: u32,
+    /// Map cells: columns (x) and rows (y).
+    cells: [u32; 2],
+}
+
+impl MapLayout {
+    fn new(map: &OccupancyGrid, x0: u32, panel_h: u32) -> Self {
+        let cells = [map.width.max(1), map.height.max(1)];
+        let scale = (panel_h / cells[0].max(cells[1])).max(1);
+        Self { x0, scale, cells }
+    }
+
+    /// The map's size on the picture: rows across, columns up.
+    fn map_px(&self) -> [u32; 2] {
+        [self.cells[1] * self.scale, self.cells[0] * self.scale]
+    }
+
+    /// The size of [`map_rgb`]'s buffer: one pixel per cell, rows across, columns up.
+    fn rgb_size(&self) -> [u32; 2] {
+        [self.cells[1], self.cells[0]]
+    }
+
+    fn column_width(&self) -> u32 {
+        GAP + self.map_px()[0] + GAP + KEY_COLUMN_W
+    }
+
+    /// The top-left corner of the map within a panel whose top-left is `at`.
+    fn map_corner(&self, at: [u32; 2]) -> [f32; 2] {
+        [(self.x0 + at[0] + GAP) as f32, (at[1] + TITLE_H) as f32]
+    }
+
+    fn key_x(&self) -> f32 {
+        (self.x0 + GAP + self.map_px()[0] + GAP) as f32
+    }
+
+    /// The picture point of ground point (x, y), metres, on the map panel at `at`.
+    fn ground_px(&self, map: &OccupancyGrid, at: [u32; 2], [x, y]: [f64; 2]) -> [f32; 2] {
+        let [mx, my] = self.map_corner(at);
         let c = (x - map.origin_m[0]) / map.resolution_m;
         let r = (y - map.origin_m[1]) / map.resolution_m;
-        (
-            ox + ((f64::from(ch) - r) * f64::from(scale)) as i64,
-            oy + ((f64::from(cw) - c) * f64::from(scale)) as i64,
-        )
-    };
+        let s = f64::from(self.scale);
+        [
+            mx + ((f64::from(self.cells[1]) - r) * s) as f32,
+            my + ((f64::from(self.cells[0]) - c) * s) as f32,
+        ]
+    }
+
+    fn px_per_m(&self, map: &OccupancyGrid) -> f32 {
+        (f64::from(self.scale) / map.resolution_m) as f32
+    }
+
+    /// Where the goal is marked: on the map, or at its edge when it lies outside; the
+    /// flag says whether it lies outside.
+    fn goal_px(&self, map: &OccupancyGrid, at: [u32; 2], goal: [f64; 2]) -> ([f32; 2], bool) {
+        let p = self.ground_px(map, at, goal);
+        let [mx, my] = self.map_corner(at);
+        let [mw, mh] = self.map_px().map(|v| v as f32);
+        let clamped = [p[0].clamp(mx, mx + mw), p[1].clamp(my, my + mh)];
+        (clamped, clamped != p)
+    }
+}
+
+/// The map's cells as RGB, rows across (y left to the left) and columns up (x forward up),
+/// each colour from `colour(c, r, occupancy)`.
+fn map_rgb(map: &OccupancyGrid, colour: impl Fn(u32, u32, i8) -> Rgb) -> Vec<u8> {
+    let (cw, ch) = (map.width, map.height);
+    let mut rgb = Vec::with_capacity((cw * ch * 3) as usize);
+    for c in (0..cw).rev() {
+        for r in (0..ch).rev() {
+            rgb.extend_from_slice(&colour(c, r, map.get(c, r)));
+        }
+    }
+    rgb
+}
+
+fn cell_colour(v: i8, inflated: bool) -> Rgb {
+    if v >= OCCUPIED_THRESHOLD {
+        OCCUPIED
+    } else if inflated {
+        INFLATED
+    } else if v == UNKNOWN {
+        UNKNOWN_CELL
+    } else {
+        FREE
+    }
+}
+
+/// The robot's arrow, the path and the goal on a map panel.
+fn map_marks(
+    canvas: &mut Canvas,
+    layout: &MapLayout,
+    at: [u32; 2],
+    map: &OccupancyGrid,
+    frame: &FrameOutput<'_>,
+    goal: Option<[f64; 2]>,
+) -> bool {
+    if let Some(path) = &frame.path {
+        let points: Vec<[f32; 2]> = path
+            .waypoints_m
+            .iter()
+            .map(|&p| layout.ground_px(map, at, p))
+            .collect();
+        canvas.polyline(&points, 2.5, PATH);
+    }
+    let tail = layout.ground_px(map, at, [ROBOT_ARROW_M[0], 0.0]);
+    let head = layout.ground_px(map, at, [ROBOT_ARROW_M[1], 0.0]);
+    let head = [head[0], head[1].min(tail[1] - 12.0)];
+    canvas.arrow(tail, head, 3.0, ROBOT);
+    let Some(goal) = goal else { return false };
+    let (p, outside) = layout.goal_px(map, at, goal);
+    canvas.cross(p, 6.0, 3.0, GOAL);
+    outside
+}
+
+fn map_panel(
+    canvas: &mut Canvas,
+    layout: &MapLayout,
+    at: [u32; 2],
+    map: &OccupancyGrid,
+    frame: &FrameOutput<'_>,
+    goal: Option<[f64; 2]>,
+) {
+    let blocked = frame.planner.map(|p| p.blocked());
+    let rgb = map_rgb(map, |c, r, v| {
+        let i = (r * map.width + c) as usize;
+        cell_colour(v, blocked.is_some_and(|b| b.get(i) == Some(&true)))
+    });
+    title(canvas, [layout.x0 + at[0], at[1]], "Map, seen from above");
+    let [mx, my] = layout.map_corner(at);
+    canvas.blit(mx as i64, my as i64, layout.rgb_size(), &rgb, layout.scale);
+    let outside = map_marks(canvas, layout, at, map, frame, goal);
+    let mut entries = vec![
+        (Swatch::Fill(OCCUPIED), "occupied"),
+        (Swatch::Fill(INFLATED), "inflated by the robot"),
+        (Swatch::Fill(UNKNOWN_CELL), "unknown"),
+        (Swatch::Fill(FREE), "free"),
+        (Swatch::Arrow(ROBOT), "robot, x forward"),
+        (Swatch::Line(PATH), "path"),
+    ];
+    if goal.is_some() {
+        entries.push((
+            Swatch::Cross(GOAL),
+            if outside {
+                "goal (off the map)"
+            } else {
+                "goal"
+            },
+        ));
+    }
+    let key_w = KEY_COLUMN_W as f32 - 4.0;
+    let key = colour_key(
+        canvas,
+        [layout.key_x(), my],
+        ONE_PER_LINE,
+        &entries,
+        KEY_PX,
+        KEY_TEXT,
+    );
+    let bar_len = layout.px_per_m(map).min(key_w - 40.0);
+    if bar_len >= 0.99 * layout.px_per_m(map) {
+        scale_bar(
+            canvas,
+            [layout.key_x(), key.bottom() + 10.0],
+            bar_len,
+            KEY_PX,
+            KEY_TEXT,
+        );
+    }
+}
+
+/// What the diffusion panel says when it has no field to show.
+fn no_field_reason(frame: &FrameOutput<'_>, goal: Option<[f64; 2]>) -> Option<&'static str> {
+    if goal.is_none() {
+        return Some("no goal");
+    }
+    match frame.path.as_ref().map(|p| p.status) {
+        None => Some("not planned"),
+        Some(PlanStatus::StartBlocked) => Some("no path: the start is blocked"),
+        Some(PlanStatus::GoalBlocked) => Some("no path: the goal is blocked"),
+        Some(PlanStatus::GoalOutside) => Some("no path: the goal is off the map"),
+        Some(PlanStatus::NoPath) => Some("no path"),
+        Some(PlanStatus::Found | PlanStatus::TowardGoal) => None,
+    }
+}
+
+fn field_panel(
+    canvas: &mut Canvas,
+    layout: &MapLayout,
+    at: [u32; 2],
+    map: &OccupancyGrid,
+    frame: &FrameOutput<'_>,
+    goal: Option<[f64; 2]>,
+) {
     let blocked = frame.planner.map(|p| p.blocked());
     let field = frame.planner.and_then(|p| p.last_field());
-    let (fmin, fmax) = field.map_or((0.0, 0.0), |(_, f)| {
+    let (lo, hi) = field.map_or((0.0, 0.0), |(_, f)| {
         f.iter()
             .filter(|v| v.is_finite())
             .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
                 (a.min(v), b.max(v))
             })
     });
-    for panel in 0..2i64 {
-        let top = oy + panel * i64::from(panel_h);
-        for r in 0..ch {
-            for c in 0..cw {
-                let v = map.get(c, r);
-                let i = (r * cw + c) as usize;
-                let mut colour = if v >= OCCUPIED_THRESHOLD {
-                    [20, 20, 20]
-                } else if blocked.is_some_and(|b| b[i]) {
-                    [200, 120, 120]
-                } else if v == UNKNOWN {
-                    [110, 110, 110]
-                } else {
-                    [235, 235, 235]
-                };
-                if panel == 1
-                    && let Some((win, f)) = field
-                    && c >= win.c0
-                    && c < win.c1
-                    && r >= win.r0
-                    && r < win.r1
-                {
-                    let k = ((r - win.r0) * (win.c1 - win.c0) + (c - win.c0)) as usize;
-                    if f[k].is_finite() && fmax > fmin {
-                        colour = crate::draw::colormap((f[k] - fmin) / (fmax - fmin));
-                    }
-                }
-                let (px, py) = (
-                    ox + i64::from((ch - 1 - r) * scale),
-                    top - oy + oy + i64::from((cw - 1 - c) * scale),
-                );
-                for dy in 0..i64::from(scale) {
-                    for dx in 0..i64::from(scale) {
-                        canvas.set(px + dx, py + dy, colour);
-                    }
-                }
-            }
+    let rgb = map_rgb(map, |c, r, v| {
+        let i = (r * map.width + c) as usize;
+        let base = cell_colour(v, blocked.is_some_and(|b| b.get(i) == Some(&true)));
+        let Some((win, f)) = field else { return base };
+        if c < win.c0 || c >= win.c1 || r < win.r0 || r >= win.r1 || hi <= lo {
+            return base;
         }
-        // The robot at the origin, and the path.
-        let (rx, ry) = to_px(0.0, 0.0);
-        canvas.rect(
-            rx - 4,
-            ry + i64::from(panel_h) * panel - 4,
-            rx + 4,
-            ry + i64::from(panel_h) * panel + 4,
-            [0, 120, 255],
-            2,
-        );
-        if let Some(path) = &frame.path {
-            for seg in path.waypoints_m.windows(2) {
-                let (a, b) = (to_px(seg[0][0], seg[0][1]), to_px(seg[1][0], seg[1][1]));
-                let n = (b.0 - a.0).abs().max((b.1 - a.1).abs()).max(1);
-                for t in 0..=n {
-                    let x = a.0 + (b.0 - a.0) * t / n;
-                    let y = a.1 + (b.1 - a.1) * t / n + i64::from(panel_h) * panel;
-                    for d in -1..=1 {
-                        canvas.set(x + d, y, [0, 200, 0]);
-                        canvas.set(x, y + d, [0, 200, 0]);
-                    }
-                }
-            }
+        let k = ((r - win.r0) * (win.c1 - win.c0) + (c - win.c0)) as usize;
+        match f.get(k) {
+            Some(u) if u.is_finite() => colormap((u - lo) / (hi - lo)),
+            _ => base,
         }
-    }
-    canvas.text(
-        i64::from(x0) + 6,
-        6,
-        "MAP: OCCUPIED INFLATED UNKNOWN FREE",
-        [255, 255, 255],
-        2,
+    });
+    title(
+        canvas,
+        [layout.x0 + at[0], at[1]],
+        "Diffusion field and path",
     );
-    canvas.text(
-        i64::from(x0) + 6,
-        i64::from(panel_h) + 6,
-        "DIFFUSION FIELD AND PATH",
-        [255, 255, 255],
-        2,
+    let [mx, my] = layout.map_corner(at);
+    let [mw, mh] = layout.map_px();
+    canvas.blit(mx as i64, my as i64, layout.rgb_size(), &rgb, layout.scale);
+    map_marks(canvas, layout, at, map, frame, goal);
+    if let Some(reason) = no_field_reason(frame, goal) {
+        let area = Area::new(mx, my, mw as f32, mh as f32);
+        let [tw, th] = text_size(reason, TITLE_PX);
+        let corner = [
+            area.x + (area.w - tw) / 2.0 - 2.0,
+            area.y + (area.h - th) / 2.0 - 2.0,
+        ];
+        canvas.label(corner, reason, TITLE_PX, TITLE, BACKGROUND);
+    }
+    let key_w = KEY_COLUMN_W as f32 - 4.0;
+    let x = layout.key_x();
+    let text = canvas.text([x, my], "ln u (eq. 8)", KEY_PX, KEY_TEXT);
+    let bar = Area::new(x, text.bottom() + 2.0, key_w - 8.0, 8.0);
+    let bar = colour_bar(
+        canvas,
+        bar,
+        colormap,
+        ["low", "high: goal"],
+        KEY_PX,
+        KEY_TEXT,
+    );
+    colour_key(
+        canvas,
+        [x, bar.bottom() + 8.0],
+        ONE_PER_LINE,
+        &[
+            (Swatch::Arrow(ROBOT), "robot"),
+            (Swatch::Line(PATH), "path"),
+            (Swatch::Cross(GOAL), "goal"),
+        ],
+        KEY_PX,
+        KEY_TEXT,
     );
 }

@@ -85,8 +85,14 @@ fn demo_writes_picture_and_finds_the_rooms_obstacles() -> TestResult {
     assert!(run.width() > 400 && run.height() > 300);
     let png = std::fs::read(dir.join("demo.png"))?;
     let img = stereonav_pipeline::image::decode_png(&png, "demo.png")?;
-    // Three columns: camera panels and the map with the diffusion field and path.
-    assert_eq!((img.width(), img.height()), (1920, 960));
+    // Two rows of 640×480 panels, each under a 20 px title strip and over a 36 px key strip;
+    // two columns of camera panels, then the map column (the map and its key).
+    assert_eq!(img.height(), 2 * (20 + 480 + 36));
+    assert!(
+        img.width() > 2 * 640 + 140 && img.width() <= 3 * 640,
+        "{}",
+        img.width()
+    );
     let result: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("result.json"))?)?;
     let clusters = result["clusters"].as_array().ok_or("clusters")?;

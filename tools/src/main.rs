@@ -143,8 +143,12 @@ fn demo(
     let mut pipeline = Pipeline::new(&camera, &PipelineConfig::default())?;
     let frame = pipeline.process_to(&rendered.left, &rendered.right, Some(DEMO_GOAL_M))?;
     let report: FrameReport = frame.report();
-    let picture =
-        stereonav_server::picture::demo_picture(&rendered.left, &frame, camera.disparity_range());
+    let picture = stereonav_server::picture::demo_picture(
+        &rendered.left,
+        &frame,
+        camera.disparity_range(),
+        Some(DEMO_GOAL_M),
+    )?;
     let picture_path = out_dir.join("demo.png");
     write_canvas(&picture_path, &picture)?;
     write_json(
@@ -223,7 +227,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
     let traj_path = out_dir.join("traj.json");
     std::fs::write(&traj_path, serde_json::to_string_pretty(&traj)? + "\n")
         .with_context(|| format!("cannot write {}", traj_path.display()))?;
-    let picture = run_picture::trajectory_picture(scene, &traj, goal);
+    let picture = run_picture::trajectory_picture(scene, &traj, goal)?;
     let picture_path = out_dir.join("run.png");
     write_canvas(&picture_path, &picture)?;
     let mut latencies: Vec<f64> = traj.results.iter().map(|r| r.latency_ms).collect();
