@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 use stereonav_pipeline::map::{OCCUPIED_THRESHOLD, OccupancyGrid};
 use stereonav_pipeline::pipeline::CalibrationReport;
 use stereonav_pipeline::plan::PlanStatus;
-use stereonav_proto::FrameRequest;
+use stereonav_proto::{FrameAnswer, FrameRequest};
 
 /// Options of one run.
 #[derive(Debug, Clone)]
@@ -241,7 +241,499 @@ fn log_progress(t: f64, odom: Pose2, goal: Option<[f64; 2]>, traj: &Trajectory) 
     );
 }
 
-/// Runs the robot to the goal over `transport`, with frames from `source`.
+/// The connection to the service: opened with backoff, dropped when its results stop.
+struct LinkState {
+    link: Option<Link>,
+    backoff: Duration,
+    next_connect: Instant,
+}
+
+/// The first wait before reconnecting, doubled at each failure up to [`MAX_BACKOFF`].
+const FIRST_BACKOFF: Duration = Duration::from_millis(200);
+const MAX_BACKOFF: Duration = Duration::from_secs(3);
+
+impl LinkState {
+    fn new() -> Self {
+        Self {
+            link: None,
+            backoff: FIRST_BACKOFF,
+            next_connect: Instant::now(),
+        }
+    }
+
+    /// Opens the link when there is none and its retry time has come.
+    async fn keep_up(&mut self, transport: &dyn Transport, robot: &str, now: Instant) {
+        if self.link.is_some() || now < self.next_connect {
+            return;
+        }
+        match transport.open().await {
+            Ok(l) => {
+                tracing::info!(robot = %robot, "connected to the service");
+                self.link = Some(l);
+                self.backoff = FIRST_BACKOFF;
+            }
+            Err(e) => {
+                tracing::warn!(robot = %robot, error = %format!("{e:#}"), retry_in_s = self.backoff.as_secs_f64(), "cannot reach the service");
+                self.next_connect = now + self.backoff;
+                self.backoff = (self.backoff * 2).min(MAX_BACKOFF);
+            }
+        }
+    }
+
+    /// Drops the link (its results stopped); the next try waits the current backoff.
+    fn lost(&mut self, robot: &str, now: Instant) {
+        tracing::warn!(robot = %robot, "lost the link to the service; stopped, reconnecting");
+        self.link = None;
+        self.next_connect = now + self.backoff;
+    }
+}
+
+/// The look-around of a robot held without a way: how far it has turned in place, the
+/// heading it had at the last tick of it, the side it turns to, where it began, and a
+/// pending request to forget the blind zone.
+#[derive(Default)]
+struct LookAround {
+    looked_rad: f64,
+    heading: Option<f64>,
+    side: Option<f64>,
+    from: Option<[f64; 2]>,
+    forget_pending: bool,
+}
+
+impl LookAround {
+    /// The robot drives: the look-around so far counts until it has got somewhere (a path
+    /// that comes and goes while it creeps past what holds it must not restart it).
+    fn driving(&mut self, odom: Pose2) {
+        if self
+            .from
+            .is_none_or(|p| (odom.x - p[0]).hypot(odom.y - p[1]) > LOOK_RESET_M)
+        {
+            self.looked_rad = 0.0;
+            self.side = None;
+            self.from = None;
+        }
+    }
+
+    /// One tick of turning in place: counts the turn, logs a new look-around, and asks to
+    /// forget the blind zone after a full turn.
+    fn turning(&mut self, odom: Pose2, now_t: f64, traj: &mut Trajectory) {
+        match self.heading {
+            Some(h) => {
+                self.looked_rad +=
+                    stereonav_pipeline::geometry::heading_change(h, odom.theta).abs();
+            }
+            // A new look-around (not one resumed after a stale result).
+            None if self.looked_rad == 0.0 => {
+                tracing::info!(t = now_t, "held without a way: turning in place to look");
+                traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned()));
+                self.from.get_or_insert([odom.x, odom.y]);
+            }
+            None => {}
+        }
+        self.heading = Some(odom.theta);
+        if self.looked_rad >= LOOK_AROUND_RAD {
+            self.looked_rad = 0.0;
+            self.forget_pending = true;
+            tracing::info!(
+                t = now_t,
+                "turned all round: asking the service to forget the blind zone"
+            );
+            traj.recoveries.push((now_t, FORGET_BLIND_ZONE.to_owned()));
+        }
+    }
+
+    /// The turn direction (+1 left, −1 right): towards the goal's side, chosen once per
+    /// look-around (a goal straight ahead would otherwise flip the side at every tick and
+    /// the robot would shake in place, seen in a cluttered room).
+    fn side(&mut self, goal: Option<[f64; 2]>, odom: Pose2) -> f64 {
+        *self.side.get_or_insert_with(|| {
+            goal.map_or(1.0, |g| {
+                if odom.inverse_apply(g)[1] < 0.0 {
+                    -1.0
+                } else {
+                    1.0
+                }
+            })
+        })
+    }
+}
+
+/// Frames sent and not yet answered that are remembered, with the pose at their capture.
+const CAPTURES_KEPT: usize = 64;
+
+/// The state of one run between control ticks.
+struct RunState<'a> {
+    opts: &'a AgentOptions,
+    start: Instant,
+    traj: Trajectory,
+    link: LinkState,
+    /// Frames sent: sequence, odometry at capture, capture time.
+    captures: VecDeque<(u64, Pose2, Instant)>,
+    seq: u64,
+    next_capture: Instant,
+    next_progress: Instant,
+    /// The path being followed, in the odometry frame.
+    plan: Vec<[f64; 2]>,
+    /// The latest map and the odometry pose of its frame.
+    latest_map: Option<(OccupancyGrid, Pose2)>,
+    last_result: Option<Instant>,
+    untrusted_path: bool,
+    last_stop_reason: String,
+    no_path_since: Option<Instant>,
+    look: LookAround,
+}
+
+impl<'a> RunState<'a> {
+    fn new(opts: &'a AgentOptions) -> Self {
+        let now = Instant::now();
+        Self {
+            opts,
+            start: now,
+            traj: Trajectory::default(),
+            link: LinkState::new(),
+            captures: VecDeque::new(),
+            seq: 0,
+            next_capture: now,
+            next_progress: now + PROGRESS_EVERY,
+            plan: Vec::new(),
+            latest_map: None,
+            last_result: None,
+            untrusted_path: false,
+            last_stop_reason: String::new(),
+            no_path_since: None,
+            look: LookAround::default(),
+        }
+    }
+
+    /// Seconds since the start of the run.
+    fn t(&self, at: Instant) -> f64 {
+        (at - self.start).as_secs_f64()
+    }
+
+    /// Takes every result that has arrived; a closed results channel drops the link.
+    fn take_results(&mut self, now: Instant) {
+        let Some(link) = self.link.link.as_mut() else {
+            return;
+        };
+        let mut answers = Vec::new();
+        let dropped = loop {
+            match link.results.try_recv() {
+                Ok(Ok(r)) => answers.push(r),
+                Ok(Err(_)) => {}
+                Err(tokio::sync::mpsc::error::TryRecvError::Empty) => break false,
+                Err(tokio::sync::mpsc::error::TryRecvError::Disconnected) => break true,
+            }
+        };
+        for answer in answers {
+            self.take_answer(answer);
+        }
+        if dropped {
+            self.link.lost(&self.opts.robot_id, now);
+        }
+    }
+
+    /// One result: logged, its map kept, its path placed with its frame's pose and taken
+    /// when the service trusts it.
+    fn take_answer(&mut self, mut r: FrameAnswer) {
+        let arrived = Instant::now();
+        let Some(&(_, pose, captured)) = self.captures.iter().find(|c| c.0 == r.sequence) else {
+            return;
+        };
+        let path = r.report.path.as_ref();
+        self.traj.results.push(ResultLog {
+            t: self.t(arrived),
+            sequence: r.sequence,
+            latency_ms: (arrived - captured).as_secs_f64() * 1e3,
+            path_status: path.map_or("none".into(), |p| format!("{:?}", p.status)),
+            mount: mount_of(&r.report.calibration),
+            trusted: path.is_some_and(|p| p.trusted),
+        });
+        self.last_result = Some(arrived);
+        // A path planned on a frame whose perception the service does not trust (weak
+        // calibration, swapped images, ...) is not driven on.
+        self.untrusted_path = path.is_some_and(|p| !p.trusted);
+        match path
+            .filter(|p| p.trusted && matches!(p.status, PlanStatus::Found | PlanStatus::TowardGoal))
+        {
+            Some(p) => {
+                self.plan = p.waypoints_m.iter().map(|&w| pose.apply(w)).collect();
+                self.traj.paths.push(self.plan.clone());
+            }
+            None => self.plan.clear(),
+        }
+        self.latest_map = r.report.map.take().map(|m| (m, pose));
+    }
+
+    /// Captures and sends a frame when one is due and the link is up (rendering blocks
+    /// this task: the sim runs in lock step with its camera). `Err` ends the run.
+    fn capture(
+        &mut self,
+        base: &mut dyn Base,
+        source: &mut dyn FrameSource,
+        now: Instant,
+    ) -> Result<(), Outcome> {
+        if self.link.link.is_none() || now < self.next_capture {
+            return Ok(());
+        }
+        self.next_capture = now + Duration::from_secs_f64(1.0 / self.opts.capture_hz);
+        let odom = base.odometry();
+        let goal_local = self.opts.goal.map(|g| odom.inverse_apply(g));
+        let images = match source.capture(base.ground_truth().map(|g| g.pose)) {
+            Ok(Some(pair)) => pair,
+            Ok(None) => {
+                base.stop();
+                return Err(Outcome::StoppedSafe {
+                    why: "the frame source has no more frames".into(),
+                });
+            }
+            // A frame that could not be taken is skipped; the stale-result stop covers a
+            // source that keeps failing.
+            Err(_) => return Ok(()),
+        };
+        self.seq += 1;
+        let frame = FrameRequest {
+            robot_id: self.opts.robot_id.clone(),
+            sequence: self.seq,
+            capture_time_ns: now_ns(),
+            camera: Some(source.camera().clone()),
+            images,
+            goal: goal_local,
+            odom: Some(odom),
+            forget_blind_zone: std::mem::take(&mut self.look.forget_pending),
+        };
+        self.traj.captures.push(CaptureLog {
+            t: self.t(now),
+            sequence: self.seq,
+            truth: base
+                .ground_truth()
+                .map(|g| [g.pose.x, g.pose.y, g.pose.theta]),
+            odom: [odom.x, odom.y, odom.theta],
+            goal: goal_local,
+            forget_blind_zone: frame.forget_blind_zone,
+        });
+        self.captures.push_back((self.seq, odom, now));
+        while self.captures.len() > CAPTURES_KEPT {
+            self.captures.pop_front();
+        }
+        if let Some(link) = self.link.link.as_ref() {
+            // The link holds at most one frame: a newer one is worth more than an old one.
+            let _ = link.frames.try_send(frame);
+        }
+        Ok(())
+    }
+
+    /// Advances a simulated base's physics and records the pose; `Some` ends the run (a
+    /// collision, the goal reached).
+    fn step_base(&mut self, base: &mut dyn Base, dt: f64) -> Option<Outcome> {
+        base.tick(dt);
+        let truth = base.ground_truth();
+        let recorded = truth.as_ref().map_or_else(|| base.odometry(), |g| g.pose);
+        let now_t = self.t(Instant::now());
+        self.traj
+            .poses
+            .push([now_t, recorded.x, recorded.y, recorded.theta]);
+        if let Some(why) = truth.and_then(|g| g.collision) {
+            return Some(Outcome::Collided { why });
+        }
+        let odom = base.odometry();
+        if let Some(goal) = self.opts.goal
+            && (odom.x - goal[0]).hypot(odom.y - goal[1]) < self.opts.goal_tolerance_m
+        {
+            base.stop();
+            return Some(Outcome::Reached);
+        }
+        if Instant::now() >= self.next_progress {
+            self.next_progress += PROGRESS_EVERY;
+            log_progress(self.t(Instant::now()), odom, self.opts.goal, &self.traj);
+        }
+        None
+    }
+
+    /// Why the robot must not drive on now, if it must not.
+    fn stop_reason(&self, base: &dyn Base, odom: Pose2) -> Option<StopReason> {
+        let (v, _) = base.speeds();
+        let stopping = v * v / (2.0 * base.max_linear_accel()) + 0.15;
+        let radius = base.radius_m();
+        if !base.odometry_fresh() {
+            Some(StopReason::NoOdometry)
+        } else if self.link.link.is_none() {
+            Some(StopReason::NoConnection)
+        } else if self
+            .last_result
+            .is_none_or(|r| Instant::now() - r > self.opts.result_timeout)
+        {
+            Some(StopReason::NoFreshResult)
+        } else if self.latest_map.as_ref().is_some_and(|(m, at)| {
+            // The corridor is the footprint's sweep: the planner keeps its clearance (less
+            // in a tight gap, see `robot.min_clearance_m`), this only catches what the path
+            // would hit.
+            obstacle_ahead(m, *at, odom, stopping + radius, radius)
+        }) {
+            Some(StopReason::ObstacleAhead)
+        } else if self.opts.goal.is_none() {
+            Some(StopReason::NoGoal)
+        } else if self.plan.is_empty() && self.untrusted_path {
+            Some(StopReason::UntrustedPath)
+        } else if self.plan.is_empty() {
+            Some(StopReason::NoPath)
+        } else {
+            None
+        }
+    }
+
+    /// Whether the robot turns in place to look around at this tick.
+    ///
+    /// Recovery applies to a robot held for a while for want of a path (none, or one not
+    /// trusted) or by an obstacle ahead, with or without a path: an obstacle it cannot see
+    /// any more (at its feet, below the camera's view) would otherwise hold it for good —
+    /// seen both without a path and with one that squeezed past what was left of a
+    /// phantom, straight ahead, which the robot turned to and from. Stale results, a lost
+    /// link or odometry stop it completely.
+    fn recovering(&mut self, stop_reason: Option<StopReason>, odom: Pose2, now_t: f64) -> bool {
+        // How long the robot has been without a path it can drive on (none, or one it is
+        // blocked on): only driving restarts it, other stops in between (a late result) do
+        // not.
+        let held = self.plan.is_empty() || stop_reason == Some(StopReason::ObstacleAhead);
+        if held {
+            self.no_path_since.get_or_insert_with(Instant::now);
+        } else if stop_reason.is_none() {
+            self.no_path_since = None;
+            self.look.driving(odom);
+        }
+        let no_path_for = self
+            .no_path_since
+            .map_or(Duration::ZERO, |since| since.elapsed());
+        let wait = if self.plan.is_empty() {
+            NO_PATH_RECOVERY
+        } else {
+            // With a path the robot first turns towards it (up to half a turn at half the
+            // base's rate: about 5 s).
+            BLOCKED_WITH_PATH_RECOVERY
+        };
+        let recovering =
+            held && no_path_for > wait && stop_reason.is_some_and(StopReason::recoverable);
+        if recovering {
+            self.look.turning(odom, now_t, &mut self.traj);
+        } else {
+            self.look.heading = None;
+        }
+        recovering
+    }
+
+    /// Commands the base for this tick and records the command.
+    fn command(
+        &mut self,
+        base: &mut dyn Base,
+        stop_reason: Option<StopReason>,
+        recovering: bool,
+        odom: Pose2,
+        now_t: f64,
+    ) {
+        let speeds = match stop_reason {
+            Some(reason) => {
+                self.record_stop(reason, now_t);
+                self.held_command(reason, recovering, odom)
+            }
+            None => {
+                self.last_stop_reason.clear();
+                // A path exists only with a goal.
+                let goal = self.opts.goal.unwrap_or([odom.x, odom.y]);
+                let follower = &self.opts.follower;
+                let target = follower.target(odom, &self.plan).unwrap_or(goal);
+                let to_goal = (odom.x - goal[0]).hypot(odom.y - goal[1]);
+                Some(follower.command(odom, target, to_goal))
+            }
+        };
+        let (lin, ang) = match speeds {
+            Some((lin, ang)) => {
+                base.command(lin, ang);
+                (lin, ang)
+            }
+            None => {
+                base.stop();
+                (0.0, 0.0)
+            }
+        };
+        self.traj.commands.push([now_t, lin, ang]);
+    }
+
+    /// Logs a stop when its reason changes.
+    fn record_stop(&mut self, reason: StopReason, now_t: f64) {
+        let why = reason.as_str();
+        if why != self.last_stop_reason {
+            tracing::debug!(t = now_t, why, "stopped");
+            self.traj.stops.push((now_t, why.to_owned()));
+            self.last_stop_reason = why.to_owned();
+        }
+    }
+
+    /// The command of a stopped robot: a turn in place, or `None` to stand still.
+    ///
+    /// An obstacle ahead stops forward motion only: the robot may still turn in place
+    /// towards its path (the corridor ahead then clears); any other reason stops it
+    /// completely. Recovery: a robot without a path for a while turns in place (a round
+    /// base sweeps nothing) to see its surroundings anew; fresh sightings clear remembered
+    /// obstacles that were not there and show the way. A path the service does not trust
+    /// is no path: new views may give it back its floor.
+    fn held_command(
+        &mut self,
+        reason: StopReason,
+        recovering: bool,
+        odom: Pose2,
+    ) -> Option<(f64, f64)> {
+        if recovering {
+            let side = self.look.side(self.opts.goal, odom);
+            return Some((0.0, side * RECOVERY_TURN_RAD_S));
+        }
+        let follower = &self.opts.follower;
+        let target = follower.target(odom, &self.plan);
+        match (reason, target) {
+            (StopReason::ObstacleAhead, Some(target)) => {
+                let local = odom.inverse_apply(target);
+                let heading = local[1].atan2(local[0]);
+                // Straight at the obstacle: turn towards where the path goes beyond it (the
+                // last waypoint), or left, until the corridor clears.
+                let side = if heading.abs() > 0.05 {
+                    heading.signum()
+                } else {
+                    let far = self
+                        .plan
+                        .last()
+                        .map_or([0.0, 1.0], |&p| odom.inverse_apply(p));
+                    if far[1] < 0.0 { -1.0 } else { 1.0 }
+                };
+                Some((0.0, side * follower.max_angular * 0.5))
+            }
+            _ => None,
+        }
+    }
+
+    /// Stops the base, lets a simulated one come to rest in the record (its deceleration
+    /// is limited), and closes the record with the outcome.
+    fn finish(mut self, base: &mut dyn Base, outcome: Outcome, dt: f64) -> Trajectory {
+        base.stop();
+        let t_end = self.t(Instant::now());
+        for k in 0..(self.opts.control_hz as usize) {
+            base.tick(dt);
+            if let Some(g) = base.ground_truth() {
+                let at = t_end + (k + 1) as f64 * dt;
+                self.traj.poses.push([at, g.pose.x, g.pose.y, g.pose.theta]);
+            }
+        }
+        let outcome = match outcome {
+            Outcome::Timeout if !self.last_stop_reason.is_empty() => Outcome::StoppedSafe {
+                why: format!("timed out while stopped: {}", self.last_stop_reason),
+            },
+            o => o,
+        };
+        self.traj.outcome = Some(outcome);
+        self.traj
+    }
+}
+
+/// Runs the robot to the goal over `transport`, with frames from `source`: at each control
+/// tick it keeps the link up, takes the results that arrived, captures a frame when one is
+/// due, advances the base, and drives along the path unless safety stops it.
 pub async fn run(
     opts: &AgentOptions,
     base: &mut dyn Base,
@@ -249,31 +741,8 @@ pub async fn run(
     transport: &dyn Transport,
     mut stop_signal: tokio::sync::watch::Receiver<bool>,
 ) -> Trajectory {
-    let start = Instant::now();
-    let t = |i: Instant| (i - start).as_secs_f64();
-    let mut traj = Trajectory::default();
-    let mut link: Option<Link> = None;
-    let mut backoff = Duration::from_millis(200);
-    let mut next_connect = Instant::now();
-    let mut captures: VecDeque<(u64, Pose2, Instant)> = VecDeque::new();
-    let mut seq = 0u64;
-    let mut plan: Vec<[f64; 2]> = Vec::new();
-    let mut latest_map: Option<(OccupancyGrid, Pose2)> = None;
-    let mut last_result: Option<Instant> = None;
-    let mut last_stop_reason = String::new();
-    let mut no_path_since: Option<Instant> = None;
-    let mut untrusted_path = false;
-    // The look-around: how far the robot has turned in place without a path, the heading
-    // it had at the last tick of it, and a pending request to forget the blind zone.
-    let mut looked_rad = 0.0_f64;
-    let mut look_heading: Option<f64> = None;
-    let mut forget_pending = false;
-    let mut look_side: Option<f64> = None;
-    let mut look_from: Option<[f64; 2]> = None;
+    let mut state = RunState::new(opts);
     let control_dt = 1.0 / opts.control_hz;
-    let capture_every = Duration::from_secs_f64(1.0 / opts.capture_hz);
-    let mut next_capture = Instant::now();
-    let mut next_progress = Instant::now() + PROGRESS_EVERY;
     let mut control = tokio::time::interval(Duration::from_secs_f64(control_dt));
     control.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let outcome = loop {
@@ -285,319 +754,24 @@ pub async fn run(
             }
         }
         let now = Instant::now();
-        if now - start > opts.max_duration {
+        if now - state.start > opts.max_duration {
             break Outcome::Timeout;
         }
-        // The link: connect with backoff, drain results.
-        if link.is_none() && now >= next_connect {
-            match transport.open().await {
-                Ok(l) => {
-                    tracing::info!(robot = %opts.robot_id, "connected to the service");
-                    link = Some(l);
-                    backoff = Duration::from_millis(200);
-                }
-                Err(e) => {
-                    tracing::warn!(robot = %opts.robot_id, error = %format!("{e:#}"), retry_in_s = backoff.as_secs_f64(), "cannot reach the service");
-                    next_connect = now + backoff;
-                    backoff = (backoff * 2).min(Duration::from_secs(3));
-                }
-            }
+        state.link.keep_up(transport, &opts.robot_id, now).await;
+        state.take_results(now);
+        if let Err(outcome) = state.capture(base, source, now) {
+            break outcome;
         }
-        let mut dropped = false;
-        if let Some(l) = link.as_mut() {
-            loop {
-                match l.results.try_recv() {
-                    Ok(Ok(mut r)) => {
-                        let arrived = Instant::now();
-                        let Some(&(_, pose, captured)) =
-                            captures.iter().find(|c| c.0 == r.sequence)
-                        else {
-                            continue;
-                        };
-                        traj.results.push(ResultLog {
-                            t: t(arrived),
-                            sequence: r.sequence,
-                            latency_ms: (arrived - captured).as_secs_f64() * 1e3,
-                            path_status: r
-                                .report
-                                .path
-                                .as_ref()
-                                .map_or("none".into(), |p| format!("{:?}", p.status)),
-                            mount: mount_of(&r.report.calibration),
-                            trusted: r.report.path.as_ref().is_some_and(|p| p.trusted),
-                        });
-                        last_result = Some(arrived);
-                        latest_map = r.report.map.take().map(|m| (m, pose));
-                        // A path planned on a frame whose perception the service does not
-                        // trust (weak calibration, swapped images, ...) is not driven on.
-                        untrusted_path = r.report.path.as_ref().is_some_and(|p| !p.trusted);
-                        if let Some(p) = r.report.path.as_ref().filter(|p| {
-                            p.trusted
-                                && matches!(p.status, PlanStatus::Found | PlanStatus::TowardGoal)
-                        }) {
-                            plan = p.waypoints_m.iter().map(|&w| pose.apply(w)).collect();
-                            traj.paths.push(plan.clone());
-                        } else {
-                            plan.clear();
-                        }
-                    }
-                    Ok(Err(_)) => {}
-                    Err(tokio::sync::mpsc::error::TryRecvError::Empty) => break,
-                    Err(tokio::sync::mpsc::error::TryRecvError::Disconnected) => {
-                        dropped = true;
-                        break;
-                    }
-                }
-            }
-        }
-        if dropped {
-            tracing::warn!(robot = %opts.robot_id, "lost the link to the service; stopped, reconnecting");
-            link = None;
-            next_connect = now + backoff;
-        }
-        // Capture (rendering blocks this task: the sim runs in lock step with its camera).
-        if let Some(l) = link.as_ref()
-            && now >= next_capture
-        {
-            next_capture = now + capture_every;
-            let odom = base.odometry();
-            let goal_local = opts.goal.map(|g| odom.inverse_apply(g));
-            let captured = match source.capture(base.ground_truth().map(|g| g.pose)) {
-                Ok(Some(pair)) => Some(pair),
-                Ok(None) => {
-                    base.stop();
-                    break Outcome::StoppedSafe {
-                        why: "the frame source has no more frames".into(),
-                    };
-                }
-                // A frame that could not be taken is skipped; the stale-result stop
-                // covers a source that keeps failing.
-                Err(_) => None,
-            };
-            if let Some(images) = captured {
-                seq += 1;
-                let frame = FrameRequest {
-                    robot_id: opts.robot_id.clone(),
-                    sequence: seq,
-                    capture_time_ns: now_ns(),
-                    camera: Some(source.camera().clone()),
-                    images,
-                    goal: goal_local,
-                    odom: Some(odom),
-                    forget_blind_zone: std::mem::take(&mut forget_pending),
-                };
-                traj.captures.push(CaptureLog {
-                    t: t(now),
-                    sequence: seq,
-                    truth: base
-                        .ground_truth()
-                        .map(|g| [g.pose.x, g.pose.y, g.pose.theta]),
-                    odom: [odom.x, odom.y, odom.theta],
-                    goal: goal_local,
-                    forget_blind_zone: frame.forget_blind_zone,
-                });
-                captures.push_back((seq, odom, now));
-                while captures.len() > 64 {
-                    captures.pop_front();
-                }
-                // The link holds at most one frame: a newer one is worth more than an old one.
-                let _ = l.frames.try_send(frame);
-            }
-        }
-        // A simulated base advances its physics.
-        base.tick(control_dt);
-        let truth = base.ground_truth();
-        let recorded = truth.as_ref().map_or_else(|| base.odometry(), |g| g.pose);
-        traj.poses
-            .push([t(Instant::now()), recorded.x, recorded.y, recorded.theta]);
-        if let Some(why) = truth.and_then(|g| g.collision) {
-            break Outcome::Collided { why };
+        if let Some(outcome) = state.step_base(base, control_dt) {
+            break outcome;
         }
         let odom = base.odometry();
-        if let Some(goal) = opts.goal
-            && (odom.x - goal[0]).hypot(odom.y - goal[1]) < opts.goal_tolerance_m
-        {
-            base.stop();
-            break Outcome::Reached;
-        }
-        if Instant::now() >= next_progress {
-            next_progress += PROGRESS_EVERY;
-            log_progress(t(Instant::now()), odom, opts.goal, &traj);
-        }
-        // Safety.
-        let (v, _) = base.speeds();
-        let stopping = v * v / (2.0 * base.max_linear_accel()) + 0.15;
-        let radius = base.radius_m();
-        let stop_reason = if !base.odometry_fresh() {
-            Some(StopReason::NoOdometry)
-        } else if link.is_none() {
-            Some(StopReason::NoConnection)
-        } else if last_result.is_none_or(|r| Instant::now() - r > opts.result_timeout) {
-            Some(StopReason::NoFreshResult)
-        } else if latest_map.as_ref().is_some_and(|(m, at)| {
-            // The corridor is the footprint's sweep: the planner keeps its clearance (less
-            // in a tight gap, see `robot.min_clearance_m`), this only catches what the path
-            // would hit.
-            obstacle_ahead(m, *at, odom, stopping + radius, radius)
-        }) {
-            Some(StopReason::ObstacleAhead)
-        } else if opts.goal.is_none() {
-            Some(StopReason::NoGoal)
-        } else if plan.is_empty() && untrusted_path {
-            Some(StopReason::UntrustedPath)
-        } else if plan.is_empty() {
-            Some(StopReason::NoPath)
-        } else {
-            None
-        };
-        let now_t = t(Instant::now());
-        let blocked_ahead = stop_reason == Some(StopReason::ObstacleAhead);
-        // How long the robot has been without a path it can drive on (none, or one it is
-        // blocked on): only driving restarts it, other stops in between (a late result) do
-        // not.
-        let held = plan.is_empty() || blocked_ahead;
-        if held {
-            no_path_since.get_or_insert_with(Instant::now);
-        } else if stop_reason.is_none() {
-            no_path_since = None;
-            // The look-around so far counts until the robot has got somewhere: a path that
-            // comes and goes while it creeps past what holds it must not restart it.
-            if look_from
-                .is_none_or(|p: [f64; 2]| (odom.x - p[0]).hypot(odom.y - p[1]) > LOOK_RESET_M)
-            {
-                looked_rad = 0.0;
-                look_side = None;
-                look_from = None;
-            }
-        }
-        let no_path_for = no_path_since.map_or(Duration::ZERO, |since| since.elapsed());
-        // Recovery applies to a robot held for a while for want of a path (none, or one not
-        // trusted) or by an obstacle ahead, with or without a path: an obstacle it cannot
-        // see any more (at its feet, below the camera's view) would otherwise hold it for
-        // good — seen both without a path and with one that squeezed past what was left of
-        // a phantom, straight ahead, which the robot turned to and from. Stale results, a
-        // lost link or odometry stop it completely.
-        let wait = if plan.is_empty() {
-            NO_PATH_RECOVERY
-        } else {
-            // With a path the robot first turns towards it (up to half a turn at half the
-            // base's rate: about 5 s).
-            BLOCKED_WITH_PATH_RECOVERY
-        };
-        let recovering =
-            held && no_path_for > wait && stop_reason.is_some_and(StopReason::recoverable);
-        if recovering {
-            match look_heading {
-                Some(h) => {
-                    looked_rad += stereonav_pipeline::geometry::heading_change(h, odom.theta).abs()
-                }
-                // A new look-around (not one resumed after a stale result).
-                None if looked_rad == 0.0 => {
-                    tracing::info!(t = now_t, "held without a way: turning in place to look");
-                    traj.recoveries.push((now_t, TURN_TO_LOOK.to_owned()));
-                    look_from.get_or_insert([odom.x, odom.y]);
-                }
-                None => {}
-            }
-            look_heading = Some(odom.theta);
-            if looked_rad >= LOOK_AROUND_RAD {
-                looked_rad = 0.0;
-                forget_pending = true;
-                tracing::info!(
-                    t = now_t,
-                    "turned all round: asking the service to forget the blind zone"
-                );
-                traj.recoveries.push((now_t, FORGET_BLIND_ZONE.to_owned()));
-            }
-        } else {
-            look_heading = None;
-        }
-        match stop_reason {
-            Some(reason) => {
-                let why = reason.as_str();
-                if why != last_stop_reason {
-                    tracing::debug!(t = now_t, why, "stopped");
-                    traj.stops.push((now_t, why.to_owned()));
-                    last_stop_reason = why.to_owned();
-                }
-                // An obstacle ahead stops forward motion only: the robot may still turn in
-                // place towards its path (the corridor ahead then clears); any other reason
-                // stops it completely.
-                let target = opts.follower.target(odom, &plan);
-                match (blocked_ahead, target) {
-                    // Recovery: a robot without a path for a while turns in place (a round
-                    // base sweeps nothing) to see its surroundings anew; fresh sightings
-                    // clear remembered obstacles that were not there and show the way.
-                    // A path the service does not trust is no path: new views may give it
-                    // back its floor.
-                    _ if recovering => {
-                        // Towards the goal's side, chosen once per look-around: a goal
-                        // straight ahead would otherwise flip the side at every tick and
-                        // the robot would shake in place (seen in a cluttered room).
-                        let side = *look_side.get_or_insert_with(|| {
-                            opts.goal.map_or(1.0, |g| {
-                                if odom.inverse_apply(g)[1] < 0.0 {
-                                    -1.0
-                                } else {
-                                    1.0
-                                }
-                            })
-                        });
-                        let ang = side * RECOVERY_TURN_RAD_S;
-                        base.command(0.0, ang);
-                        traj.commands.push([now_t, 0.0, ang]);
-                    }
-                    (true, Some(target)) => {
-                        let local = odom.inverse_apply(target);
-                        let heading = local[1].atan2(local[0]);
-                        // Straight at the obstacle: turn towards where the path goes beyond
-                        // it (the last waypoint), or left, until the corridor clears.
-                        let side = if heading.abs() > 0.05 {
-                            heading.signum()
-                        } else {
-                            let far = plan.last().map_or([0.0, 1.0], |&p| odom.inverse_apply(p));
-                            if far[1] < 0.0 { -1.0 } else { 1.0 }
-                        };
-                        let ang = side * opts.follower.max_angular * 0.5;
-                        base.command(0.0, ang);
-                        traj.commands.push([now_t, 0.0, ang]);
-                    }
-                    _ => {
-                        base.stop();
-                        traj.commands.push([now_t, 0.0, 0.0]);
-                    }
-                }
-            }
-            None => {
-                last_stop_reason.clear();
-                // A path exists only with a goal.
-                let goal = opts.goal.unwrap_or([odom.x, odom.y]);
-                let target = opts.follower.target(odom, &plan).unwrap_or(goal);
-                let to_goal = (odom.x - goal[0]).hypot(odom.y - goal[1]);
-                let (lin, ang) = opts.follower.command(odom, target, to_goal);
-                base.command(lin, ang);
-                traj.commands.push([now_t, lin, ang]);
-            }
-        }
+        let stop_reason = state.stop_reason(base, odom);
+        let now_t = state.t(Instant::now());
+        let recovering = state.recovering(stop_reason, odom, now_t);
+        state.command(base, stop_reason, recovering, odom, now_t);
     };
-    base.stop();
-    // Let a simulated base come to rest in the record (its deceleration is limited).
-    let t_end = t(Instant::now());
-    for k in 0..(opts.control_hz as usize) {
-        base.tick(control_dt);
-        if let Some(g) = base.ground_truth() {
-            let at = t_end + (k + 1) as f64 * control_dt;
-            traj.poses.push([at, g.pose.x, g.pose.y, g.pose.theta]);
-        }
-    }
-    let outcome = match outcome {
-        Outcome::Timeout if !last_stop_reason.is_empty() => Outcome::StoppedSafe {
-            why: format!("timed out while stopped: {last_stop_reason}"),
-        },
-        o => o,
-    };
-    traj.outcome = Some(outcome);
-    traj
+    state.finish(base, outcome, control_dt)
 }
 
 #[cfg(test)]
@@ -609,7 +783,6 @@ mod tests {
     use stereonav_pipeline::camera::CameraModel;
     use stereonav_pipeline::pipeline::{FrameReport, StageTiming};
     use stereonav_pipeline::plan::{Plan, PlanTiming};
-    use stereonav_proto::FrameAnswer;
     use tokio::sync::mpsc;
 
     /// A service that answers every frame "goal blocked", the even ones `late`; with

@@ -7,7 +7,7 @@
 //! ([`CameraModel::disparity_range`]); rounded up to a multiple of 16, and at most
 //! min(512, width / 2): a value given beyond that is an error, a derived one is capped.
 
-use crate::camera::{CameraModel, MountJson};
+use crate::camera::{CameraModel, Mount, MountJson};
 use crate::checks::{ChecksConfig, ChecksError, SwapCheck, Warning, WarningKind};
 use crate::floor::{FloorClassifier, FloorConfig, FloorError, PixelClass, TextureGap};
 use crate::ground::{
@@ -352,6 +352,36 @@ impl Pipeline {
     ) -> Result<FrameOutput<'_>, PipelineError> {
         self.check_images(left, right)?;
         let t0 = Instant::now();
+        let mut timing = self.match_pair(left, right)?;
+        let t_ground = Instant::now();
+        let calibration = self
+            .ground
+            .estimate_at(self.stereo.disparity_image(), odom)?;
+        timing.ground_ms = ms(t_ground, Instant::now());
+        calibration_warnings(&calibration, &mut self.warnings);
+        let Some(mount) = calibration.mount else {
+            timing.total_ms = ms(t0, Instant::now());
+            return Ok(self.without_floor(calibration, timing));
+        };
+        let frame = self.find_obstacles(&mount, &calibration, &mut timing)?;
+        let output = self.navigate(&frame, calibration, goal, odom, timing)?;
+        Ok(FrameOutput {
+            timing: StageTiming {
+                total_ms: ms(t0, Instant::now()),
+                ..output.timing
+            },
+            ..output
+        })
+    }
+
+    /// Dense stereo (the frame's warnings start here) and the match-rate check; the
+    /// timing of both.
+    fn match_pair(
+        &mut self,
+        left: &GrayImage,
+        right: &GrayImage,
+    ) -> Result<StageTiming, PipelineError> {
+        let t0 = Instant::now();
         self.stereo.disparity_from_stereo(left, right)?;
         let st: StereoTiming = self.stereo.timing();
         let t1 = Instant::now();
@@ -360,59 +390,71 @@ impl Pipeline {
         if match_rate < self.checks.min_match_rate {
             self.check_match_rate(left, right, match_rate)?;
         }
-        let t_checks = Instant::now();
-        let disparity = self.stereo.disparity_image();
-        let calibration = self.ground.estimate_at(disparity, odom)?;
-        let t2 = Instant::now();
-        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
-        let mut timing = StageTiming {
+        Ok(StageTiming {
             stereo_ms: ms(t0, t1),
             census_ms: st.census_ms,
             cost_ms: st.cost_ms,
             aggregate_ms: st.aggregate_ms,
             texture_ms: st.texture_ms,
             speckle_ms: st.speckle_ms,
-            ground_ms: ms(t_checks, t2),
+            checks_ms: ms(t1, Instant::now()),
             ..Default::default()
-        };
-        timing.checks_ms = ms(t1, t_checks);
-        calibration_warnings(&calibration, &mut self.warnings);
-        let Some(mount) = calibration.mount else {
-            // No floor found and no nominal mount: nothing can be told from the floor.
-            for (l, &d) in self.no_mount_labels.iter_mut().zip(disparity.values()) {
-                *l = if d >= 0.0 {
-                    crate::segment::label::IGNORED
-                } else {
-                    crate::segment::label::NO_DISPARITY
-                };
-            }
-            timing.total_ms = ms(t0, Instant::now());
-            return Ok(FrameOutput {
-                disparity,
-                calibration,
-                classes: None,
-                clusters: &[],
-                labels: &self.no_mount_labels,
-                gaps: &[],
-                warnings: &self.warnings,
-                floor_residual_fraction: 0.0,
-                map: None,
-                path: None,
-                planner: None,
-                timing,
-            });
-        };
-        let model = self.ground.floor_model(&mount);
+        })
+    }
+
+    /// The output of a frame without a floor and without a nominal mount: nothing can be
+    /// told from the floor, so every pixel with a disparity is labelled ignored.
+    fn without_floor(
+        &mut self,
+        calibration: GroundEstimate,
+        timing: StageTiming,
+    ) -> FrameOutput<'_> {
+        let disparity = self.stereo.disparity_image();
+        for (l, &d) in self.no_mount_labels.iter_mut().zip(disparity.values()) {
+            *l = if d >= 0.0 {
+                crate::segment::label::IGNORED
+            } else {
+                crate::segment::label::NO_DISPARITY
+            };
+        }
+        FrameOutput {
+            disparity,
+            calibration,
+            classes: None,
+            clusters: &[],
+            labels: &self.no_mount_labels,
+            gaps: &[],
+            warnings: &self.warnings,
+            floor_residual_fraction: 0.0,
+            map: None,
+            path: None,
+            planner: None,
+            timing,
+        }
+    }
+
+    /// Floor suppression (eq. 6) and segmentation with the frame's mount, with the texture
+    /// gap and geometry warnings; the ground frame they used.
+    fn find_obstacles(
+        &mut self,
+        mount: &Mount,
+        calibration: &GroundEstimate,
+        timing: &mut StageTiming,
+    ) -> Result<crate::geometry::GroundFrame, PipelineError> {
+        let t0 = Instant::now();
+        let disparity = self.stereo.disparity_image();
+        let model = self.ground.floor_model(mount);
         // The noise measured about this frame's own plane, when that plane is the one in use.
         let noise = calibration
             .support
             .filter(|_| calibration.accepted() || calibration.weak_in_use)
             .map(|f| f.noise_px);
         self.floor.classify(disparity, &model, noise)?;
-        let t3 = Instant::now();
+        let t1 = Instant::now();
         self.segment
             .segment(disparity, self.floor.classes(), &model)?;
-        let t4 = Instant::now();
+        timing.floor_ms = ms(t0, t1);
+        timing.segment_ms = ms(t1, Instant::now());
         texture_gap_warnings(self.floor.gaps(), &mut self.warnings);
         // Only a mount that this frame's floor did not confirm can be wrong this way.
         if !calibration.accepted() || calibration.weak_in_use {
@@ -428,6 +470,20 @@ impl Pipeline {
                 && !matches!(calibration.rejected, Some(RejectReason::Drift { .. }));
             geometry_warnings(&shares, &self.checks, strong_disagrees, &mut self.warnings);
         }
+        Ok(*model.frame())
+    }
+
+    /// The frame's grid (fused into the memory when there is a pose), the path to the goal
+    /// on it, and the frame's output.
+    fn navigate(
+        &mut self,
+        frame: &crate::geometry::GroundFrame,
+        calibration: GroundEstimate,
+        goal: Option<[f64; 2]>,
+        odom: Option<crate::geometry::Pose2>,
+        mut timing: StageTiming,
+    ) -> Result<FrameOutput<'_>, PipelineError> {
+        let t0 = Instant::now();
         self.negative.clear();
         self.negative.extend(
             self.segment
@@ -435,10 +491,10 @@ impl Pipeline {
                 .iter()
                 .map(|k| k.kind == ClusterKind::Negative),
         );
-        let frame = *model.frame();
+        let disparity = self.stereo.disparity_image();
         let map = self.map.build(
             &self.camera,
-            &frame,
+            frame,
             disparity,
             self.segment.labels(),
             &self.negative,
@@ -455,7 +511,7 @@ impl Pipeline {
             }
             _ => (map, None),
         };
-        let t5 = Instant::now();
+        let t1 = Instant::now();
         let trusted = !self.warnings.iter().any(|w| w.distrusts);
         let path = match goal {
             Some(g) => {
@@ -476,12 +532,8 @@ impl Pipeline {
             }
             None => None,
         };
-        let t6 = Instant::now();
-        timing.floor_ms = ms(t2, t3);
-        timing.segment_ms = ms(t3, t4);
-        timing.map_ms = ms(t4, t5);
-        timing.plan_ms = ms(t5, t6);
-        timing.total_ms = ms(t0, t6);
+        timing.map_ms = ms(t0, t1);
+        timing.plan_ms = ms(t1, Instant::now());
         Ok(FrameOutput {
             disparity,
             calibration,
@@ -555,7 +607,7 @@ fn disparity_range(camera: &CameraModel, config: &PipelineConfig) -> Result<u32,
     Ok(cam.disparity_range())
 }
 
-fn fmt_mount(m: &crate::camera::Mount) -> String {
+fn fmt_mount(m: &Mount) -> String {
     format!(
         "pitch {:.1}°, height {:.2} m, roll {:.1}°",
         m.pitch_rad.to_degrees(),
@@ -758,6 +810,11 @@ const HORIZON_BEYOND_GOAL_M: f64 = 1.5;
 /// Keeps the robot on its route (`route`, odometry frame, for the goal `route_goal`) when
 /// `plan` is not clearly better (see [`crate::plan::ROUTE_SWITCH_GAIN`]), then remembers
 /// the route given. A frame at `pose` with the goal `goal` in its ground frame.
+/// Milliseconds from `a` to `b`.
+fn ms(a: Instant, b: Instant) -> f64 {
+    (b - a).as_secs_f64() * 1e3
+}
+
 fn commit_route(
     planner: &crate::plan::Planner,
     map: &crate::map::OccupancyGrid,

@@ -17,6 +17,7 @@
 
 use crate::camera::CameraModel;
 use crate::floor::PixelClass;
+use crate::geometry::GroundFrame;
 use crate::ground::FloorModel;
 use crate::stereo::DisparityImage;
 
@@ -128,6 +129,67 @@ impl Accum {
             drange: [f32::INFINITY, f32::NEG_INFINITY],
             unsafe_min: [f64::INFINITY; 2],
             unsafe_max: [f64::NEG_INFINITY; 2],
+        }
+    }
+
+    /// Adds pixel (u, v) of disparity `d` at ground point `g`; `dense` when its voxel
+    /// holds enough pixels to count towards the extent.
+    fn add(&mut self, [u, v]: [u32; 2], d: f32, g: [f64; 3], dense: bool, frame: &GroundFrame) {
+        self.pixels += 1;
+        for (j, &gj) in g.iter().enumerate() {
+            self.sum[j] += gj;
+            if dense {
+                self.min[j] = self.min[j].min(gj);
+                self.max[j] = self.max[j].max(gj);
+            }
+        }
+        self.bbox = [
+            self.bbox[0].min(u),
+            self.bbox[1].min(v),
+            self.bbox[2].max(u),
+            self.bbox[3].max(v),
+        ];
+        self.drange = [self.drange[0].min(d), self.drange[1].max(d)];
+        if self.kind == ClusterKind::Negative {
+            if let Some(f) = frame.floor_point_of_ray(f64::from(u), f64::from(v)) {
+                self.unsafe_min = [self.unsafe_min[0].min(f[0]), self.unsafe_min[1].min(f[1])];
+                self.unsafe_max = [self.unsafe_max[0].max(f[0]), self.unsafe_max[1].max(f[1])];
+                self.nearest = self.nearest.min(f[0].hypot(f[1]));
+            }
+        } else if dense {
+            self.nearest = self.nearest.min(g[0].hypot(g[1]));
+        }
+    }
+
+    /// The cluster these statistics describe.
+    fn cluster(&self, id: u32) -> Cluster {
+        let n = f64::from(self.pixels);
+        let centroid = [self.sum[0] / n, self.sum[1] / n, self.sum[2] / n];
+        Cluster {
+            id,
+            kind: self.kind,
+            centroid_m: centroid,
+            // A cluster of sparse voxels only: fall back to its centroid.
+            min_m: if self.min[0].is_finite() {
+                self.min
+            } else {
+                centroid
+            },
+            max_m: if self.max[0].is_finite() {
+                self.max
+            } else {
+                centroid
+            },
+            nearest_m: if self.nearest.is_finite() {
+                self.nearest
+            } else {
+                centroid[0].hypot(centroid[1])
+            },
+            pixels: self.pixels,
+            bbox_px: self.bbox,
+            disparity_range: self.drange,
+            unsafe_area_m: (self.kind == ClusterKind::Negative && self.unsafe_min[0].is_finite())
+                .then_some((self.unsafe_min, self.unsafe_max)),
         }
     }
 }
@@ -301,7 +363,17 @@ impl Segmenter {
             });
         }
         let frame = *floor.frame();
-        // Clear what the last frame touched.
+        self.clear_last_frame();
+        self.mark_voxels(disparity, classes, &frame);
+        self.connect_components();
+        self.accumulate(disparity, classes, &frame);
+        self.keep_clusters();
+        self.label_pixels(classes);
+        Ok(&self.clusters)
+    }
+
+    /// Clears what the last frame touched.
+    fn clear_last_frame(&mut self) {
         for &v in &self.touched {
             let v = v as usize;
             self.occupancy[v] = 0;
@@ -311,7 +383,17 @@ impl Segmenter {
         }
         self.touched.clear();
         self.floor_cells.fill(0);
-        // 1. Mark voxels, and count the floor pixels per ground cell.
+    }
+
+    /// Phase 1: marks the voxels of obstacle pixels, and counts the floor pixels per
+    /// ground cell.
+    fn mark_voxels(
+        &mut self,
+        disparity: &DisparityImage,
+        classes: &[PixelClass],
+        frame: &GroundFrame,
+    ) {
+        let (w, h) = (self.camera.width, self.camera.height);
         for v in 0..h {
             for u in 0..w {
                 let i = (v * w + u) as usize;
@@ -352,7 +434,10 @@ impl Segmenter {
                 }
             }
         }
-        // 2. 26-connected components per kind, over the voxels dense enough.
+    }
+
+    /// Phase 2: 26-connected components per kind, over the voxels dense enough.
+    fn connect_components(&mut self) {
         let min_voxel = self.config.min_voxel_pixels;
         let mut components = 0u32;
         self.accums.clear();
@@ -371,43 +456,51 @@ impl Segmenter {
                 {
                     continue;
                 }
-                let id = components;
-                components += 1;
                 self.accums.push(Accum::new(kind));
-                self.component[k][start] = id;
-                self.stack.clear();
-                self.stack.push(start as u32);
-                while let Some(cur) = self.stack.pop() {
-                    let cur = cur as usize;
-                    let iz = cur % self.dims[2];
-                    let iy = (cur / self.dims[2]) % self.dims[1];
-                    let ix = cur / (self.dims[2] * self.dims[1]);
-                    for dx in -1i64..=1 {
-                        for dy in -1i64..=1 {
-                            for dz in -1i64..=1 {
-                                let (nx, ny, nz) = (ix as i64 + dx, iy as i64 + dy, iz as i64 + dz);
-                                if nx < 0 || ny < 0 || nz < 0 {
-                                    continue;
-                                }
-                                let (nx, ny, nz) = (nx as usize, ny as usize, nz as usize);
-                                if nx >= self.dims[0] || ny >= self.dims[1] || nz >= self.dims[2] {
-                                    continue;
-                                }
-                                let q = (nx * self.dims[1] + ny) * self.dims[2] + nz;
-                                if self.occupancy[q] & bit != 0
-                                    && self.component[k][q] == NONE
-                                    && self.takes_part(q, min_voxel)
-                                {
-                                    self.component[k][q] = id;
-                                    self.stack.push(q as u32);
-                                }
-                            }
+                self.flood(start, k, bit, components);
+                components += 1;
+            }
+        }
+    }
+
+    /// Gives component `id` of kind `k` (occupancy `bit`) to every voxel reached from
+    /// `start` through its 26 neighbours.
+    fn flood(&mut self, start: usize, k: usize, bit: u8, id: u32) {
+        let min_voxel = self.config.min_voxel_pixels;
+        let [dx_max, dy_max, dz_max] = self.dims;
+        self.component[k][start] = id;
+        self.stack.clear();
+        self.stack.push(start as u32);
+        while let Some(cur) = self.stack.pop() {
+            let cur = cur as usize;
+            let iz = cur % dz_max;
+            let iy = (cur / dz_max) % dy_max;
+            let ix = cur / (dz_max * dy_max);
+            for nx in ix.saturating_sub(1)..=(ix + 1).min(dx_max.saturating_sub(1)) {
+                for ny in iy.saturating_sub(1)..=(iy + 1).min(dy_max.saturating_sub(1)) {
+                    for nz in iz.saturating_sub(1)..=(iz + 1).min(dz_max.saturating_sub(1)) {
+                        let q = (nx * dy_max + ny) * dz_max + nz;
+                        if self.occupancy[q] & bit != 0
+                            && self.component[k][q] == NONE
+                            && self.takes_part(q, min_voxel)
+                        {
+                            self.component[k][q] = id;
+                            self.stack.push(q as u32);
                         }
                     }
                 }
             }
         }
-        // 3. Accumulate cluster statistics over the pixels.
+    }
+
+    /// Phase 3: accumulates each component's statistics over its pixels.
+    fn accumulate(
+        &mut self,
+        disparity: &DisparityImage,
+        classes: &[PixelClass],
+        frame: &GroundFrame,
+    ) {
+        let (w, h) = (self.camera.width, self.camera.height);
         for v in 0..h {
             for u in 0..w {
                 let i = (v * w + u) as usize;
@@ -420,44 +513,23 @@ impl Segmenter {
                 let Some(d) = disparity.get(u, v) else {
                     continue;
                 };
-                let Some(a) = self.accums.get_mut(comp as usize) else {
-                    continue;
-                };
+                // Extents only from voxels that several pixels agree on: single stray
+                // points at occlusion edges would otherwise stretch the box.
+                let dense = self.voxel_pixels[vx as usize] >= MIN_EXTENT_VOXEL_PIXELS;
                 let g = frame.camera_to_ground(self.camera.point_from_pixel(
                     f64::from(u),
                     f64::from(v),
                     f64::from(d),
                 ));
-                a.pixels += 1;
-                // Extents only from voxels that several pixels agree on: single stray
-                // points at occlusion edges would otherwise stretch the box.
-                let dense = self.voxel_pixels[vx as usize] >= MIN_EXTENT_VOXEL_PIXELS;
-                for j in 0..3 {
-                    a.sum[j] += g[j];
-                    if dense {
-                        a.min[j] = a.min[j].min(g[j]);
-                        a.max[j] = a.max[j].max(g[j]);
-                    }
-                }
-                a.bbox = [
-                    a.bbox[0].min(u),
-                    a.bbox[1].min(v),
-                    a.bbox[2].max(u),
-                    a.bbox[3].max(v),
-                ];
-                a.drange = [a.drange[0].min(d), a.drange[1].max(d)];
-                if a.kind == ClusterKind::Negative {
-                    if let Some(f) = frame.floor_point_of_ray(f64::from(u), f64::from(v)) {
-                        a.unsafe_min = [a.unsafe_min[0].min(f[0]), a.unsafe_min[1].min(f[1])];
-                        a.unsafe_max = [a.unsafe_max[0].max(f[0]), a.unsafe_max[1].max(f[1])];
-                        a.nearest = a.nearest.min(f[0].hypot(f[1]));
-                    }
-                } else if dense {
-                    a.nearest = a.nearest.min(g[0].hypot(g[1]));
+                if let Some(a) = self.accums.get_mut(comp as usize) {
+                    a.add([u, v], d, g, dense, frame);
                 }
             }
         }
-        // 4. Keep clusters large enough; label the pixels.
+    }
+
+    /// Phase 4: keeps the components with enough pixels as clusters.
+    fn keep_clusters(&mut self) {
         self.clusters.clear();
         self.cluster_of_component.clear();
         for a in &self.accums {
@@ -466,37 +538,15 @@ impl Segmenter {
             {
                 let id = self.clusters.len() as u32;
                 self.cluster_of_component.push(id);
-                let n = f64::from(a.pixels);
-                self.clusters.push(Cluster {
-                    id,
-                    kind: a.kind,
-                    centroid_m: [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n],
-                    // A cluster of sparse voxels only: fall back to its centroid.
-                    min_m: if a.min[0].is_finite() {
-                        a.min
-                    } else {
-                        [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n]
-                    },
-                    max_m: if a.max[0].is_finite() {
-                        a.max
-                    } else {
-                        [a.sum[0] / n, a.sum[1] / n, a.sum[2] / n]
-                    },
-                    nearest_m: if a.nearest.is_finite() {
-                        a.nearest
-                    } else {
-                        (a.sum[0] / n).hypot(a.sum[1] / n)
-                    },
-                    pixels: a.pixels,
-                    bbox_px: a.bbox,
-                    disparity_range: a.drange,
-                    unsafe_area_m: (a.kind == ClusterKind::Negative && a.unsafe_min[0].is_finite())
-                        .then_some((a.unsafe_min, a.unsafe_max)),
-                });
+                self.clusters.push(a.cluster(id));
             } else {
                 self.cluster_of_component.push(NONE);
             }
         }
+    }
+
+    /// Labels every pixel: its class, or its cluster.
+    fn label_pixels(&mut self, classes: &[PixelClass]) {
         for (i, lab) in self.labels.iter_mut().enumerate() {
             *lab = match classes[i] {
                 PixelClass::NoData => label::NO_DISPARITY,
@@ -522,6 +572,5 @@ impl Segmenter {
                 }
             };
         }
-        Ok(&self.clusters)
     }
 }

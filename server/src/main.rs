@@ -226,7 +226,7 @@ fn serve_blocking(config: serve::ServeConfig) -> Result<()> {
         let http = tokio::net::TcpListener::bind(config.http_addr)
             .await
             .with_context(|| format!("cannot listen for REST on {}", config.http_addr))?;
-        serve::run(grpc, http, config, serve::shutdown_signal()).await
+        Ok(serve::run(grpc, http, config, serve::shutdown_signal()).await?)
     })
 }
 

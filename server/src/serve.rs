@@ -5,7 +5,6 @@
 
 use crate::grpc::PerceptionService;
 use crate::sessions::{Engine, EngineConfig};
-use anyhow::{Context, Result};
 use serde::Deserialize;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -60,6 +59,59 @@ impl Default for ServeConfig {
     }
 }
 
+/// Why the service cannot start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("cannot read config {}", path.display())]
+    ReadConfig {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{} is not a valid serve config", path.display())]
+    ParseConfig {
+        path: std::path::PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
+    #[error("{var}={value:?} is not {expected}")]
+    Environment {
+        var: &'static str,
+        value: String,
+        expected: &'static str,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+    #[error("max_sessions must be at least 1")]
+    MaxSessions,
+    #[error("session_idle_s must be 0 or more seconds, not {0}")]
+    SessionIdle(f64),
+    #[error("max_frame_bytes must be at least 1024, not {0}")]
+    MaxFrameBytes(usize),
+    #[error("cannot read the address a listener is bound to")]
+    LocalAddr(#[source] std::io::Error),
+}
+
+/// Reads environment variable `var`, when set and not empty, as a `T`.
+fn from_env<T>(var: &'static str, expected: &'static str) -> Result<Option<T>, ServeError>
+where
+    T: std::str::FromStr,
+    T::Err: std::error::Error + Send + Sync + 'static,
+{
+    let Some(value) = std::env::var(var).ok().filter(|v| !v.is_empty()) else {
+        return Ok(None);
+    };
+    value
+        .parse()
+        .map(Some)
+        .map_err(|e: T::Err| ServeError::Environment {
+            var,
+            value,
+            expected,
+            source: Box::new(e),
+        })
+}
+
 /// Flag overrides of `serve`.
 #[derive(Debug, Default, Clone)]
 pub struct Overrides {
@@ -73,31 +125,28 @@ pub struct Overrides {
 
 impl ServeConfig {
     /// File (optional), then environment, then flags.
-    pub fn load(path: Option<&std::path::Path>, flags: &Overrides) -> Result<Self> {
+    pub fn load(path: Option<&std::path::Path>, flags: &Overrides) -> Result<Self, ServeError> {
         let mut c = match path {
             Some(p) => {
-                let text = std::fs::read_to_string(p)
-                    .with_context(|| format!("cannot read config {}", p.display()))?;
-                toml::from_str(&text)
-                    .with_context(|| format!("{} is not a valid serve config", p.display()))?
+                let text = std::fs::read_to_string(p).map_err(|source| ServeError::ReadConfig {
+                    path: p.to_owned(),
+                    source,
+                })?;
+                toml::from_str(&text).map_err(|source| ServeError::ParseConfig {
+                    path: p.to_owned(),
+                    source,
+                })?
             }
             None => ServeConfig::default(),
         };
-        let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
-        if let Some(v) = env("STEREONAV_GRPC_ADDR") {
-            c.grpc_addr = v
-                .parse()
-                .with_context(|| format!("STEREONAV_GRPC_ADDR={v:?} is not an address"))?;
+        if let Some(a) = from_env("STEREONAV_GRPC_ADDR", "an address")? {
+            c.grpc_addr = a;
         }
-        if let Some(v) = env("STEREONAV_HTTP_ADDR") {
-            c.http_addr = v
-                .parse()
-                .with_context(|| format!("STEREONAV_HTTP_ADDR={v:?} is not an address"))?;
+        if let Some(a) = from_env("STEREONAV_HTTP_ADDR", "an address")? {
+            c.http_addr = a;
         }
-        if let Some(v) = env("STEREONAV_WORKERS") {
-            c.workers = v
-                .parse()
-                .with_context(|| format!("STEREONAV_WORKERS={v:?} is not a number"))?;
+        if let Some(n) = from_env("STEREONAV_WORKERS", "a number")? {
+            c.workers = n;
         }
         c.grpc_addr = flags.grpc_addr.unwrap_or(c.grpc_addr);
         c.http_addr = flags.http_addr.unwrap_or(c.http_addr);
@@ -109,16 +158,15 @@ impl ServeConfig {
         if flags.no_zenoh {
             c.zenoh.enabled = false;
         }
-        anyhow::ensure!(c.max_sessions > 0, "max_sessions must be at least 1");
-        anyhow::ensure!(
-            c.session_idle_s.is_finite() && c.session_idle_s >= 0.0,
-            "session_idle_s must be 0 or more seconds, not {}",
-            c.session_idle_s
-        );
-        anyhow::ensure!(
-            c.max_frame_bytes >= 1024,
-            "max_frame_bytes must be at least 1024"
-        );
+        if c.max_sessions == 0 {
+            return Err(ServeError::MaxSessions);
+        }
+        if !(c.session_idle_s.is_finite() && c.session_idle_s >= 0.0) {
+            return Err(ServeError::SessionIdle(c.session_idle_s));
+        }
+        if c.max_frame_bytes < 1024 {
+            return Err(ServeError::MaxFrameBytes(c.max_frame_bytes));
+        }
         Ok(c)
     }
 }
@@ -139,7 +187,7 @@ pub async fn run(
     http: tokio::net::TcpListener,
     mut config: ServeConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
-) -> Result<()> {
+) -> Result<(), ServeError> {
     config.workers = worker_count(config.workers);
     let (engine, workers) = Engine::start(EngineConfig {
         workers: config.workers,
@@ -156,8 +204,8 @@ pub async fn run(
     let perception = PerceptionServer::new(PerceptionService::new(engine.clone()))
         .max_decoding_message_size(config.max_frame_bytes)
         .max_encoding_message_size(config.max_frame_bytes);
-    let grpc_addr = grpc.local_addr()?;
-    let http_addr = http.local_addr()?;
+    let grpc_addr = grpc.local_addr().map_err(ServeError::LocalAddr)?;
+    let http_addr = http.local_addr().map_err(ServeError::LocalAddr)?;
     let mut grpc_stop = stop_rx.clone();
     let grpc_task = tokio::spawn(
         tonic::transport::Server::builder()
@@ -203,7 +251,7 @@ pub async fn run(
         if let Some(t) = zenoh_task
             && let Ok(Err(e)) = t.await
         {
-            tracing::error!(error = %format!("{e:#}"), "zenoh transport failed");
+            tracing::error!(error = %crate::error_chain(&e), "zenoh transport failed");
         }
     };
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {

@@ -6,10 +6,11 @@
 //! Peer or client mode with explicit endpoints; multicast scouting is off unless configured.
 
 use crate::sessions::{Engine, FrameError};
-use anyhow::{Context, Result, anyhow};
 use prost::Message;
 use serde::Deserialize;
-use stereonav_common::zenoh_link::{RobotKeys, ZenohEndpoints, check_prefix, robot_of};
+use stereonav_common::zenoh_link::{
+    RobotKeys, ZenohEndpoints, ZenohLinkError, check_prefix, robot_of,
+};
 use stereonav_proto::pb;
 
 /// Frames buffered by the subscriber before the engine takes them; the engine keeps at
@@ -44,15 +45,15 @@ impl Default for ZenohConfig {
 
 impl ZenohConfig {
     /// The zenoh session configuration (the same settings as the agent's).
-    pub fn session_config(&self) -> Result<zenoh::Config> {
+    pub fn session_config(&self) -> Result<zenoh::Config, ZenohLinkError> {
         check_prefix(&self.key_prefix)?;
-        Ok(ZenohEndpoints {
+        ZenohEndpoints {
             mode: self.mode.clone(),
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             multicast_scouting: self.multicast_scouting,
         }
-        .session_config()?)
+        .session_config()
     }
 }
 
@@ -61,20 +62,20 @@ pub async fn run(
     engine: Engine,
     config: ZenohConfig,
     mut stop: tokio::sync::watch::Receiver<bool>,
-) -> Result<()> {
+) -> Result<(), ZenohLinkError> {
     let session = zenoh::open(config.session_config()?)
         .await
-        .map_err(|e| anyhow!("cannot open the zenoh session: {e}"))?;
+        .map_err(|e| zenoh_error("session", e))?;
     let prefix = config.key_prefix.clone();
     let frames = session
         .declare_subscriber(format!("{prefix}/*/frames"))
         .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_BUFFER))
         .await
-        .map_err(|e| anyhow!("zenoh subscriber: {e}"))?;
+        .map_err(|e| zenoh_error("subscriber for the frames", e))?;
     let queries = session
         .declare_queryable(format!("{prefix}/*/calibration"))
         .await
-        .map_err(|e| anyhow!("zenoh queryable: {e}"))?;
+        .map_err(|e| zenoh_error("queryable for calibration", e))?;
     tracing::info!(
         mode = %config.mode,
         listen = ?config.listen,
@@ -147,7 +148,13 @@ pub async fn run(
     session
         .close()
         .await
-        .map_err(|e| anyhow!("closing the zenoh session: {e}"))
-        .context("zenoh")?;
-    Ok(())
+        .map_err(|e| zenoh_error("closing the session", e))
+}
+
+/// Zenoh's own errors are boxed trait objects: kept as their message.
+fn zenoh_error(what: &str, e: impl std::fmt::Display) -> ZenohLinkError {
+    ZenohLinkError::Zenoh {
+        what: what.to_owned(),
+        message: e.to_string(),
+    }
 }

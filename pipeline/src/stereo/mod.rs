@@ -449,9 +449,9 @@ pub struct StereoTiming {
     pub speckle_ms: f64,
 }
 
-impl StereoMatcher {
-    /// A matcher for `width` × `height` images.
-    pub fn new(width: u32, height: u32, config: StereoConfig) -> Result<Self, StereoError> {
+impl StereoConfig {
+    /// Checks the configuration for `width` × `height` images.
+    fn check(&self, width: u32, height: u32) -> Result<(), StereoError> {
         if (width as usize) < 2 * CENSUS_HALF_W + 2 || (height as usize) < 2 * CENSUS_HALF_H + 2 {
             return Err(StereoError::TooSmall {
                 width,
@@ -459,50 +459,77 @@ impl StereoMatcher {
                 window: "9x7",
             });
         }
-        if config.max_disparity == 0
-            || !config.max_disparity.is_multiple_of(16)
-            || config.max_disparity >= width
-            || config.max_disparity > 1 << DISPARITY_BITS
+        if self.max_disparity == 0
+            || !self.max_disparity.is_multiple_of(16)
+            || self.max_disparity >= width
+            || self.max_disparity > 1 << DISPARITY_BITS
         {
             return Err(StereoError::Range {
-                max_disparity: config.max_disparity,
+                max_disparity: self.max_disparity,
                 width,
             });
         }
-        if config.p1 == 0 || config.p1 >= config.p2 || config.p2 > MAX_P2 {
+        if self.p1 == 0 || self.p1 >= self.p2 || self.p2 > MAX_P2 {
             return Err(StereoError::Penalties {
-                p1: config.p1,
-                p2: config.p2,
+                p1: self.p1,
+                p2: self.p2,
             });
         }
-        if !(config.lr_max_diff_px.is_finite() && config.lr_max_diff_px >= 0.0) {
-            return Err(StereoError::Config {
-                field: "lr_max_diff_px",
-                value: f64::from(config.lr_max_diff_px),
-                expected: "a finite value >= 0",
-            });
-        }
-        if !(config.speckle_max_step_px.is_finite() && config.speckle_max_step_px >= 0.0) {
-            return Err(StereoError::Config {
-                field: "speckle_max_step_px",
-                value: f64::from(config.speckle_max_step_px),
-                expected: "a finite value >= 0",
-            });
-        }
-        if !(config.min_texture.is_finite() && config.min_texture >= 0.0) {
-            return Err(StereoError::Config {
-                field: "min_texture",
-                value: f64::from(config.min_texture),
-                expected: "a finite value >= 0 grey levels",
-            });
-        }
-        if config.uniqueness_percent > 100 {
+        non_negative("lr_max_diff_px", self.lr_max_diff_px, "a finite value >= 0")?;
+        non_negative(
+            "speckle_max_step_px",
+            self.speckle_max_step_px,
+            "a finite value >= 0",
+        )?;
+        non_negative(
+            "min_texture",
+            self.min_texture,
+            "a finite value >= 0 grey levels",
+        )?;
+        if self.uniqueness_percent > 100 {
             return Err(StereoError::Config {
                 field: "uniqueness_percent",
-                value: f64::from(config.uniqueness_percent),
+                value: f64::from(self.uniqueness_percent),
                 expected: "0 to 100",
             });
         }
+        Ok(())
+    }
+}
+
+/// `Ok` when `value` is finite and not negative; else the error naming `field`.
+fn non_negative(
+    field: &'static str,
+    value: f32,
+    expected: &'static str,
+) -> Result<(), StereoError> {
+    if value.is_finite() && value >= 0.0 {
+        Ok(())
+    } else {
+        Err(StereoError::Config {
+            field,
+            value: f64::from(value),
+            expected,
+        })
+    }
+}
+
+/// The sweep states of the one-pass schemes: one per strip of [`STRIP_ROWS`] rows.
+fn one_pass_strips(w: usize, h: usize, d: usize, paths: SgmPaths) -> Vec<SweepState> {
+    let buffers = SweepBuffers {
+        diagonals: paths == SgmPaths::Five,
+        sums: false,
+        row_costs: true,
+    };
+    (0..h.div_ceil(STRIP_ROWS))
+        .map(|_| SweepState::new(w, d, buffers))
+        .collect()
+}
+
+impl StereoMatcher {
+    /// A matcher for `width` × `height` images.
+    pub fn new(width: u32, height: u32, config: StereoConfig) -> Result<Self, StereoError> {
+        config.check(width, height)?;
         let (w, h, d) = (
             width as usize,
             height as usize,
@@ -555,14 +582,7 @@ impl StereoMatcher {
             forward: two_pass(),
             backward: two_pass(),
             strips: if one_pass {
-                let buffers = SweepBuffers {
-                    diagonals: config.paths == SgmPaths::Five,
-                    sums: false,
-                    row_costs: true,
-                };
-                (0..h.div_ceil(STRIP_ROWS))
-                    .map(|_| SweepState::new(w, d, buffers))
-                    .collect()
+                one_pass_strips(w, h, d, config.paths)
             } else {
                 Vec::new()
             },
