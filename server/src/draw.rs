@@ -193,14 +193,18 @@ impl Canvas {
     /// A filled polygon.
     pub fn fill_polygon(&mut self, points: &[[f32; 2]], c: Rgb) {
         if let Some(path) = polygon_path(points, true) {
-            self.pixmap.fill_path(
-                &path,
-                &Self::paint(c),
-                FillRule::Winding,
-                Transform::identity(),
-                None,
-            );
+            self.fill_path(&path, c);
         }
+    }
+
+    fn fill_path(&mut self, path: &tiny_skia::Path, c: Rgb) {
+        self.pixmap.fill_path(
+            path,
+            &Self::paint(c),
+            FillRule::Winding,
+            Transform::identity(),
+            None,
+        );
     }
 
     /// A line through `points`, `width` pixels wide with round ends.
@@ -225,13 +229,7 @@ impl Canvas {
     /// A filled disc of radius `r` pixels.
     pub fn disc(&mut self, centre: [f32; 2], r: f32, c: Rgb) {
         if let Some(path) = PathBuilder::from_circle(centre[0], centre[1], r) {
-            self.pixmap.fill_path(
-                &path,
-                &Self::paint(c),
-                FillRule::Winding,
-                Transform::identity(),
-                None,
-            );
+            self.fill_path(&path, c);
         }
     }
 

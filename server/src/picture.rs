@@ -65,9 +65,16 @@ pub fn demo_picture(
     disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
     suppressed_panel(&mut canvas, panel(0, 1), frame, max_disparity);
     clusters_panel(&mut canvas, panel(1, 1), [w, h], frame, &grey);
-    if let (Some(layout), Some(map)) = (&map_layout, frame.map) {
-        map_panel(&mut canvas, layout, [0, 0], map, frame, goal);
-        field_panel(&mut canvas, layout, [0, cell_h], map, frame, goal);
+    if let (Some(layout), Some(map)) = (map_layout, frame.map) {
+        let view = MapView {
+            layout,
+            map,
+            frame,
+            goal,
+            blocked: frame.planner.map(|p| p.blocked()),
+        };
+        view.occupancy_panel(&mut canvas, [0, 0]);
+        view.field_panel(&mut canvas, [0, cell_h]);
     }
     Ok(canvas)
 }
@@ -79,6 +86,18 @@ fn title(canvas: &mut Canvas, [x, y]: [u32; 2], text: &str) {
 /// The top-left corner of a panel's key strip.
 fn key_corner([x, y]: [u32; 2], h: u32) -> [f32; 2] {
     [x as f32 + 6.0, (y + TITLE_H + h) as f32 + 4.0]
+}
+
+/// A colour key in the strip below a `w`×`h` image panel.
+fn panel_key(canvas: &mut Canvas, at: [u32; 2], [w, h]: [u32; 2], entries: &[(Swatch, &str)]) {
+    colour_key(
+        canvas,
+        key_corner(at, h),
+        w as f32 - 12.0,
+        entries,
+        KEY_PX,
+        KEY_TEXT,
+    );
 }
 
 fn left_panel(canvas: &mut Canvas, at: [u32; 2], [w, h]: [u32; 2], grey: &[u8]) {
@@ -176,10 +195,10 @@ fn suppressed_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, 
         let image = Area::new(at[0] as f32, (at[1] + TITLE_H) as f32, w as f32, h as f32);
         canvas.centred_text(image, "no floor found", TITLE_PX, TITLE);
     }
-    colour_key(
+    panel_key(
         canvas,
-        key_corner(at, h),
-        w as f32 - 12.0,
+        at,
+        [w, h],
         &[
             (Swatch::Fill(colormap(0.3)), "obstacle (by disparity)"),
             (Swatch::Fill(DROP), "drop"),
@@ -187,8 +206,6 @@ fn suppressed_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, 
             (Swatch::Fill(IGNORED), "ignored"),
             (Swatch::Fill(NO_DATA), "no data"),
         ],
-        KEY_PX,
-        KEY_TEXT,
     );
 }
 
@@ -244,16 +261,14 @@ fn clusters_panel(
             canvas.label(p, text, LABEL_PX, *colour, BACKGROUND);
         }
     }
-    colour_key(
+    panel_key(
         canvas,
-        key_corner(at, h),
-        w as f32 - 12.0,
+        at,
+        [w, h],
         &[
             (Swatch::Outline(palette(0)), "obstacle: nearest distance"),
             (Swatch::Outline(TEXTURE_GAP), "texture gap"),
         ],
-        KEY_PX,
-        KEY_TEXT,
     );
 }
 
@@ -349,83 +364,145 @@ fn cell_colour(v: i8, inflated: bool) -> Rgb {
     }
 }
 
-/// The robot's arrow, the path and the goal on a map panel.
-fn map_marks(
-    canvas: &mut Canvas,
-    layout: &MapLayout,
-    at: [u32; 2],
-    map: &OccupancyGrid,
-    frame: &FrameOutput<'_>,
+/// What both map panels draw from: the map, where it goes, the planner's inflated cells,
+/// the path and the goal.
+struct MapView<'a, 'f> {
+    layout: MapLayout,
+    map: &'a OccupancyGrid,
+    frame: &'a FrameOutput<'f>,
     goal: Option<[f64; 2]>,
-) -> bool {
-    if let Some(path) = &frame.path {
-        let points: Vec<[f32; 2]> = path
-            .waypoints_m
-            .iter()
-            .map(|&p| layout.ground_px(map, at, p))
-            .collect();
-        canvas.polyline(&points, 2.5, PATH);
-    }
-    let tail = layout.ground_px(map, at, [ROBOT_ARROW_M[0], 0.0]);
-    let head = layout.ground_px(map, at, [ROBOT_ARROW_M[1], 0.0]);
-    let head = [head[0], head[1].min(tail[1] - 12.0)];
-    canvas.arrow(tail, head, 3.0, ROBOT);
-    let Some(goal) = goal else { return false };
-    let (p, outside) = layout.goal_px(map, at, goal);
-    canvas.cross(p, 6.0, 3.0, GOAL);
-    outside
+    blocked: Option<&'a [bool]>,
 }
 
-fn map_panel(
-    canvas: &mut Canvas,
-    layout: &MapLayout,
-    at: [u32; 2],
-    map: &OccupancyGrid,
-    frame: &FrameOutput<'_>,
-    goal: Option<[f64; 2]>,
-) {
-    let blocked = frame.planner.map(|p| p.blocked());
-    let rgb = map_rgb(map, |c, r, v| {
-        let i = (r * map.width + c) as usize;
-        cell_colour(v, blocked.is_some_and(|b| b.get(i) == Some(&true)))
-    });
-    title(canvas, [layout.x0 + at[0], at[1]], "Map, seen from above");
-    let [mx, my] = layout.map_corner(at);
-    canvas.blit(mx as i64, my as i64, layout.rgb_size(), &rgb, layout.scale);
-    let outside = map_marks(canvas, layout, at, map, frame, goal);
-    let mut entries = vec![
-        (Swatch::Fill(OCCUPIED), "occupied"),
-        (Swatch::Fill(INFLATED), "inflated by the robot"),
-        (Swatch::Fill(UNKNOWN_CELL), "unknown"),
-        (Swatch::Fill(FREE), "free"),
-        (Swatch::Arrow(ROBOT), "robot, x forward"),
-        (Swatch::Line(PATH), "path"),
-    ];
-    if goal.is_some() {
-        entries.push((
-            Swatch::Cross(GOAL),
-            if outside {
+impl MapView<'_, '_> {
+    /// A cell's colour: occupied, inflated by the robot's radius, unknown or free.
+    fn cell(&self, c: u32, r: u32, v: i8) -> Rgb {
+        let i = (r * self.map.width + c) as usize;
+        cell_colour(v, self.blocked.is_some_and(|b| b.get(i) == Some(&true)))
+    }
+
+    /// The panel's title and its cells; the map's box on the picture.
+    fn cells(&self, canvas: &mut Canvas, at: [u32; 2], name: &str, rgb: &[u8]) -> Area {
+        let layout = &self.layout;
+        title(canvas, [layout.x0 + at[0], at[1]], name);
+        let [mx, my] = layout.map_corner(at);
+        canvas.blit(mx as i64, my as i64, layout.rgb_size(), rgb, layout.scale);
+        let [mw, mh] = layout.map_px();
+        Area::new(mx, my, mw as f32, mh as f32)
+    }
+
+    /// The robot's arrow, the path and the goal; whether the goal is off the map.
+    fn marks(&self, canvas: &mut Canvas, at: [u32; 2]) -> bool {
+        let to_px = |p: [f64; 2]| self.layout.ground_px(self.map, at, p);
+        if let Some(path) = &self.frame.path {
+            let points: Vec<[f32; 2]> = path.waypoints_m.iter().map(|&p| to_px(p)).collect();
+            canvas.polyline(&points, 2.5, PATH);
+        }
+        let tail = to_px([ROBOT_ARROW_M[0], 0.0]);
+        let head = to_px([ROBOT_ARROW_M[1], 0.0]);
+        let head = [head[0], head[1].min(tail[1] - 12.0)];
+        canvas.arrow(tail, head, 3.0, ROBOT);
+        let Some(goal) = self.goal else { return false };
+        let (p, outside) = self.layout.goal_px(self.map, at, goal);
+        canvas.cross(p, 6.0, 3.0, GOAL);
+        outside
+    }
+
+    /// The map with its key and a 1 m scale bar.
+    fn occupancy_panel(&self, canvas: &mut Canvas, at: [u32; 2]) {
+        let rgb = map_rgb(self.map, |c, r, v| self.cell(c, r, v));
+        let area = self.cells(canvas, at, "Map, seen from above", &rgb);
+        let outside = self.marks(canvas, at);
+        let mut entries = vec![
+            (Swatch::Fill(OCCUPIED), "occupied"),
+            (Swatch::Fill(INFLATED), "inflated by the robot"),
+            (Swatch::Fill(UNKNOWN_CELL), "unknown"),
+            (Swatch::Fill(FREE), "free"),
+            (Swatch::Arrow(ROBOT), "robot, x forward"),
+            (Swatch::Line(PATH), "path"),
+        ];
+        if self.goal.is_some() {
+            let words = if outside {
                 "goal (off the map)"
             } else {
                 "goal"
-            },
-        ));
-    }
-    let key_w = KEY_COLUMN_W as f32 - 4.0;
-    let key = colour_key(
-        canvas,
-        [layout.key_x(), my],
-        ONE_PER_LINE,
-        &entries,
-        KEY_PX,
-        KEY_TEXT,
-    );
-    let bar_len = layout.px_per_m(map).min(key_w - 40.0);
-    if bar_len >= 0.99 * layout.px_per_m(map) {
-        scale_bar(
+            };
+            entries.push((Swatch::Cross(GOAL), words));
+        }
+        let x = self.layout.key_x();
+        let key = colour_key(
             canvas,
-            [layout.key_x(), key.bottom() + 10.0],
-            bar_len,
+            [x, area.y],
+            ONE_PER_LINE,
+            &entries,
+            KEY_PX,
+            KEY_TEXT,
+        );
+        let px_per_m = self.layout.px_per_m(self.map);
+        // A metre longer than the key column is not drawn.
+        if px_per_m <= KEY_COLUMN_W as f32 - 44.0 {
+            scale_bar(canvas, [x, key.bottom() + 10.0], px_per_m, KEY_PX, KEY_TEXT);
+        }
+    }
+
+    /// The diffusion field's cells (ln u over the planner's window), else the map's.
+    fn field_rgb(&self) -> Vec<u8> {
+        let field = self.frame.planner.and_then(|p| p.last_field());
+        let (lo, hi) = field.map_or((0.0, 0.0), |(_, f)| {
+            f.iter()
+                .filter(|v| v.is_finite())
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                    (a.min(v), b.max(v))
+                })
+        });
+        map_rgb(self.map, |c, r, v| {
+            let base = self.cell(c, r, v);
+            let Some((win, f)) = field else { return base };
+            if c < win.c0 || c >= win.c1 || r < win.r0 || r >= win.r1 || hi <= lo {
+                return base;
+            }
+            let k = ((r - win.r0) * (win.c1 - win.c0) + (c - win.c0)) as usize;
+            match f.get(k) {
+                Some(u) if u.is_finite() => colormap((u - lo) / (hi - lo)),
+                _ => base,
+            }
+        })
+    }
+
+    /// The diffusion field with the path, its colour bar and key; or why there is none.
+    fn field_panel(&self, canvas: &mut Canvas, at: [u32; 2]) {
+        let area = self.cells(canvas, at, "Diffusion field and path", &self.field_rgb());
+        self.marks(canvas, at);
+        if let Some(reason) = no_field_reason(self.frame, self.goal) {
+            let [tw, th] = text_size(reason, TITLE_PX);
+            let corner = [
+                area.x + (area.w - tw) / 2.0 - 2.0,
+                area.y + (area.h - th) / 2.0 - 2.0,
+            ];
+            canvas.label(corner, reason, TITLE_PX, TITLE, BACKGROUND);
+        }
+        let my = area.y;
+        let key_w = KEY_COLUMN_W as f32 - 4.0;
+        let x = self.layout.key_x();
+        let text = canvas.text([x, my], "ln u (eq. 8)", KEY_PX, KEY_TEXT);
+        let bar = Area::new(x, text.bottom() + 2.0, key_w - 8.0, 8.0);
+        let bar = colour_bar(
+            canvas,
+            bar,
+            colormap,
+            ["low", "high: goal"],
+            KEY_PX,
+            KEY_TEXT,
+        );
+        colour_key(
+            canvas,
+            [x, bar.bottom() + 8.0],
+            ONE_PER_LINE,
+            &[
+                (Swatch::Arrow(ROBOT), "robot"),
+                (Swatch::Line(PATH), "path"),
+                (Swatch::Cross(GOAL), "goal"),
+            ],
             KEY_PX,
             KEY_TEXT,
         );
@@ -445,78 +522,4 @@ fn no_field_reason(frame: &FrameOutput<'_>, goal: Option<[f64; 2]>) -> Option<&'
         Some(PlanStatus::NoPath) => Some("no path"),
         Some(PlanStatus::Found | PlanStatus::TowardGoal) => None,
     }
-}
-
-fn field_panel(
-    canvas: &mut Canvas,
-    layout: &MapLayout,
-    at: [u32; 2],
-    map: &OccupancyGrid,
-    frame: &FrameOutput<'_>,
-    goal: Option<[f64; 2]>,
-) {
-    let blocked = frame.planner.map(|p| p.blocked());
-    let field = frame.planner.and_then(|p| p.last_field());
-    let (lo, hi) = field.map_or((0.0, 0.0), |(_, f)| {
-        f.iter()
-            .filter(|v| v.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
-                (a.min(v), b.max(v))
-            })
-    });
-    let rgb = map_rgb(map, |c, r, v| {
-        let i = (r * map.width + c) as usize;
-        let base = cell_colour(v, blocked.is_some_and(|b| b.get(i) == Some(&true)));
-        let Some((win, f)) = field else { return base };
-        if c < win.c0 || c >= win.c1 || r < win.r0 || r >= win.r1 || hi <= lo {
-            return base;
-        }
-        let k = ((r - win.r0) * (win.c1 - win.c0) + (c - win.c0)) as usize;
-        match f.get(k) {
-            Some(u) if u.is_finite() => colormap((u - lo) / (hi - lo)),
-            _ => base,
-        }
-    });
-    title(
-        canvas,
-        [layout.x0 + at[0], at[1]],
-        "Diffusion field and path",
-    );
-    let [mx, my] = layout.map_corner(at);
-    let [mw, mh] = layout.map_px();
-    canvas.blit(mx as i64, my as i64, layout.rgb_size(), &rgb, layout.scale);
-    map_marks(canvas, layout, at, map, frame, goal);
-    if let Some(reason) = no_field_reason(frame, goal) {
-        let area = Area::new(mx, my, mw as f32, mh as f32);
-        let [tw, th] = text_size(reason, TITLE_PX);
-        let corner = [
-            area.x + (area.w - tw) / 2.0 - 2.0,
-            area.y + (area.h - th) / 2.0 - 2.0,
-        ];
-        canvas.label(corner, reason, TITLE_PX, TITLE, BACKGROUND);
-    }
-    let key_w = KEY_COLUMN_W as f32 - 4.0;
-    let x = layout.key_x();
-    let text = canvas.text([x, my], "ln u (eq. 8)", KEY_PX, KEY_TEXT);
-    let bar = Area::new(x, text.bottom() + 2.0, key_w - 8.0, 8.0);
-    let bar = colour_bar(
-        canvas,
-        bar,
-        colormap,
-        ["low", "high: goal"],
-        KEY_PX,
-        KEY_TEXT,
-    );
-    colour_key(
-        canvas,
-        [x, bar.bottom() + 8.0],
-        ONE_PER_LINE,
-        &[
-            (Swatch::Arrow(ROBOT), "robot"),
-            (Swatch::Line(PATH), "path"),
-            (Swatch::Cross(GOAL), "goal"),
-        ],
-        KEY_PX,
-        KEY_TEXT,
-    );
 }
