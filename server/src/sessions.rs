@@ -33,8 +33,20 @@ const HISTORY_LEN: usize = 50;
 pub enum FrameError {
     #[error("malformed frame")]
     Wire(#[from] ProtoError),
-    #[error("{0}")]
-    Invalid(String),
+    #[error("the session's first frame must carry the camera")]
+    NoCamera,
+    #[error("robot_id must be 1 to 128 characters, not {length}")]
+    RobotId { length: usize },
+    #[error("{which} image has {pixels} pixels, the limit is {limit}")]
+    ImageTooLarge {
+        which: &'static str,
+        pixels: u64,
+        limit: u64,
+    },
+    #[error("left image is {}x{} but right is {}x{}", left[0], left[1], right[0], right[1])]
+    PairSizes { left: [u32; 2], right: [u32; 2] },
+    #[error("images are {}x{}, the camera is {}x{}", image[0], image[1], camera[0], camera[1])]
+    CameraSize { image: [u32; 2], camera: [u32; 2] },
     #[error("the camera or the service's pipeline configuration cannot be used")]
     Setup(#[source] stereonav_pipeline::pipeline::PipelineError),
     #[error("frame {sequence} was replaced by a newer frame before it was processed")]
@@ -52,7 +64,16 @@ pub enum FrameError {
 impl FrameError {
     /// Whether the robot sent something wrong (rather than the service failing).
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, Self::Wire(_) | Self::Invalid(_) | Self::Setup(_))
+        matches!(
+            self,
+            Self::Wire(_)
+                | Self::RobotId { .. }
+                | Self::ImageTooLarge { .. }
+                | Self::PairSizes { .. }
+                | Self::CameraSize { .. }
+                | Self::NoCamera
+                | Self::Setup(_)
+        )
     }
 }
 
@@ -233,9 +254,9 @@ impl Engine {
 
     fn enqueue(&self, frame: FrameRequest, reply: Reply) -> Result<(), FrameError> {
         if frame.robot_id.is_empty() || frame.robot_id.len() > 128 {
-            return Err(FrameError::Invalid(
-                "robot_id must be 1 to 128 characters".into(),
-            ));
+            return Err(FrameError::RobotId {
+                length: frame.robot_id.len(),
+            });
         }
         let session = {
             let mut sessions = lock(&self.inner.sessions);
@@ -350,19 +371,18 @@ impl Engine {
         for (what, img) in [("left", &left), ("right", &right)] {
             let px = u64::from(img.width()) * u64::from(img.height());
             if px > limit {
-                return Err(FrameError::Invalid(format!(
-                    "{what} image has {px} pixels, the limit is {limit}"
-                )));
+                return Err(FrameError::ImageTooLarge {
+                    which: what,
+                    pixels: px,
+                    limit,
+                });
             }
         }
         if (left.width(), left.height()) != (right.width(), right.height()) {
-            return Err(FrameError::Invalid(format!(
-                "left image is {}x{} but right is {}x{}",
-                left.width(),
-                left.height(),
-                right.width(),
-                right.height()
-            )));
+            return Err(FrameError::PairSizes {
+                left: [left.width(), left.height()],
+                right: [right.width(), right.height()],
+            });
         }
         let (goal, odom) = (frame.goal, frame.odom);
         let mut work = lock(&session.work);
@@ -376,9 +396,7 @@ impl Engine {
         }
         let Work { camera, pipeline } = &mut *work;
         let (Some(camera), Some(pipeline)) = (camera.as_ref(), pipeline.as_mut()) else {
-            return Err(FrameError::Invalid(
-                "the session's first frame must carry the camera".into(),
-            ));
+            return Err(FrameError::NoCamera);
         };
         check_size(&left, camera)?;
         if frame.forget_blind_zone
@@ -516,13 +534,10 @@ fn log_calibration(robot: &str, previous: Option<&CalibrationReport>, report: &F
 
 fn check_size(img: &GrayImage, camera: &CameraModel) -> Result<(), FrameError> {
     if (img.width(), img.height()) != (camera.width, camera.height) {
-        return Err(FrameError::Invalid(format!(
-            "images are {}x{}, the camera is {}x{}",
-            img.width(),
-            img.height(),
-            camera.width,
-            camera.height
-        )));
+        return Err(FrameError::CameraSize {
+            image: [img.width(), img.height()],
+            camera: [camera.width, camera.height],
+        });
     }
     Ok(())
 }
