@@ -185,7 +185,7 @@ async fn stops_when_the_service_dies_and_resumes_after_a_restart() -> TestResult
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
+async fn sigterm_stops_the_base_and_keeps_the_record() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let svc = serve(&[])?;
     let grpc = svc.grpc;
@@ -209,15 +209,17 @@ async fn ctrl_c_stops_the_base_and_keeps_the_record() -> TestResult {
         .stdout(std::process::Stdio::piped())
         .spawn()?;
     let pid = agent.id().ok_or("agent has no pid")?;
-    // Interrupt once it is driving.
+    // Stop it once it is driving, as systemd or Kubernetes would (SIGTERM; Ctrl-C's
+    // SIGINT takes the same way out).
     tokio::time::sleep(Duration::from_secs(4)).await;
     // The shell's own `kill` (no procps needed).
     let status = std::process::Command::new("sh")
-        .args(["-c", &format!("kill -INT {pid}")])
+        .args(["-c", &format!("kill -TERM {pid}")])
         .status()?;
-    assert!(status.success(), "kill -INT failed");
+    assert!(status.success(), "kill -TERM failed");
     let out = tokio::time::timeout(Duration::from_secs(10), agent.wait_with_output()).await??;
-    assert!(out.status.success(), "agent exit {:?}", out.status);
+    // Exit status 6: interrupted (not 143, killed by the signal).
+    assert_eq!(out.status.code(), Some(6), "agent exit {:?}", out.status);
     let traj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&traj_path)?)?;
     assert_eq!(traj["outcome"]["status"], "stopped_safe");
     assert_eq!(traj["outcome"]["why"], "interrupted");

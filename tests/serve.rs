@@ -325,6 +325,73 @@ async fn bad_frames_are_rejected_and_the_service_keeps_serving() -> TestResult {
 }
 
 #[tokio::test]
+async fn a_bad_frame_mid_stream_is_answered_in_the_stream_which_goes_on() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut results = c
+        .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    tx.send(frame("mid", 1, &cam, &r)).await?;
+    let first = results.message().await?.ok_or("stream ended")?;
+    assert_eq!((first.sequence, first.error.is_none()), (1, true));
+    // Frame 2: a garbage PNG. Its answer comes inside the stream, naming the frame.
+    let mut bad = frame("mid", 2, &cam, &r);
+    bad.left = Some(pb::Image {
+        data: Some(pb::image::Data::Png(b"nope".to_vec())),
+    });
+    tx.send(bad).await?;
+    let rejected = results
+        .message()
+        .await?
+        .ok_or("the stream ended at the bad frame")?;
+    assert_eq!(rejected.robot_id, "mid");
+    assert_eq!(rejected.sequence, 2);
+    let error = rejected.error.ok_or("no error on the bad frame's answer")?;
+    assert_eq!(error.code, "invalid_argument");
+    assert!(error.message.contains("PNG"), "{}", error.message);
+    assert!(rejected.calibration.is_none() && rejected.clusters.is_empty());
+    // The same stream goes on with good results.
+    for seq in 3..=4 {
+        tx.send(frame("mid", seq, &cam, &r)).await?;
+        let ok = results.message().await?.ok_or("stream ended")?;
+        assert_eq!(ok.sequence, seq);
+        assert!(ok.error.is_none() && !ok.clusters.is_empty());
+    }
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_zenoh_port_in_use_fails_the_start() -> TestResult {
+    // Something else listens on the port Zenoh is asked to listen on.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0")?;
+    let port = taken.local_addr()?.port();
+    let mut child = Command::new(binary("stereonav")?)
+        .args(["serve", "--grpc-addr", "127.0.0.1:0"])
+        .args(["--http-addr", "127.0.0.1:0"])
+        .args(["--zenoh-endpoint", &format!("tcp/127.0.0.1:{port}")])
+        .stderr(std::process::Stdio::piped())
+        .spawn()?;
+    // A service that kept running would be the defect: stop waiting after 30 s.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while child.try_wait()?.is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    if child.try_wait()?.is_none() {
+        child.kill()?;
+    }
+    let out = child.wait_with_output()?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("Zenoh cannot start"), "{stderr}");
+    // It never said it was serving.
+    assert!(!stderr.contains("stereonav serve: gRPC on"), "{stderr}");
+    Ok(())
+}
+
+#[tokio::test]
 async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
     let mut svc = start()?;
     let (cam, r) = room()?;

@@ -58,6 +58,28 @@ pub enum Outcome {
     Timeout,
 }
 
+/// The `why` of a run stopped by SIGTERM or Ctrl-C.
+pub const INTERRUPTED: &str = "interrupted";
+/// The `why` of a run whose frame source ran out (a recording streamed to its end).
+pub const NO_MORE_FRAMES: &str = "the frame source has no more frames";
+
+impl Outcome {
+    /// The agent's exit status for this outcome (documented in the README):
+    /// 0 the goal reached, or without a goal every frame streamed; 3 stopped for safety
+    /// (or out of frames before the goal); 4 timed out; 5 collided (a simulated base);
+    /// 6 interrupted (SIGTERM, Ctrl-C). Errors exit with 2.
+    pub fn exit_status(&self, had_goal: bool) -> u8 {
+        match self {
+            Outcome::Reached => 0,
+            Outcome::StoppedSafe { why } if why == NO_MORE_FRAMES && !had_goal => 0,
+            Outcome::StoppedSafe { why } if why == INTERRUPTED => 6,
+            Outcome::StoppedSafe { .. } => 3,
+            Outcome::Timeout => 4,
+            Outcome::Collided { .. } => 5,
+        }
+    }
+}
+
 /// One result's arrival (TRAJ.json `results`).
 #[derive(Debug, Clone, Serialize)]
 pub struct ResultLog {
@@ -84,6 +106,8 @@ pub struct Trajectory {
     pub stops: Vec<(f64, String)>,
     /// Paths planned, in the world frame, as they arrived.
     pub paths: Vec<Vec<[f64; 2]>>,
+    /// Frames the service answered with an error `[t, reason]` (the run goes on).
+    pub rejections: Vec<(f64, String)>,
     /// Ways out taken while stopped without a path `[t, what]`: `turn_to_look` (turning in
     /// place to see the surroundings anew), `forget_blind_zone` (after a full turn without
     /// a path, the service was asked to forget what it remembers where the camera cannot
@@ -114,8 +138,9 @@ pub struct CaptureLog {
     pub sequence: u64,
     /// A simulated base's true pose `[x, y, theta]` at capture (what the camera rendered).
     pub truth: Option<[f64; 3]>,
-    /// The odometry pose `[x, y, theta]` sent with the frame.
-    pub odom: [f64; 3],
+    /// The odometry pose `[x, y, theta]` sent with the frame; `None` when the base had no
+    /// current odometry (the frame then went without a pose and without a goal).
+    pub odom: Option<[f64; 3]>,
     /// The goal sent with the frame, in its ground frame.
     pub goal: Option<[f64; 2]>,
     /// The frame asked the service to forget its blind zone.
@@ -367,8 +392,8 @@ struct RunState<'a> {
     start: Instant,
     traj: Trajectory,
     link: LinkState,
-    /// Frames sent: sequence, odometry at capture, capture time.
-    captures: VecDeque<(u64, Pose2, Instant)>,
+    /// Frames sent: sequence, odometry at capture (if the base had it), capture time.
+    captures: VecDeque<(u64, Option<Pose2>, Instant)>,
     seq: u64,
     next_capture: Instant,
     next_progress: Instant,
@@ -416,16 +441,22 @@ impl<'a> RunState<'a> {
             return;
         };
         let mut answers = Vec::new();
+        let mut rejections = Vec::new();
         let dropped = loop {
             match link.results.try_recv() {
                 Ok(Ok(r)) => answers.push(r),
-                Ok(Err(_)) => {}
+                Ok(Err(reason)) => rejections.push(reason),
                 Err(tokio::sync::mpsc::error::TryRecvError::Empty) => break false,
                 Err(tokio::sync::mpsc::error::TryRecvError::Disconnected) => break true,
             }
         };
         for answer in answers {
             self.take_answer(answer);
+        }
+        for reason in rejections {
+            tracing::warn!(robot = %self.opts.robot_id, %reason, "the service rejected a frame");
+            let t = self.t(Instant::now());
+            self.traj.rejections.push((t, reason));
         }
         if dropped {
             self.link.lost(&self.opts.robot_id, now);
@@ -450,18 +481,22 @@ impl<'a> RunState<'a> {
         });
         self.last_result = Some(arrived);
         // A path planned on a frame whose perception the service does not trust (weak
-        // calibration, swapped images, ...) is not driven on.
+        // calibration, swapped images, ...) is not driven on; nor is one of a frame sent
+        // without a pose (it cannot be placed).
         self.untrusted_path = path.is_some_and(|p| !p.trusted);
-        match path
-            .filter(|p| p.trusted && matches!(p.status, PlanStatus::Found | PlanStatus::TowardGoal))
-        {
-            Some(p) => {
+        match (
+            pose,
+            path.filter(|p| {
+                p.trusted && matches!(p.status, PlanStatus::Found | PlanStatus::TowardGoal)
+            }),
+        ) {
+            (Some(pose), Some(p)) => {
                 self.plan = p.waypoints_m.iter().map(|&w| pose.apply(w)).collect();
                 self.traj.paths.push(self.plan.clone());
             }
-            None => self.plan.clear(),
+            _ => self.plan.clear(),
         }
-        self.latest_map = r.report.map.take().map(|m| (m, pose));
+        self.latest_map = pose.and_then(|pose| r.report.map.take().map(|m| (m, pose)));
     }
 
     /// Captures and sends a frame when one is due and the link is up (rendering blocks
@@ -476,14 +511,16 @@ impl<'a> RunState<'a> {
             return Ok(());
         }
         self.next_capture = now + Duration::from_secs_f64(1.0 / self.opts.capture_hz);
-        let odom = base.odometry();
-        let goal_local = self.opts.goal.map(|g| odom.inverse_apply(g));
+        // No pose until the base has odometry: a made-up one would be fused into the
+        // service's memory. Without a pose the goal has no place in the frame either.
+        let odom = base.odometry_fresh().then(|| base.odometry());
+        let goal_local = odom.and_then(|o| self.opts.goal.map(|g| o.inverse_apply(g)));
         let images = match source.capture(base.ground_truth().map(|g| g.pose)) {
             Ok(Some(pair)) => pair,
             Ok(None) => {
                 base.stop();
                 return Err(Outcome::StoppedSafe {
-                    why: "the frame source has no more frames".into(),
+                    why: NO_MORE_FRAMES.into(),
                 });
             }
             // A frame that could not be taken is skipped; the stale-result stop covers a
@@ -498,7 +535,7 @@ impl<'a> RunState<'a> {
             camera: Some(source.camera().clone()),
             images,
             goal: goal_local,
-            odom: Some(odom),
+            odom,
             forget_blind_zone: std::mem::take(&mut self.look.forget_pending),
         };
         self.traj.captures.push(CaptureLog {
@@ -507,7 +544,7 @@ impl<'a> RunState<'a> {
             truth: base
                 .ground_truth()
                 .map(|g| [g.pose.x, g.pose.y, g.pose.theta]),
-            odom: [odom.x, odom.y, odom.theta],
+            odom: odom.map(|o| [o.x, o.y, o.theta]),
             goal: goal_local,
             forget_blind_zone: frame.forget_blind_zone,
         });
@@ -750,7 +787,7 @@ pub async fn run(
             _ = control.tick() => {}
             _ = stop_signal.changed() => {
                 base.stop();
-                break Outcome::StoppedSafe { why: "interrupted".into() };
+                break Outcome::StoppedSafe { why: INTERRUPTED.into() };
             }
         }
         let now = Instant::now();

@@ -217,7 +217,7 @@ fn real_main() -> Result<()> {
         let transport = transport_of(&cli)?;
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            let _ = tokio::signal::ctrl_c().await;
+            stereonav_common::signal::shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
         let traj = run(
@@ -242,5 +242,15 @@ fn real_main() -> Result<()> {
         traj.results.len(),
         traj.stops.len()
     );
+    drop(runtime);
+    // The exit status tells the outcome (see Outcome::exit_status); the base is stopped
+    // and the record written by now.
+    let status = traj
+        .outcome
+        .as_ref()
+        .map_or(3, |o| o.exit_status(cli.goal.is_some()));
+    if status != 0 {
+        std::process::exit(i32::from(status));
+    }
     Ok(())
 }

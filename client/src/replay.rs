@@ -63,12 +63,9 @@ pub async fn replay(
         let Some(images) = source.capture(Some(Pose2 { x, y, theta }))? else {
             bail!("the frame source ran out at frame {}", capture.sequence);
         };
-        let [ox, oy, otheta] = capture.odom;
-        let odom = Pose2 {
-            x: ox,
-            y: oy,
-            theta: otheta,
-        };
+        let sent_odom = capture.odom.map(|[x, y, theta]| Pose2 { x, y, theta });
+        // A frame sent without a pose: its path is placed at the origin.
+        let odom = sent_odom.unwrap_or_default();
         let frame = FrameRequest {
             robot_id: robot_id.to_owned(),
             sequence: capture.sequence,
@@ -76,7 +73,7 @@ pub async fn replay(
             camera: Some(source.camera().clone()),
             images,
             goal: capture.goal,
-            odom: Some(odom),
+            odom: sent_odom,
             forget_blind_zone: capture.forget_blind_zone,
         };
         link.frames

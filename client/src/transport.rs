@@ -4,7 +4,7 @@
 use std::future::Future;
 use std::pin::Pin;
 use stereonav_proto::pb::perception_client::PerceptionClient;
-use stereonav_proto::{FrameAnswer, FrameRequest, pb};
+use stereonav_proto::{FrameAnswer, FrameRejection, FrameRequest, pb};
 use tokio::sync::mpsc;
 use tokio_stream::StreamExt as _;
 
@@ -16,8 +16,15 @@ pub struct Link {
     pub results: mpsc::Receiver<Result<FrameAnswer, String>>,
 }
 
-/// A wire result as the agent takes it: a result that does not decode is a rejection.
+/// A wire result as the agent takes it: the service's rejection of a frame, or a result
+/// that does not decode, is an `Err` with the reason.
 fn answer(r: &pb::FrameResult) -> Result<FrameAnswer, String> {
+    if let Some(rejected) = FrameRejection::of(r) {
+        return Err(format!(
+            "frame {} rejected ({}): {}",
+            rejected.sequence, rejected.code, rejected.message
+        ));
+    }
     FrameAnswer::try_from(r).map_err(|e| {
         format!(
             "malformed FrameResult: {}",
@@ -61,10 +68,8 @@ impl Transport for GrpcTransport {
                             }
                         }
                         Ok(None) => break,
-                        Err(status) if status.code() == tonic::Code::InvalidArgument => {
-                            // The service rejected one frame; the stream goes on.
-                            let _ = rtx.send(Err(status.message().to_owned())).await;
-                        }
+                        // The service answers a rejected frame inside the stream, which
+                        // goes on; a status ends it (the link is then lost and reopened).
                         Err(_) => break,
                     }
                 }

@@ -5,4 +5,5 @@
 
 pub mod cli;
 pub mod logging;
+pub mod signal;
 pub mod zenoh_link;

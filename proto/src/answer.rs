@@ -22,6 +22,42 @@ pub struct FrameAnswer {
     pub report: FrameReport,
 }
 
+/// A frame that got no result, as a stream answers it (`FrameResult.error`): the frame's
+/// robot and sequence, a code (see the .proto) and the reason.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameRejection {
+    pub robot_id: String,
+    pub sequence: u64,
+    pub code: String,
+    pub message: String,
+}
+
+impl From<&FrameRejection> for pb::FrameResult {
+    fn from(r: &FrameRejection) -> Self {
+        pb::FrameResult {
+            robot_id: r.robot_id.clone(),
+            sequence: r.sequence,
+            error: Some(pb::FrameError {
+                code: r.code.clone(),
+                message: r.message.clone(),
+            }),
+            ..pb::FrameResult::default()
+        }
+    }
+}
+
+impl FrameRejection {
+    /// The rejection a wire result carries, if it is one.
+    pub fn of(r: &pb::FrameResult) -> Option<Self> {
+        r.error.as_ref().map(|e| FrameRejection {
+            robot_id: r.robot_id.clone(),
+            sequence: r.sequence,
+            code: e.code.clone(),
+            message: e.message.clone(),
+        })
+    }
+}
+
 impl From<&FrameAnswer> for pb::FrameResult {
     fn from(a: &FrameAnswer) -> Self {
         pb::FrameResult {

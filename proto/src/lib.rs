@@ -9,7 +9,7 @@ use stereonav_pipeline::plan::{Plan, PlanStatus};
 use stereonav_pipeline::segment::ClusterKind;
 
 mod answer;
-pub use answer::FrameAnswer;
+pub use answer::{FrameAnswer, FrameRejection};
 
 /// The generated messages and services.
 #[allow(clippy::all, missing_debug_implementations)]
@@ -452,6 +452,7 @@ impl From<&FrameReport> for pb::FrameResult {
             robot_id: String::new(),
             sequence: 0,
             capture_time_ns: 0,
+            error: None,
             calibration: Some(calibration(&r.calibration)),
             clusters: r.clusters.iter().map(cluster).collect(),
             warnings: r

@@ -3,7 +3,7 @@
 use crate::sessions::{Engine, FrameAnswer, FrameError, SessionInfo};
 use std::pin::Pin;
 use stereonav_proto::pb::perception_server::Perception;
-use stereonav_proto::{FrameRequest, pb};
+use stereonav_proto::{FrameRejection, FrameRequest, pb};
 use tokio::sync::oneshot;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
@@ -23,15 +23,31 @@ impl PerceptionService {
     }
 }
 
-fn status(e: FrameError) -> Status {
-    let message = crate::error_chain(&e);
+/// The gRPC code of a frame's error, and its name in `FrameResult.error.code`.
+fn error_code(e: &FrameError) -> (tonic::Code, &'static str) {
     match e {
-        _ if e.is_bad_input() => Status::invalid_argument(message),
-        FrameError::Dropped { .. } => Status::aborted(message),
-        FrameError::TooManySessions { .. } => Status::resource_exhausted(message),
-        FrameError::ShuttingDown => Status::unavailable(message),
-        _ => Status::internal(message),
+        _ if e.is_bad_input() => (tonic::Code::InvalidArgument, "invalid_argument"),
+        FrameError::Dropped { .. } => (tonic::Code::Aborted, "aborted"),
+        FrameError::TooManySessions { .. } => {
+            (tonic::Code::ResourceExhausted, "resource_exhausted")
+        }
+        FrameError::ShuttingDown => (tonic::Code::Unavailable, "unavailable"),
+        _ => (tonic::Code::Internal, "internal"),
     }
+}
+
+fn status(e: FrameError) -> Status {
+    Status::new(error_code(&e).0, crate::error_chain(&e))
+}
+
+/// A frame's error as a stream answers it: inside the stream, which goes on.
+fn rejection(robot_id: String, sequence: u64, e: &FrameError) -> pb::FrameResult {
+    pb::FrameResult::from(&FrameRejection {
+        robot_id,
+        sequence,
+        code: error_code(e).1.to_owned(),
+        message: crate::error_chain(e),
+    })
 }
 
 /// A session's calibration state on the wire.
@@ -51,11 +67,11 @@ pub fn calibration_state(s: &SessionInfo) -> pb::CalibrationState {
     }
 }
 
+/// A frame's answer to come.
+pub type Pending = oneshot::Receiver<Result<FrameAnswer, FrameError>>;
+
 /// Decodes a wire frame and queues it; a frame that does not decode is refused at once.
-pub fn submit(
-    engine: &Engine,
-    frame: pb::StereoFrame,
-) -> oneshot::Receiver<Result<FrameAnswer, FrameError>> {
+pub fn submit(engine: &Engine, frame: pb::StereoFrame) -> Pending {
     match FrameRequest::try_from(frame) {
         Ok(f) => engine.submit(f),
         Err(e) => engine.refuse(e.into()),
@@ -78,18 +94,18 @@ impl Perception for PerceptionService {
         tokio::spawn(async move {
             // Results of one session come back in order: its frames run one after another.
             // Bounded: a client that sends but never reads is slowed down, not buffered.
-            let (rtx, mut rrx) = tokio::sync::mpsc::channel::<tokio::sync::oneshot::Receiver<_>>(
-                STREAM_RESULT_BUFFER,
-            );
+            let (rtx, mut rrx) =
+                tokio::sync::mpsc::channel::<(String, u64, Pending)>(STREAM_RESULT_BUFFER);
             let forward = {
                 let tx = tx.clone();
                 tokio::spawn(async move {
-                    while let Some(pending) = rrx.recv().await {
+                    while let Some((robot_id, sequence, pending)) = rrx.recv().await {
                         let sent = match pending.await {
                             Ok(Ok(answer)) => tx.send(Ok(pb::FrameResult::from(&answer))).await,
                             // Replaced by a newer frame: counted, not an error for the robot.
                             Ok(Err(FrameError::Dropped { .. })) => Ok(()),
-                            Ok(Err(e)) => tx.send(Err(status(e))).await,
+                            // Answered inside the stream: one bad frame does not end it.
+                            Ok(Err(e)) => tx.send(Ok(rejection(robot_id, sequence, &e))).await,
                             Err(_) => Ok(()),
                         };
                         if sent.is_err() {
@@ -106,7 +122,12 @@ impl Perception for PerceptionService {
                             tracing::info!(robot = %frame.robot_id, "robot connected (gRPC stream)");
                             robot = Some(frame.robot_id.clone());
                         }
-                        if rtx.send(submit(&engine, frame)).await.is_err() {
+                        let (id, sequence) = (frame.robot_id.clone(), frame.sequence);
+                        if rtx
+                            .send((id, sequence, submit(&engine, frame)))
+                            .await
+                            .is_err()
+                        {
                             break;
                         }
                     }

@@ -65,6 +65,7 @@ pub struct Metrics {
     frames: Counter,
     errors: Counter,
     dropped: Counter,
+    results_dropped: Counter,
     evicted: Counter,
     sessions: Gauge,
     stage_latency: Family<StageLabel, Histogram, fn() -> Histogram>,
@@ -84,6 +85,7 @@ impl Metrics {
             frames: Counter::default(),
             errors: Counter::default(),
             dropped: Counter::default(),
+            results_dropped: Counter::default(),
             evicted: Counter::default(),
             sessions: Gauge::default(),
             stage_latency: Family::new_with_constructor(latency_histogram),
@@ -105,6 +107,11 @@ impl Metrics {
             "stereonav_dropped_frames",
             "Frames replaced by newer ones before processing.",
             m.dropped.clone(),
+        );
+        registry.register(
+            "stereonav_results_dropped",
+            "Results replaced by newer ones of the same robot before they could be sent (Zenoh).",
+            m.results_dropped.clone(),
         );
         registry.register(
             "stereonav_sessions_evicted",
@@ -201,6 +208,11 @@ impl Metrics {
 
     pub fn frame_dropped(&self) {
         self.dropped.inc();
+    }
+
+    /// `n` results replaced by newer ones before they were sent.
+    pub fn results_dropped(&self, n: u64) {
+        self.results_dropped.inc_by(n);
     }
 
     pub fn session_evicted(&self) {

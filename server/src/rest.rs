@@ -24,10 +24,9 @@ pub fn router(engine: Engine) -> Router {
 }
 
 async fn readyz(State(engine): State<Engine>) -> Response {
-    if engine.ready() {
-        (StatusCode::OK, "ready\n").into_response()
-    } else {
-        (StatusCode::SERVICE_UNAVAILABLE, "shutting down\n").into_response()
+    match engine.not_ready_reason() {
+        None => (StatusCode::OK, "ready\n").into_response(),
+        Some(why) => (StatusCode::SERVICE_UNAVAILABLE, format!("{why}\n")).into_response(),
     }
 }
 
@@ -148,6 +147,18 @@ mod tests {
         let (status, _, body) = call(&e, "GET", "/readyz").await?;
         assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
         assert_eq!(body, "shutting down\n");
+        Ok(())
+    }
+
+    #[tokio::test]
+    async fn a_dead_transport_makes_the_service_unready() -> TestResult {
+        let e = engine();
+        e.transport_down("Zenoh");
+        let (status, _, body) = call(&e, "GET", "/readyz").await?;
+        assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(body, "transport down: Zenoh\n");
+        // Liveness is not readiness: the process is alive.
+        assert_eq!(call(&e, "GET", "/healthz").await?.0, StatusCode::OK);
         Ok(())
     }
 

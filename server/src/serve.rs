@@ -90,6 +90,8 @@ pub enum ServeError {
     MaxFrameBytes(usize),
     #[error("cannot read the address a listener is bound to")]
     LocalAddr(#[source] std::io::Error),
+    #[error("Zenoh cannot start")]
+    Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
 }
 
 /// Reads environment variable `var`, when set and not empty, as a `T`.
@@ -206,8 +208,17 @@ pub async fn run(
         .max_encoding_message_size(config.max_frame_bytes);
     let grpc_addr = grpc.local_addr().map_err(ServeError::LocalAddr)?;
     let http_addr = http.local_addr().map_err(ServeError::LocalAddr)?;
+    // Zenoh first: it is the transport that can fail to start (a listen port in use).
+    let zenoh = if config.zenoh.enabled {
+        Some(crate::zenoh_transport::ZenohService::start(engine.clone(), &config.zenoh).await?)
+    } else {
+        None
+    };
     let mut grpc_stop = stop_rx.clone();
-    let grpc_task = tokio::spawn(
+    let grpc_task = tokio::spawn(supervised(
+        engine.clone(),
+        "gRPC",
+        stop_rx.clone(),
         tonic::transport::Server::builder()
             .http2_keepalive_interval(Some(KEEPALIVE))
             .http2_keepalive_timeout(Some(KEEPALIVE))
@@ -219,21 +230,26 @@ pub async fn run(
                     let _ = grpc_stop.wait_for(|s| *s).await;
                 },
             ),
-    );
+    ));
     let mut http_stop = stop_rx.clone();
-    let http_task = tokio::spawn(
+    let http_task = tokio::spawn(supervised(
+        engine.clone(),
+        "REST",
+        stop_rx.clone(),
         axum::serve(http, crate::rest::router(engine.clone()))
             .with_graceful_shutdown(async move {
                 let _ = http_stop.wait_for(|s| *s).await;
             })
             .into_future(),
-    );
-    let zenoh_task = if config.zenoh.enabled {
-        let (engine, zc, stop) = (engine.clone(), config.zenoh.clone(), stop_rx.clone());
-        Some(tokio::spawn(crate::zenoh_transport::run(engine, zc, stop)))
-    } else {
-        None
-    };
+    ));
+    let zenoh_task = zenoh.map(|z| {
+        tokio::spawn(supervised(
+            engine.clone(),
+            "Zenoh",
+            stop_rx.clone(),
+            z.serve(stop_rx.clone()),
+        ))
+    });
     eprintln!(
         "stereonav serve: gRPC on {grpc_addr}, REST on http://{http_addr}, {} workers",
         config.workers
@@ -248,10 +264,8 @@ pub async fn run(
     let finish = async {
         let _ = grpc_task.await;
         let _ = http_task.await;
-        if let Some(t) = zenoh_task
-            && let Ok(Err(e)) = t.await
-        {
-            tracing::error!(error = %crate::error_chain(&e), "zenoh transport failed");
+        if let Some(t) = zenoh_task {
+            let _ = t.await;
         }
     };
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
@@ -269,24 +283,29 @@ pub async fn run(
     Ok(())
 }
 
-/// SIGTERM or Ctrl-C.
-pub async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+/// Runs a transport; when it ends before the service stops (an error, or a server task
+/// that returned), the service is marked not ready (`/readyz` 503) and it is logged.
+async fn supervised<E>(
+    engine: Engine,
+    name: &'static str,
+    stop: tokio::sync::watch::Receiver<bool>,
+    transport: impl Future<Output = Result<(), E>>,
+) where
+    E: std::error::Error + 'static,
+{
+    let result = transport.await;
+    let stopping = *stop.borrow();
+    match result {
+        Err(e) => {
+            tracing::error!(transport = name, error = %crate::error_chain(&e), "transport failed");
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        () = ctrl_c => {},
-        () = term => {},
+        Ok(()) if stopping => return,
+        Ok(()) => tracing::error!(transport = name, "transport stopped by itself"),
+    }
+    if !stopping {
+        engine.transport_down(name);
     }
 }
+
+/// SIGTERM or Ctrl-C.
+pub use stereonav_common::signal::shutdown_signal;

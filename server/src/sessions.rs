@@ -57,6 +57,8 @@ pub enum FrameError {
     TooManySessions { count: usize, idle_s: f64 },
     #[error("the service is shutting down")]
     ShuttingDown,
+    #[error("the service failed on this frame (a bug; the frame was dropped): {message}")]
+    Panicked { message: String },
     #[error("pipeline")]
     Pipeline(#[source] stereonav_pipeline::pipeline::PipelineError),
 }
@@ -164,6 +166,8 @@ struct Inner {
     config: EngineConfig,
     sessions: Mutex<HashMap<String, Arc<Session>>>,
     ready: Mutex<Option<mpsc::SyncSender<Arc<Session>>>>,
+    /// Transports that died while the service ran.
+    down: Mutex<Vec<&'static str>>,
     metrics: Metrics,
 }
 
@@ -198,6 +202,7 @@ impl Engine {
                 config,
                 sessions: Mutex::new(HashMap::new()),
                 ready: Mutex::new(Some(tx)),
+                down: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
             }),
         };
@@ -226,9 +231,25 @@ impl Engine {
         lock(&self.inner.sessions).len()
     }
 
-    /// Whether frames are being taken.
+    /// Whether frames are being taken and every transport is up.
     pub fn ready(&self) -> bool {
-        lock(&self.inner.ready).is_some()
+        lock(&self.inner.ready).is_some() && lock(&self.inner.down).is_empty()
+    }
+
+    /// Why the service is not ready, when it is not.
+    pub fn not_ready_reason(&self) -> Option<String> {
+        let down = lock(&self.inner.down);
+        if !down.is_empty() {
+            return Some(format!("transport down: {}", down.join(", ")));
+        }
+        lock(&self.inner.ready)
+            .is_none()
+            .then(|| "shutting down".to_owned())
+    }
+
+    /// Marks a transport as dead: the service is no longer ready.
+    pub fn transport_down(&self, name: &'static str) {
+        lock(&self.inner.down).push(name);
     }
 
     /// Queues a frame; the result (or why there is none) arrives on the returned channel.
@@ -340,7 +361,7 @@ impl Engine {
             loop {
                 let job = lock(&session.waiting).job.take();
                 let Some(job) = job else { break };
-                let result = self.run_frame(&session, &job.frame);
+                let result = self.run_contained(&session, &job.frame);
                 if let Err(e) = &result {
                     self.inner.metrics.frame_failed();
                     lock(&session.stats).errors += 1;
@@ -361,11 +382,37 @@ impl Engine {
         }
     }
 
+    /// [`Self::run_frame`], a panic caught: that frame is answered with an internal error,
+    /// the worker goes on, and the session's pipeline (which may be left half-way through
+    /// a frame) is rebuilt from the camera of its next frame.
+    fn run_contained(
+        &self,
+        session: &Session,
+        frame: &FrameRequest,
+    ) -> Result<FrameAnswer, FrameError> {
+        let run = std::panic::AssertUnwindSafe(|| self.run_frame(session, frame));
+        std::panic::catch_unwind(run).unwrap_or_else(|panic| {
+            let message = panic
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_owned())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "no message".to_owned());
+            let mut work = lock(&session.work);
+            work.pipeline = None;
+            work.camera = None;
+            Err(FrameError::Panicked { message })
+        })
+    }
+
     fn run_frame(
         &self,
         session: &Session,
         frame: &FrameRequest,
     ) -> Result<FrameAnswer, FrameError> {
+        #[cfg(test)]
+        if tests::panics_on(&frame.robot_id) {
+            panic!("fault injected for {}", frame.robot_id);
+        }
         let limit = self.inner.config.max_image_pixels;
         let (left, right) = frame.images.decode()?;
         for (what, img) in [("left", &left), ("right", &right)] {
@@ -587,6 +634,34 @@ mod tests {
 
     fn robots(engine: &Engine) -> Vec<String> {
         engine.sessions().into_iter().map(|s| s.robot_id).collect()
+    }
+
+    /// The fault injected into `run_frame`: frames of robots with this prefix panic.
+    const PANIC_PREFIX: &str = "panic-";
+
+    pub(super) fn panics_on(robot_id: &str) -> bool {
+        robot_id.starts_with(PANIC_PREFIX)
+    }
+
+    #[test]
+    fn a_panic_answers_its_frame_with_an_error_and_the_worker_goes_on() -> TestResult {
+        // One worker: had the panic killed it, nothing after would be processed.
+        let e = engine(4, Duration::from_secs(3600));
+        let robot = format!("{PANIC_PREFIX}a");
+        match run(&e, &robot) {
+            Err(err) => assert!(
+                err.to_string().contains("fault injected for panic-a"),
+                "{err}"
+            ),
+            Ok(r) => return Err(format!("the faulty frame got a result: {r:?}").into()),
+        }
+        // The same robot's session is not stuck: its next frame is taken (and fails the
+        // same way), and another robot is served by the same worker.
+        assert!(run(&e, &robot).is_err());
+        assert_eq!(run(&e, "b")?.robot_id, "b");
+        let info = e.session(&robot).ok_or("the session is gone")?;
+        assert_eq!(info.errors, 2);
+        Ok(())
     }
 
     #[test]

@@ -57,98 +57,188 @@ impl ZenohConfig {
     }
 }
 
-/// Serves frames and calibration queries over Zenoh until `stop` turns true.
-pub async fn run(
+/// The Zenoh transport, started: its session open, its subscriber and queryable declared.
+#[derive(Debug)]
+pub struct ZenohService {
     engine: Engine,
-    config: ZenohConfig,
-    mut stop: tokio::sync::watch::Receiver<bool>,
-) -> Result<(), ZenohLinkError> {
-    let session = zenoh::open(config.session_config()?)
-        .await
-        .map_err(|e| zenoh_error("session", e))?;
-    let prefix = config.key_prefix.clone();
-    let frames = session
-        .declare_subscriber(format!("{prefix}/*/frames"))
-        .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_BUFFER))
-        .await
-        .map_err(|e| zenoh_error("subscriber for the frames", e))?;
-    let queries = session
-        .declare_queryable(format!("{prefix}/*/calibration"))
-        .await
-        .map_err(|e| zenoh_error("queryable for calibration", e))?;
-    tracing::info!(
-        mode = %config.mode,
-        listen = ?config.listen,
-        connect = ?config.connect,
-        "zenoh up, keys {prefix}/<robot>/frames|results|errors|calibration"
-    );
-    loop {
-        tokio::select! {
-            sample = frames.recv_async() => {
-                let Ok(sample) = sample else { break };
-                let key = sample.key_expr().as_str().to_owned();
-                let Some(robot) = robot_of(&key, &prefix) else { continue };
-                let bytes = sample.payload().to_bytes();
-                let frame = match pb::StereoFrame::decode(bytes.as_ref()) {
-                    Ok(mut f) => {
-                        if f.robot_id.is_empty() {
-                            f.robot_id = robot.clone();
-                        }
-                        if f.robot_id != robot {
-                            Err(format!("robot_id {:?} does not match key {key}", f.robot_id))
-                        } else {
-                            Ok(f)
-                        }
-                    }
-                    Err(e) => Err(format!("malformed StereoFrame on {key}: {e}")),
-                };
-                let session = session.clone();
-                let Ok(keys) = RobotKeys::new(&prefix, &robot) else { continue };
-                match frame {
-                    Err(message) => {
-                        engine.metrics().frame_failed();
-                        let _ = session.put(keys.errors(), message).await;
-                    }
-                    Ok(frame) => {
-                        let rx = crate::grpc::submit(&engine, frame);
-                        tokio::spawn(async move {
-                            match rx.await {
-                                Ok(Ok(answer)) => {
-                                    let _ = session
-                                        .put(keys.results(), pb::FrameResult::from(&answer).encode_to_vec())
-                                        .congestion_control(zenoh::qos::CongestionControl::Block)
-                                        .await;
-                                }
-                                Ok(Err(FrameError::Dropped { .. })) | Err(_) => {}
-                                Ok(Err(e)) => {
-                                    let _ = session.put(keys.errors(), crate::error_chain(&e)).await;
-                                }
+    prefix: String,
+    session: zenoh::Session,
+    frames: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+}
+
+impl ZenohService {
+    /// Opens the session and declares the keys; fails when Zenoh cannot start (a listen
+    /// endpoint in use, say), so that the service fails its start.
+    pub async fn start(engine: Engine, config: &ZenohConfig) -> Result<Self, ZenohLinkError> {
+        let session = zenoh::open(config.session_config()?)
+            .await
+            .map_err(|e| zenoh_error("session", e))?;
+        let prefix = config.key_prefix.clone();
+        let frames = session
+            .declare_subscriber(format!("{prefix}/*/frames"))
+            .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_BUFFER))
+            .await
+            .map_err(|e| zenoh_error("subscriber for the frames", e))?;
+        let queries = session
+            .declare_queryable(format!("{prefix}/*/calibration"))
+            .await
+            .map_err(|e| zenoh_error("queryable for calibration", e))?;
+        tracing::info!(
+            mode = %config.mode,
+            listen = ?config.listen,
+            connect = ?config.connect,
+            "zenoh up, keys {prefix}/<robot>/frames|results|errors|calibration"
+        );
+        Ok(Self {
+            engine,
+            prefix,
+            session,
+            frames,
+            queries,
+        })
+    }
+
+    /// Serves frames and calibration queries until `stop` turns true.
+    pub async fn serve(
+        self,
+        mut stop: tokio::sync::watch::Receiver<bool>,
+    ) -> Result<(), ZenohLinkError> {
+        let ZenohService {
+            engine,
+            prefix,
+            session,
+            frames,
+            queries,
+        } = self;
+        let mut outboxes = Outboxes::default();
+        loop {
+            tokio::select! {
+                sample = frames.recv_async() => {
+                    let Ok(sample) = sample else { break };
+                    let key = sample.key_expr().as_str().to_owned();
+                    let Some(robot) = robot_of(&key, &prefix) else { continue };
+                    let bytes = sample.payload().to_bytes();
+                    let frame = match pb::StereoFrame::decode(bytes.as_ref()) {
+                        Ok(mut f) => {
+                            if f.robot_id.is_empty() {
+                                f.robot_id = robot.clone();
                             }
-                        });
+                            if f.robot_id != robot {
+                                Err(format!("robot_id {:?} does not match key {key}", f.robot_id))
+                            } else {
+                                Ok(f)
+                            }
+                        }
+                        Err(e) => Err(format!("malformed StereoFrame on {key}: {e}")),
+                    };
+                    let session = session.clone();
+                    let Ok(keys) = RobotKeys::new(&prefix, &robot) else { continue };
+                    match frame {
+                        Err(message) => {
+                            engine.metrics().frame_failed();
+                            let _ = session.put(keys.errors(), message).await;
+                        }
+                        Ok(frame) => {
+                            let rx = crate::grpc::submit(&engine, frame);
+                            let outbox = outboxes.for_robot(&engine, &session, &robot, &keys);
+                            tokio::spawn(async move {
+                                match rx.await {
+                                    Ok(Ok(answer)) => {
+                                        outbox.post(pb::FrameResult::from(&answer).encode_to_vec());
+                                    }
+                                    Ok(Err(FrameError::Dropped { .. })) | Err(_) => {}
+                                    Ok(Err(e)) => {
+                                        let _ = session.put(keys.errors(), crate::error_chain(&e)).await;
+                                    }
+                                }
+                            });
+                        }
                     }
                 }
-            }
-            query = queries.recv_async() => {
-                let Ok(query) = query else { break };
-                let key = query.key_expr().as_str().to_owned();
-                let reply = robot_of(&key, &prefix).and_then(|r| engine.session(&r));
-                let _ = match reply {
-                    Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
-                    None => query.reply_err(format!("no session for {key}")).await,
-                };
-            }
-            changed = stop.changed() => {
-                if changed.is_err() || *stop.borrow() {
-                    break;
+                query = queries.recv_async() => {
+                    let Ok(query) = query else { break };
+                    let key = query.key_expr().as_str().to_owned();
+                    let reply = robot_of(&key, &prefix).and_then(|r| engine.session(&r));
+                    let _ = match reply {
+                        Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
+                        None => query.reply_err(format!("no session for {key}")).await,
+                    };
+                }
+                changed = stop.changed() => {
+                    if changed.is_err() || *stop.borrow() {
+                        break;
+                    }
                 }
             }
         }
+        tracing::info!("zenoh down");
+        session
+            .close()
+            .await
+            .map_err(|e| zenoh_error("closing the session", e))
     }
-    tracing::info!("zenoh down");
-    session
-        .close()
-        .await
-        .map_err(|e| zenoh_error("closing the session", e))
+}
+
+/// One robot's results on their way out: at most one `put` in flight; a result that comes
+/// while one is being sent waits, and a newer one replaces it (counted as dropped). `Block`
+/// congestion control then never piles up work for a congested robot link.
+#[derive(Clone)]
+struct Outbox {
+    latest: tokio::sync::watch::Sender<(u64, Vec<u8>)>,
+}
+
+impl Outbox {
+    fn start(engine: &Engine, session: &zenoh::Session, key: String) -> Self {
+        let (latest, mut rx) = tokio::sync::watch::channel((0u64, Vec::new()));
+        let (engine, session) = (engine.clone(), session.clone());
+        tokio::spawn(async move {
+            let mut sent = 0u64;
+            while rx.changed().await.is_ok() {
+                let (n, bytes) = rx.borrow_and_update().clone();
+                engine.metrics().results_dropped(n.saturating_sub(sent + 1));
+                sent = n;
+                let _ = session
+                    .put(&key, bytes)
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .await;
+            }
+        });
+        Self { latest }
+    }
+
+    /// Queues `bytes` to be sent, replacing a result still waiting.
+    fn post(&self, bytes: Vec<u8>) {
+        self.latest.send_modify(|(n, b)| {
+            *n += 1;
+            *b = bytes;
+        });
+    }
+}
+
+/// The robots' outboxes; an entry goes when its robot's session does.
+#[derive(Default)]
+struct Outboxes {
+    by_robot: std::collections::HashMap<String, Outbox>,
+}
+
+impl Outboxes {
+    fn for_robot(
+        &mut self,
+        engine: &Engine,
+        session: &zenoh::Session,
+        robot: &str,
+        keys: &RobotKeys,
+    ) -> Outbox {
+        if let Some(o) = self.by_robot.get(robot) {
+            return o.clone();
+        }
+        // Robots whose sessions have gone (evicted): their senders drop, their tasks end.
+        self.by_robot.retain(|id, _| engine.session(id).is_some());
+        let outbox = Outbox::start(engine, session, keys.results());
+        self.by_robot.insert(robot.to_owned(), outbox.clone());
+        outbox
+    }
 }
 
 /// Zenoh's own errors are boxed trait objects: kept as their message.

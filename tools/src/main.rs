@@ -216,7 +216,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
         };
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
-            let _ = tokio::signal::ctrl_c().await;
+            stereonav_common::signal::shutdown_signal().await;
             let _ = stop_tx.send(true);
         });
         let traj = run(&opts, &mut base, &mut camera, &transport, stop_rx).await;
