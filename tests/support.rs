@@ -184,6 +184,7 @@ pub async fn drive(
 ) -> Result<Trajectory, TestError> {
     let transport = stereonav_agent::transport::GrpcTransport {
         url: format!("http://127.0.0.1:{grpc}"),
+        token: None,
     };
     drive_with(scene, opts, &transport).await
 }

@@ -80,6 +80,9 @@ struct Cli {
     /// Write the replay's lines here instead of standard output.
     #[arg(long, requires = "replay")]
     replay_out: Option<PathBuf>,
+    /// A file holding the robot's bearer token (sent to a service that asks for one).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
 }
 
 /// A scene file (TOML, see the README).
@@ -135,9 +138,26 @@ fn replay(cli: &Cli, trajectory: &std::path::Path, transport: &dyn Transport) ->
     Ok(())
 }
 
+/// The token in `path` (surrounding whitespace and the final newline dropped).
+fn read_token(path: Option<&std::path::Path>) -> Result<Option<String>> {
+    let Some(path) = path else { return Ok(None) };
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read the token file {}", path.display()))?;
+    let token = text.trim();
+    anyhow::ensure!(
+        !token.is_empty(),
+        "the token file {} is empty",
+        path.display()
+    );
+    Ok(Some(token.to_owned()))
+}
+
 fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
     Ok(match (&cli.server, &cli.zenoh) {
-        (Some(url), _) => Box::new(GrpcTransport { url: url.clone() }),
+        (Some(url), _) => Box::new(GrpcTransport {
+            url: url.clone(),
+            token: read_token(cli.token_file.as_deref())?,
+        }),
         (None, Some(endpoint)) => Box::new(ZenohTransport {
             endpoints: ZenohEndpoints::client_of(endpoint),
             key_prefix: cli.zenoh_prefix.clone(),

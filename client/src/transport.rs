@@ -38,10 +38,21 @@ pub trait Transport: Send + Sync {
     fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>>;
 }
 
-/// gRPC, `http://host:port`.
-#[derive(Debug, Clone)]
+/// gRPC, `http://host:port`, with the robot's bearer token when the service asks for one.
+#[derive(Clone)]
 pub struct GrpcTransport {
     pub url: String,
+    pub token: Option<String>,
+}
+
+impl std::fmt::Debug for GrpcTransport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The token is a secret: never in logs.
+        f.debug_struct("GrpcTransport")
+            .field("url", &self.url)
+            .field("token", &self.token.as_ref().map(|_| "…"))
+            .finish()
+    }
 }
 
 /// Results buffered from the service before the loop reads them.
@@ -58,7 +69,14 @@ impl Transport for GrpcTransport {
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             let frames =
                 tokio_stream::wrappers::ReceiverStream::new(frx).map(pb::StereoFrame::from);
-            let mut stream = client.stream(frames).await?.into_inner();
+            let mut request = tonic::Request::new(frames);
+            if let Some(token) = &self.token {
+                let value = format!("Bearer {token}")
+                    .parse()
+                    .map_err(|_| anyhow::anyhow!("the token is not a valid header value"))?;
+                request.metadata_mut().insert("authorization", value);
+            }
+            let mut stream = client.stream(request).await?.into_inner();
             tokio::spawn(async move {
                 loop {
                     match stream.message().await {

@@ -1,7 +1,9 @@
 //! The gRPC adapter: `stereonav.v1.Perception` over the session engine.
 
+use crate::auth::{Action, Auth, Denied, Identity};
 use crate::sessions::{Engine, FrameAnswer, FrameError, SessionInfo};
 use std::pin::Pin;
+use std::sync::Arc;
 use stereonav_proto::pb::perception_server::Perception;
 use stereonav_proto::{FrameRejection, FrameRequest, pb};
 use tokio::sync::oneshot;
@@ -15,11 +17,27 @@ const STREAM_RESULT_BUFFER: usize = 4;
 #[derive(Debug, Clone)]
 pub struct PerceptionService {
     engine: Engine,
+    auth: Arc<Auth>,
 }
 
 impl PerceptionService {
-    pub fn new(engine: Engine) -> Self {
-        Self { engine }
+    pub fn new(engine: Engine, auth: Arc<Auth>) -> Self {
+        Self { engine, auth }
+    }
+}
+
+/// A request's `authorization` metadata.
+fn authorization<T>(request: &Request<T>) -> Option<&str> {
+    request
+        .metadata()
+        .get("authorization")
+        .and_then(|v| v.to_str().ok())
+}
+
+fn denied(d: Denied) -> Status {
+    match d {
+        Denied::Unauthenticated(_) => Status::unauthenticated(d.to_string()),
+        Denied::Forbidden { .. } => Status::permission_denied(d.to_string()),
     }
 }
 
@@ -88,6 +106,13 @@ impl Perception for PerceptionService {
         &self,
         request: Request<Streaming<pb::StereoFrame>>,
     ) -> Result<Response<ResultStream>, Status> {
+        // Who streams is known at the stream's start; each frame's robot id is then checked.
+        let identity: Option<Identity> = self
+            .auth
+            .identify(authorization(&request))
+            .map_err(denied)?
+            .cloned();
+        let auth = self.auth.clone();
         let mut frames = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(STREAM_RESULT_BUFFER);
         let engine = self.engine.clone();
@@ -118,6 +143,15 @@ impl Perception for PerceptionService {
             while let Some(frame) = frames.next().await {
                 match frame {
                     Ok(frame) => {
+                        if let Some(who) = &identity
+                            && let Err(d) =
+                                auth.check_identity(who, Action::Stream(&frame.robot_id))
+                        {
+                            // Another robot's id: the stream ends with PERMISSION_DENIED.
+                            tracing::warn!(robot = %frame.robot_id, caller = %who.name, "frames refused: not this caller's robot");
+                            let _ = tx.send(Err(denied(d))).await;
+                            break;
+                        }
                         if robot.is_none() {
                             tracing::info!(robot = %frame.robot_id, "robot connected (gRPC stream)");
                             robot = Some(frame.robot_id.clone());
@@ -151,6 +185,10 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::StereoFrame>,
     ) -> Result<Response<pb::FrameResult>, Status> {
+        let frame = request.get_ref();
+        self.auth
+            .check(authorization(&request), Action::Stream(&frame.robot_id))
+            .map_err(denied)?;
         let rx = submit(&self.engine, request.into_inner());
         match rx.await {
             Ok(Ok(answer)) => Ok(Response::new(pb::FrameResult::from(&answer))),
@@ -163,6 +201,12 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::CalibrationRequest>,
     ) -> Result<Response<pb::CalibrationState>, Status> {
+        self.auth
+            .check(
+                authorization(&request),
+                Action::ReadRobot(&request.get_ref().robot_id),
+            )
+            .map_err(denied)?;
         let id = request.into_inner().robot_id;
         self.engine
             .session(&id)
@@ -174,6 +218,9 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::CalibrationRequest>,
     ) -> Result<Response<pb::CalibrationState>, Status> {
+        self.auth
+            .check(authorization(&request), Action::Reset)
+            .map_err(denied)?;
         let id = request.into_inner().robot_id;
         self.engine
             .reset_calibration(&id)

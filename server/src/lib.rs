@@ -6,6 +6,7 @@
 //! The `stereonav` binary is this crate's command line. It links neither the robot agent
 //! nor the simulator: the demo and the load generator are `stereonav-tools`.
 
+pub mod auth;
 pub mod draw;
 pub mod files;
 pub mod grpc;

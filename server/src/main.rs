@@ -97,10 +97,10 @@ enum Command {
         /// Service configuration, TOML.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// gRPC listen address (default 0.0.0.0:50051).
+        /// gRPC listen address (default 0.0.0.0:50051 with tokens, else 127.0.0.1:50051).
         #[arg(long)]
         grpc_addr: Option<std::net::SocketAddr>,
-        /// REST listen address (default 0.0.0.0:8080).
+        /// REST listen address (default 0.0.0.0:8080 with tokens, else 127.0.0.1:8080).
         #[arg(long)]
         http_addr: Option<std::net::SocketAddr>,
         /// Pipeline worker threads (default: one per core).
@@ -112,6 +112,12 @@ enum Command {
         /// Run without Zenoh.
         #[arg(long)]
         no_zenoh: bool,
+        /// TOKENS.toml: callers authenticate with `authorization: Bearer <token>`.
+        #[arg(long)]
+        tokens: Option<PathBuf>,
+        /// Listen on addresses other than loopback without authentication.
+        #[arg(long)]
+        allow_unauthenticated: bool,
     },
     /// Plan a path on an occupancy grid (GRID.json, or the map of a RESULT.json) and print
     /// PATH.json.
@@ -183,6 +189,8 @@ fn run(cli: Cli) -> Result<()> {
             workers,
             zenoh_endpoint,
             no_zenoh,
+            tokens,
+            allow_unauthenticated,
         } => {
             let flags = serve::Overrides {
                 grpc_addr,
@@ -190,6 +198,8 @@ fn run(cli: Cli) -> Result<()> {
                 workers,
                 zenoh_endpoint,
                 no_zenoh,
+                tokens,
+                allow_unauthenticated,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)

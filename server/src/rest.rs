@@ -1,18 +1,28 @@
 //! The REST adapter (axum): health, sessions, calibration, Prometheus metrics. JSON field
 //! names follow the CLI contract; angles in degrees.
 
+use crate::auth::{Action, Auth, Denied};
 use crate::sessions::{Engine, SessionInfo};
 use axum::Json;
 use axum::Router;
 use axum::extract::{Path, State};
-use axum::http::{StatusCode, header};
+use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use serde_json::{Value, json};
+use std::sync::Arc;
 use stereonav_pipeline::pipeline::CalibrationReport;
 
-/// The REST routes over `engine`.
-pub fn router(engine: Engine) -> Router {
+/// What the handlers share.
+#[derive(Debug, Clone)]
+struct Rest {
+    engine: Engine,
+    auth: Arc<Auth>,
+}
+
+/// The REST routes over `engine`; every route but `/healthz` and `/readyz` (open for
+/// probes) asks `auth`.
+pub fn router(engine: Engine, auth: Arc<Auth>) -> Router {
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
@@ -20,10 +30,29 @@ pub fn router(engine: Engine) -> Router {
         .route("/v1/robots/{id}/calibration", get(calibration))
         .route("/v1/robots/{id}/calibration/reset", post(reset))
         .route("/metrics", get(metrics))
-        .with_state(engine)
+        .with_state(Rest { engine, auth })
 }
 
-async fn readyz(State(engine): State<Engine>) -> Response {
+/// `Err` with the 401 or 403 answer when the caller may not do `action`.
+fn allow(rest: &Rest, headers: &HeaderMap, action: Action<'_>) -> Result<(), Response> {
+    let authorization = headers
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    rest.auth.check(authorization, action).map_err(|d| {
+        let body = Json(json!({ "error": d.to_string() }));
+        match d {
+            Denied::Unauthenticated(_) => (
+                StatusCode::UNAUTHORIZED,
+                [(header::WWW_AUTHENTICATE, "Bearer")],
+                body,
+            )
+                .into_response(),
+            Denied::Forbidden { .. } => (StatusCode::FORBIDDEN, body).into_response(),
+        }
+    })
+}
+
+async fn readyz(State(Rest { engine, .. }): State<Rest>) -> Response {
     match engine.not_ready_reason() {
         None => (StatusCode::OK, "ready\n").into_response(),
         Some(why) => (StatusCode::SERVICE_UNAVAILABLE, format!("{why}\n")).into_response(),
@@ -61,8 +90,12 @@ fn calibration_state_json(s: &SessionInfo) -> Value {
     })
 }
 
-async fn robots(State(engine): State<Engine>) -> Json<Value> {
-    Json(json!({ "robots": engine.sessions().iter().map(robot_json).collect::<Vec<_>>() }))
+async fn robots(State(rest): State<Rest>, headers: HeaderMap) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
+        return refused;
+    }
+    let robots: Vec<Value> = rest.engine.sessions().iter().map(robot_json).collect();
+    Json(json!({ "robots": robots })).into_response()
 }
 
 fn not_found(id: &str) -> Response {
@@ -73,21 +106,35 @@ fn not_found(id: &str) -> Response {
         .into_response()
 }
 
-async fn calibration(State(engine): State<Engine>, Path(id): Path<String>) -> Response {
-    match engine.session(&id) {
+async fn calibration(
+    State(rest): State<Rest>,
+    headers: HeaderMap,
+    Path(id): Path<String>,
+) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::ReadRobot(&id)) {
+        return refused;
+    }
+    match rest.engine.session(&id) {
         Some(s) => Json(calibration_state_json(&s)).into_response(),
         None => not_found(&id),
     }
 }
 
-async fn reset(State(engine): State<Engine>, Path(id): Path<String>) -> Response {
-    match engine.reset_calibration(&id) {
+async fn reset(State(rest): State<Rest>, headers: HeaderMap, Path(id): Path<String>) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::Reset) {
+        return refused;
+    }
+    match rest.engine.reset_calibration(&id) {
         Some(s) => Json(calibration_state_json(&s)).into_response(),
         None => not_found(&id),
     }
 }
 
-async fn metrics(State(engine): State<Engine>) -> Response {
+async fn metrics(State(rest): State<Rest>, headers: HeaderMap) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
+        return refused;
+    }
+    let engine = &rest.engine;
     let text = engine.metrics().render(&engine.robot_samples());
     ([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response()
 }
@@ -126,7 +173,9 @@ mod tests {
             .method(method)
             .uri(uri)
             .body(Body::empty())?;
-        let response = router(engine.clone()).oneshot(request).await?;
+        let response = router(engine.clone(), Arc::new(Auth::open()))
+            .oneshot(request)
+            .await?;
         let status = response.status();
         let content_type = response
             .headers()

@@ -40,6 +40,13 @@ pub struct ServeConfig {
     pub max_image_pixels: u64,
     pub pipeline: PipelineConfig,
     pub zenoh: crate::zenoh_transport::ZenohConfig,
+    /// TOKENS.toml: callers must authenticate (see [`crate::auth`]).
+    pub tokens_file: Option<std::path::PathBuf>,
+    /// Listen on addresses other than loopback without authentication.
+    pub allow_unauthenticated: bool,
+    /// The access rule read from `tokens_file`.
+    #[serde(skip)]
+    pub auth: crate::auth::Auth,
 }
 
 impl Default for ServeConfig {
@@ -55,6 +62,9 @@ impl Default for ServeConfig {
             max_image_pixels: 2048 * 2048,
             pipeline: PipelineConfig::default(),
             zenoh: crate::zenoh_transport::ZenohConfig::default(),
+            tokens_file: None,
+            allow_unauthenticated: false,
+            auth: crate::auth::Auth::open(),
         }
     }
 }
@@ -90,6 +100,12 @@ pub enum ServeError {
     MaxFrameBytes(usize),
     #[error("cannot read the address a listener is bound to")]
     LocalAddr(#[source] std::io::Error),
+    #[error("cannot read the tokens")]
+    Tokens(#[from] crate::auth::TokensError),
+    #[error(
+        "{what} would listen on {addr} without authentication: give --tokens TOKENS.toml, listen on loopback, or pass --allow-unauthenticated"
+    )]
+    Unauthenticated { what: &'static str, addr: String },
     #[error("Zenoh cannot start")]
     Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
 }
@@ -123,6 +139,9 @@ pub struct Overrides {
     /// Listen for Zenoh peers on this endpoint (enables Zenoh).
     pub zenoh_endpoint: Option<String>,
     pub no_zenoh: bool,
+    /// TOKENS.toml.
+    pub tokens: Option<std::path::PathBuf>,
+    pub allow_unauthenticated: bool,
 }
 
 impl ServeConfig {
@@ -160,6 +179,14 @@ impl ServeConfig {
         if flags.no_zenoh {
             c.zenoh.enabled = false;
         }
+        if let Some(t) = &flags.tokens {
+            c.tokens_file = Some(t.clone());
+        }
+        c.allow_unauthenticated |= flags.allow_unauthenticated;
+        if let Some(t) = &c.tokens_file {
+            c.auth = crate::auth::Auth::from_tokens_file(t)?;
+        }
+        c.secure_listen(flags)?;
         if c.max_sessions == 0 {
             return Err(ServeError::MaxSessions);
         }
@@ -171,6 +198,82 @@ impl ServeConfig {
         }
         Ok(c)
     }
+}
+
+impl ServeConfig {
+    /// Secure by default: without authentication the service listens on loopback only.
+    /// The built-in any-interface addresses move to loopback (and it is logged); another
+    /// address that is not loopback, or one given as a flag or in the environment, is an
+    /// error unless `allow_unauthenticated`. Zenoh has no tokens (its frames are not
+    /// authenticated), so its listen endpoints are held to loopback in any case.
+    fn secure_listen(&mut self, flags: &Overrides) -> Result<(), ServeError> {
+        if self.allow_unauthenticated {
+            return Ok(());
+        }
+        let defaults = ServeConfig::default();
+        if !self.auth.enabled() {
+            let env_set = |k: &str| std::env::var(k).is_ok_and(|v| !v.is_empty());
+            let explicit_grpc = flags.grpc_addr.is_some() || env_set("STEREONAV_GRPC_ADDR");
+            let explicit_http = flags.http_addr.is_some() || env_set("STEREONAV_HTTP_ADDR");
+            loopback_or(
+                &mut self.grpc_addr,
+                defaults.grpc_addr,
+                explicit_grpc,
+                "gRPC",
+            )?;
+            loopback_or(
+                &mut self.http_addr,
+                defaults.http_addr,
+                explicit_http,
+                "REST",
+            )?;
+        }
+        if self.zenoh.enabled {
+            for endpoint in &mut self.zenoh.listen {
+                if defaults.zenoh.listen.contains(endpoint) && flags.zenoh_endpoint.is_none() {
+                    *endpoint = endpoint.replace("0.0.0.0", "127.0.0.1");
+                    tracing::warn!(%endpoint, "Zenoh frames are not authenticated: listening on loopback only (--allow-unauthenticated to listen wider)");
+                } else if !zenoh_endpoint_is_loopback(endpoint) {
+                    return Err(ServeError::Unauthenticated {
+                        what: "Zenoh",
+                        addr: endpoint.clone(),
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Keeps `addr` when it is loopback; moves the built-in default to loopback; refuses any
+/// other address.
+fn loopback_or(
+    addr: &mut SocketAddr,
+    default: SocketAddr,
+    explicit: bool,
+    what: &'static str,
+) -> Result<(), ServeError> {
+    if addr.ip().is_loopback() {
+        return Ok(());
+    }
+    if *addr == default && !explicit {
+        addr.set_ip(std::net::Ipv4Addr::LOCALHOST.into());
+        tracing::warn!(%addr, transport = what, "no authentication configured: listening on loopback only (give --tokens TOKENS.toml, or --allow-unauthenticated)");
+        return Ok(());
+    }
+    Err(ServeError::Unauthenticated {
+        what,
+        addr: addr.to_string(),
+    })
+}
+
+/// Whether a Zenoh endpoint (`tcp/HOST:PORT`) names a loopback address.
+fn zenoh_endpoint_is_loopback(endpoint: &str) -> bool {
+    let address = endpoint.split_once('/').map_or(endpoint, |(_, a)| a);
+    address
+        .parse::<SocketAddr>()
+        .is_ok_and(|a| a.ip().is_loopback())
+        || address.starts_with("localhost:")
 }
 
 /// The worker threads for a configured count: 0 means one per core.
@@ -203,7 +306,8 @@ pub async fn run(
     health_reporter
         .set_serving::<PerceptionServer<PerceptionService>>()
         .await;
-    let perception = PerceptionServer::new(PerceptionService::new(engine.clone()))
+    let auth = std::sync::Arc::new(config.auth.clone());
+    let perception = PerceptionServer::new(PerceptionService::new(engine.clone(), auth.clone()))
         .max_decoding_message_size(config.max_frame_bytes)
         .max_encoding_message_size(config.max_frame_bytes);
     let grpc_addr = grpc.local_addr().map_err(ServeError::LocalAddr)?;
@@ -236,7 +340,7 @@ pub async fn run(
         engine.clone(),
         "REST",
         stop_rx.clone(),
-        axum::serve(http, crate::rest::router(engine.clone()))
+        axum::serve(http, crate::rest::router(engine.clone(), auth.clone()))
             .with_graceful_shutdown(async move {
                 let _ = http_stop.wait_for(|s| *s).await;
             })

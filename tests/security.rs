@@ -1,0 +1,306 @@
+//! `stereonav serve --tokens` as a real process on loopback: each role allowed and refused
+//! over gRPC and REST, the probes left open, the agent's token, and the secure default
+//! (no authentication: loopback only unless `--allow-unauthenticated`).
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use stereonav_agent::transport::{GrpcTransport, Transport};
+use stereonav_e2e::{Service, TestError, TestResult, binary, serve};
+use stereonav_proto::pb::perception_client::PerceptionClient;
+use stereonav_proto::{FrameRequest, pb};
+use stereonav_server::auth::token_digest;
+
+const ROBOT: &str = "robot-secret";
+const OPERATOR: &str = "ops-secret";
+const ADMIN: &str = "admin-secret";
+
+/// TOKENS.toml with one robot (`scout-1`), one operator and one admin.
+fn tokens_file() -> Result<std::path::PathBuf, TestError> {
+    let dir = std::env::temp_dir().join(format!("stereonav-security-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("tokens.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[[token]]\nname = \"scout-1\"\nsha256 = \"{}\"\nrole = \"robot\"\nrobot_id = \"scout-1\"\n\n\
+             [[token]]\nname = \"ops\"\nsha256 = \"{}\"\nrole = \"operator\"\n\n\
+             [[token]]\nname = \"root\"\nsha256 = \"{}\"\nrole = \"admin\"\n",
+            token_digest(ROBOT),
+            token_digest(OPERATOR),
+            token_digest(ADMIN)
+        ),
+    )?;
+    Ok(path)
+}
+
+fn start() -> Result<Service, TestError> {
+    let tokens = tokens_file()?;
+    let tokens = tokens.to_str().ok_or("temp path is not UTF-8")?;
+    let svc = serve(&["--no-zenoh", "--tokens", tokens])?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    // The readiness probe needs no token.
+    while http(svc.http, "GET", "/readyz", None)?.0 != 200 {
+        if Instant::now() > deadline {
+            return Err("not ready in 30 s".into());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    Ok(svc)
+}
+
+/// An HTTP/1.1 request with an optional bearer token: (status, body).
+fn http(
+    port: u16,
+    method: &str,
+    path: &str,
+    token: Option<&str>,
+) -> Result<(u16, String), TestError> {
+    let mut s = TcpStream::connect(("127.0.0.1", port))?;
+    s.set_read_timeout(Some(Duration::from_secs(10)))?;
+    let auth = token.map_or(String::new(), |t| format!("Authorization: Bearer {t}\r\n"));
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Content-Length: 0\r\nConnection: close\r\n\r\n"
+    )?;
+    let mut text = String::new();
+    s.read_to_string(&mut text)?;
+    let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
+    let body = text
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_owned())
+        .unwrap_or_default();
+    Ok((status, body))
+}
+
+fn frame(robot: &str, seq: u64) -> Result<pb::StereoFrame, TestError> {
+    let scene = stereonav_sim::scenes::room();
+    let camera = scene.camera_model()?;
+    let r = stereonav_sim::render(&scene)?;
+    Ok(pb::StereoFrame {
+        robot_id: robot.into(),
+        sequence: seq,
+        capture_time_ns: 1,
+        camera: Some(pb::Camera::from(&camera)),
+        left: Some(stereonav_proto::raw_mono8(&r.left)),
+        right: Some(stereonav_proto::raw_mono8(&r.right)),
+        goal: None,
+        odom_pose: None,
+        forget_blind_zone: false,
+    })
+}
+
+fn with_token<T>(message: T, token: Option<&str>) -> Result<tonic::Request<T>, TestError> {
+    let mut request = tonic::Request::new(message);
+    if let Some(t) = token {
+        request
+            .metadata_mut()
+            .insert("authorization", format!("Bearer {t}").parse()?);
+    }
+    Ok(request)
+}
+
+async fn client(port: u16) -> Result<PerceptionClient<tonic::transport::Channel>, TestError> {
+    Ok(
+        PerceptionClient::connect(format!("http://127.0.0.1:{port}"))
+            .await?
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20),
+    )
+}
+
+#[tokio::test]
+async fn grpc_roles_are_allowed_and_refused() -> TestResult {
+    let svc = start()?;
+    let mut c = client(svc.grpc).await?;
+    let code =
+        |r: Result<tonic::Response<pb::FrameResult>, tonic::Status>| r.err().map(|s| s.code());
+    // No token, a wrong one: UNAUTHENTICATED.
+    let none = c.process(with_token(frame("scout-1", 1)?, None)?).await;
+    assert_eq!(code(none), Some(tonic::Code::Unauthenticated));
+    let wrong = c
+        .process(with_token(frame("scout-1", 1)?, Some("guess"))?)
+        .await;
+    assert_eq!(code(wrong), Some(tonic::Code::Unauthenticated));
+    // The robot as itself: served. As another robot, or an operator sending frames:
+    // PERMISSION_DENIED.
+    let own = c
+        .process(with_token(frame("scout-1", 1)?, Some(ROBOT))?)
+        .await?;
+    assert_eq!(own.into_inner().robot_id, "scout-1");
+    let other = c
+        .process(with_token(frame("scout-2", 1)?, Some(ROBOT))?)
+        .await;
+    assert_eq!(code(other), Some(tonic::Code::PermissionDenied));
+    let ops = c
+        .process(with_token(frame("scout-1", 2)?, Some(OPERATOR))?)
+        .await;
+    assert_eq!(code(ops), Some(tonic::Code::PermissionDenied));
+    // A stream: refused at its start without a token; ended with PERMISSION_DENIED at a
+    // frame of another robot.
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    let refused = c
+        .stream(with_token(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+            None,
+        )?)
+        .await;
+    assert_eq!(
+        refused.err().map(|s| s.code()),
+        Some(tonic::Code::Unauthenticated)
+    );
+    drop(tx);
+    let (tx, rx) = tokio::sync::mpsc::channel(2);
+    let mut results = c
+        .stream(with_token(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+            Some(ROBOT),
+        )?)
+        .await?
+        .into_inner();
+    tx.send(frame("scout-1", 3)?).await?;
+    assert_eq!(results.message().await?.ok_or("ended")?.sequence, 3);
+    tx.send(frame("scout-2", 1)?).await?;
+    let end = results
+        .message()
+        .await
+        .expect_err("another robot's frame ends the stream");
+    assert_eq!(end.code(), tonic::Code::PermissionDenied, "{end:?}");
+    // Calibration: the robot reads its own, not another's; only the admin resets.
+    let read = |id: &str, t: &str| {
+        with_token(
+            pb::CalibrationRequest {
+                robot_id: id.into(),
+            },
+            Some(t),
+        )
+    };
+    assert!(c.get_calibration(read("scout-1", ROBOT)?).await.is_ok());
+    let theirs = c.get_calibration(read("scout-2", ROBOT)?).await;
+    assert_eq!(
+        theirs.err().map(|s| s.code()),
+        Some(tonic::Code::PermissionDenied)
+    );
+    let reset = c.reset_calibration(read("scout-1", OPERATOR)?).await;
+    assert_eq!(
+        reset.err().map(|s| s.code()),
+        Some(tonic::Code::PermissionDenied)
+    );
+    let reset = c.reset_calibration(read("scout-1", ADMIN)?).await?;
+    assert_eq!(reset.into_inner().robot_id, "scout-1");
+    Ok(())
+}
+
+#[tokio::test]
+async fn rest_roles_are_allowed_and_refused() -> TestResult {
+    let svc = start()?;
+    // A session to read.
+    let mut c = client(svc.grpc).await?;
+    c.process(with_token(frame("scout-1", 1)?, Some(ROBOT))?)
+        .await?;
+    let port = svc.http;
+    assert_eq!(http(port, "GET", "/healthz", None)?.0, 200);
+    let (status, body) = http(port, "GET", "/v1/robots", None)?;
+    assert_eq!(status, 401, "{body}");
+    assert!(body.contains("Bearer"), "{body}");
+    assert_eq!(http(port, "GET", "/v1/robots", Some("guess"))?.0, 401);
+    assert_eq!(http(port, "GET", "/v1/robots", Some(ROBOT))?.0, 403);
+    let (status, body) = http(port, "GET", "/v1/robots", Some(OPERATOR))?;
+    assert_eq!(status, 200);
+    assert!(body.contains("scout-1"), "{body}");
+    assert_eq!(http(port, "GET", "/metrics", Some(OPERATOR))?.0, 200);
+    assert_eq!(http(port, "GET", "/metrics", None)?.0, 401);
+    assert_eq!(
+        http(port, "GET", "/v1/robots/scout-1/calibration", Some(ROBOT))?.0,
+        200
+    );
+    assert_eq!(
+        http(port, "GET", "/v1/robots/scout-2/calibration", Some(ROBOT))?.0,
+        403
+    );
+    let reset = "/v1/robots/scout-1/calibration/reset";
+    assert_eq!(http(port, "POST", reset, Some(OPERATOR))?.0, 403);
+    assert_eq!(http(port, "POST", reset, Some(ROBOT))?.0, 403);
+    assert_eq!(http(port, "POST", reset, Some(ADMIN))?.0, 200);
+    Ok(())
+}
+
+#[tokio::test]
+async fn the_agent_streams_with_its_token() -> TestResult {
+    let svc = start()?;
+    let scene = stereonav_sim::scenes::room();
+    let camera = scene.camera_model()?;
+    let r = stereonav_sim::render(&scene)?;
+    let request = |seq| FrameRequest {
+        robot_id: "scout-1".into(),
+        sequence: seq,
+        capture_time_ns: 1,
+        camera: Some(camera.clone()),
+        images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
+        goal: None,
+        odom: None,
+        forget_blind_zone: false,
+    };
+    let with = GrpcTransport {
+        url: format!("http://127.0.0.1:{}", svc.grpc),
+        token: Some(ROBOT.into()),
+    };
+    let mut link = with.open().await?;
+    link.frames.send(request(1)).await?;
+    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
+        .await?
+        .ok_or("no result")?;
+    assert_eq!(answer?.sequence, 1);
+    // Without the token the service refuses the stream.
+    let without = GrpcTransport {
+        url: format!("http://127.0.0.1:{}", svc.grpc),
+        token: None,
+    };
+    match without.open().await {
+        Err(e) => assert!(format!("{e:#}").contains("no credentials"), "{e:#}"),
+        Ok(_) => return Err("a stream without a token was opened".into()),
+    }
+    Ok(())
+}
+
+#[test]
+fn without_tokens_it_will_not_listen_beyond_loopback() -> TestResult {
+    let out = Command::new(binary("stereonav")?)
+        .args(["serve", "--no-zenoh", "--grpc-addr", "0.0.0.0:0"])
+        .args(["--http-addr", "127.0.0.1:0"])
+        .stdout(Stdio::null())
+        .output()?;
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(
+        stderr.contains("gRPC would listen on 0.0.0.0:0 without authentication"),
+        "{stderr}"
+    );
+    // Told to, it does, and says where.
+    let mut child = Command::new(binary("stereonav")?)
+        .args(["serve", "--no-zenoh", "--grpc-addr", "0.0.0.0:0"])
+        .args(["--http-addr", "127.0.0.1:0", "--allow-unauthenticated"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()?;
+    let stderr = child.stderr.take().ok_or("no stderr")?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead as _;
+        for line in std::io::BufReader::new(stderr)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains("stereonav serve: gRPC on") {
+                let _ = tx.send(line);
+            }
+        }
+    });
+    let banner = rx.recv_timeout(Duration::from_secs(30));
+    child.kill()?;
+    child.wait()?;
+    let banner = banner.map_err(|_| "no banner in 30 s")?;
+    assert!(banner.contains("gRPC on 0.0.0.0:"), "{banner}");
+    Ok(())
+}
