@@ -245,6 +245,7 @@ async fn the_agent_streams_with_its_token() -> TestResult {
     let with = GrpcTransport {
         url: format!("http://127.0.0.1:{}", svc.grpc),
         token: Some(ROBOT.into()),
+        ca_pem: None,
     };
     let mut link = with.open().await?;
     link.frames.send(request(1)).await?;
@@ -256,6 +257,7 @@ async fn the_agent_streams_with_its_token() -> TestResult {
     let without = GrpcTransport {
         url: format!("http://127.0.0.1:{}", svc.grpc),
         token: None,
+        ca_pem: None,
     };
     match without.open().await {
         Err(e) => assert!(format!("{e:#}").contains("no credentials"), "{e:#}"),
@@ -303,4 +305,118 @@ fn without_tokens_it_will_not_listen_beyond_loopback() -> TestResult {
     let banner = banner.map_err(|_| "no banner in 30 s")?;
     assert!(banner.contains("gRPC on 0.0.0.0:"), "{banner}");
     Ok(())
+}
+
+#[tokio::test]
+async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResult {
+    let dir = std::env::temp_dir().join(format!("stereonav-certs-{}", std::process::id()));
+    let make = |out: &std::path::Path| -> Result<(), TestError> {
+        let out = Command::new(binary("stereonav")?)
+            .args(["certs", "--out-dir"])
+            .arg(out)
+            .args(["--robots", "scout-1"])
+            .output()?;
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        Ok(())
+    };
+    make(&dir)?;
+    let foreign = dir.join("foreign");
+    make(&foreign)?;
+    for f in [
+        "ca.pem",
+        "ca.key",
+        "server.pem",
+        "server.key",
+        "scout-1.pem",
+        "scout-1.key",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} was not written");
+    }
+    let path = |f: &str| dir.join(f).to_string_lossy().into_owned();
+    let tokens = tokens_file()?;
+    let tokens = tokens.to_string_lossy().into_owned();
+    let svc = serve(&[
+        "--no-zenoh",
+        "--tokens",
+        &tokens,
+        "--tls-cert",
+        &path("server.pem"),
+        "--tls-key",
+        &path("server.key"),
+    ])?;
+    let scene = stereonav_sim::scenes::room();
+    let camera = scene.camera_model()?;
+    let r = stereonav_sim::render(&scene)?;
+    let transport = |ca: &std::path::Path| -> Result<GrpcTransport, TestError> {
+        Ok(GrpcTransport {
+            url: format!("https://127.0.0.1:{}", svc.grpc),
+            token: Some(ROBOT.into()),
+            ca_pem: Some(std::fs::read(ca)?),
+        })
+    };
+    // The handshake with the generated CA, and a frame answered over it.
+    let mut link = transport(&dir.join("ca.pem"))?.open().await?;
+    link.frames
+        .send(FrameRequest {
+            robot_id: "scout-1".into(),
+            sequence: 1,
+            capture_time_ns: 1,
+            camera: Some(camera.clone()),
+            images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
+            goal: None,
+            odom: None,
+            forget_blind_zone: false,
+        })
+        .await?;
+    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
+        .await?
+        .ok_or("no result over TLS")?;
+    assert_eq!(answer?.sequence, 1);
+    // A client that trusts another CA refuses the service's certificate.
+    match transport(&foreign.join("ca.pem"))?.open().await {
+        Err(e) => assert!(
+            format!("{e:?}").to_lowercase().contains("certificate"),
+            "{e:?}"
+        ),
+        Ok(_) => return Err("a foreign CA accepted the service".into()),
+    }
+    // REST over HTTPS: plain HTTP on its port gets no answer, an HTTPS client with the CA
+    // gets its 401.
+    assert!(http(svc.http, "GET", "/healthz", None).is_err());
+    let ca = std::fs::read(dir.join("ca.pem"))?;
+    let status = https_status(svc.http, "/v1/robots", &ca).await?;
+    assert_eq!(status, 401);
+    Ok(())
+}
+
+/// The status of an HTTPS GET that trusts `ca_pem` (rustls over TCP, HTTP/1.1 by hand).
+async fn https_status(port: u16, path: &str, ca_pem: &[u8]) -> Result<u16, TestError> {
+    use rustls::pki_types::pem::PemObject as _;
+    use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
+    let mut roots = rustls::RootCertStore::empty();
+    for cert in rustls::pki_types::CertificateDer::pem_slice_iter(ca_pem) {
+        roots.add(cert?)?;
+    }
+    let config = rustls::ClientConfig::builder_with_provider(std::sync::Arc::new(
+        stereonav_server::tls::ring_provider(),
+    ))
+    .with_safe_default_protocol_versions()?
+    .with_root_certificates(roots)
+    .with_no_client_auth();
+    let connector = tokio_rustls::TlsConnector::from(std::sync::Arc::new(config));
+    let tcp = tokio::net::TcpStream::connect(("127.0.0.1", port)).await?;
+    let name = rustls::pki_types::ServerName::try_from("127.0.0.1")?;
+    let mut tls = connector.connect(name, tcp).await?;
+    tls.write_all(
+        format!("GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await?;
+    let mut text = Vec::new();
+    let _ = tls.read_to_end(&mut text).await;
+    let text = String::from_utf8_lossy(&text);
+    Ok(text.split_whitespace().nth(1).ok_or("no status")?.parse()?)
 }

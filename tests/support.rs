@@ -137,7 +137,8 @@ fn banner_ports(line: &str) -> Option<(u16, u16)> {
         let addr = rest.split([',', ' ']).next()?;
         addr.rsplit(':').next()?.parse().ok()
     };
-    Some((port_after("gRPC on ")?, port_after("REST on http://")?))
+    let rest = port_after("REST on http://").or_else(|| port_after("REST on https://"))?;
+    Some((port_after("gRPC on ")?, rest))
 }
 
 /// A scene of the repository's `scenes/`.
@@ -185,6 +186,7 @@ pub async fn drive(
     let transport = stereonav_agent::transport::GrpcTransport {
         url: format!("http://127.0.0.1:{grpc}"),
         token: None,
+        ca_pem: None,
     };
     drive_with(scene, opts, &transport).await
 }

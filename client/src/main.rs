@@ -83,6 +83,10 @@ struct Cli {
     /// A file holding the robot's bearer token (sent to a service that asks for one).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// TLS: the CA certificate (PEM) that signed the service's certificate; use it with an
+    /// https:// --server URL.
+    #[arg(long)]
+    ca: Option<PathBuf>,
 }
 
 /// A scene file (TOML, see the README).
@@ -157,6 +161,13 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
         (Some(url), _) => Box::new(GrpcTransport {
             url: url.clone(),
             token: read_token(cli.token_file.as_deref())?,
+            ca_pem: cli
+                .ca
+                .as_ref()
+                .map(|p| {
+                    std::fs::read(p).with_context(|| format!("cannot read the CA {}", p.display()))
+                })
+                .transpose()?,
         }),
         (None, Some(endpoint)) => Box::new(ZenohTransport {
             endpoints: ZenohEndpoints::client_of(endpoint),

@@ -41,8 +41,11 @@ pub trait Transport: Send + Sync {
 /// gRPC, `http://host:port`, with the robot's bearer token when the service asks for one.
 #[derive(Clone)]
 pub struct GrpcTransport {
+    /// `http://HOST:PORT`, or `https://HOST:PORT` with `ca_pem`.
     pub url: String,
     pub token: Option<String>,
+    /// The CA that signed the service's certificate (PEM): TLS is on with it.
+    pub ca_pem: Option<Vec<u8>>,
 }
 
 impl std::fmt::Debug for GrpcTransport {
@@ -51,6 +54,7 @@ impl std::fmt::Debug for GrpcTransport {
         f.debug_struct("GrpcTransport")
             .field("url", &self.url)
             .field("token", &self.token.as_ref().map(|_| "…"))
+            .field("tls", &self.ca_pem.is_some())
             .finish()
     }
 }
@@ -61,8 +65,13 @@ const RESULT_BUFFER: usize = 4;
 impl Transport for GrpcTransport {
     fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
         Box::pin(async move {
-            let mut client = PerceptionClient::connect(self.url.clone())
-                .await?
+            let mut endpoint = tonic::transport::Endpoint::from_shared(self.url.clone())?;
+            if let Some(ca) = &self.ca_pem {
+                let tls = tonic::transport::ClientTlsConfig::new()
+                    .ca_certificate(tonic::transport::Certificate::from_pem(ca));
+                endpoint = endpoint.tls_config(tls)?;
+            }
+            let mut client = PerceptionClient::new(endpoint.connect().await?)
                 .max_decoding_message_size(64 << 20)
                 .max_encoding_message_size(64 << 20);
             let (ftx, frx) = mpsc::channel(1);

@@ -7,6 +7,7 @@
 //! nor the simulator: the demo and the load generator are `stereonav-tools`.
 
 pub mod auth;
+pub mod certs;
 pub mod draw;
 pub mod files;
 pub mod grpc;
@@ -16,6 +17,7 @@ pub mod rest;
 pub mod serve;
 pub mod sessions;
 pub mod summary;
+pub mod tls;
 pub mod zenoh_transport;
 
 pub use stereonav_common::cli::error_chain;

@@ -118,6 +118,25 @@ enum Command {
         /// Listen on addresses other than loopback without authentication.
         #[arg(long)]
         allow_unauthenticated: bool,
+        /// TLS for gRPC and REST: the service's certificate chain, PEM.
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// TLS: the service's private key, PEM.
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
+    },
+    /// Make development certificates: a CA, a server certificate for the hosts, and one
+    /// client certificate per robot (common name = robot id).
+    Certs {
+        /// Folder for ca.pem/ca.key, server.pem/server.key, ROBOT.pem/ROBOT.key.
+        #[arg(long)]
+        out_dir: PathBuf,
+        /// Robot ids, comma-separated.
+        #[arg(long, value_delimiter = ',', required = true)]
+        robots: Vec<String>,
+        /// Host names or IP addresses the server certificate is valid for, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "localhost,127.0.0.1")]
+        hosts: Vec<String>,
     },
     /// Plan a path on an occupancy grid (GRID.json, or the map of a RESULT.json) and print
     /// PATH.json.
@@ -191,7 +210,10 @@ fn run(cli: Cli) -> Result<()> {
             no_zenoh,
             tokens,
             allow_unauthenticated,
+            tls_cert,
+            tls_key,
         } => {
+            stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
                 grpc_addr,
                 http_addr,
@@ -200,9 +222,22 @@ fn run(cli: Cli) -> Result<()> {
                 no_zenoh,
                 tokens,
                 allow_unauthenticated,
+                tls_cert,
+                tls_key,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)
+        }
+        Command::Certs {
+            out_dir,
+            robots,
+            hosts,
+        } => {
+            let written = stereonav_server::certs::make(&out_dir, &robots, &hosts)?;
+            for f in &written.files {
+                outln!("{}", f.display());
+            }
+            Ok(())
         }
         Command::Plan {
             grid,

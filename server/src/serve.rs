@@ -44,6 +44,9 @@ pub struct ServeConfig {
     pub tokens_file: Option<std::path::PathBuf>,
     /// Listen on addresses other than loopback without authentication.
     pub allow_unauthenticated: bool,
+    /// TLS for gRPC and REST: the service's certificate chain and key, PEM.
+    pub tls_cert: Option<std::path::PathBuf>,
+    pub tls_key: Option<std::path::PathBuf>,
     /// The access rule read from `tokens_file`.
     #[serde(skip)]
     pub auth: crate::auth::Auth,
@@ -64,6 +67,8 @@ impl Default for ServeConfig {
             zenoh: crate::zenoh_transport::ZenohConfig::default(),
             tokens_file: None,
             allow_unauthenticated: false,
+            tls_cert: None,
+            tls_key: None,
             auth: crate::auth::Auth::open(),
         }
     }
@@ -106,6 +111,10 @@ pub enum ServeError {
         "{what} would listen on {addr} without authentication: give --tokens TOKENS.toml, listen on loopback, or pass --allow-unauthenticated"
     )]
     Unauthenticated { what: &'static str, addr: String },
+    #[error("TLS needs both --tls-cert and --tls-key")]
+    TlsPair,
+    #[error("TLS cannot be set up")]
+    Tls(#[from] crate::tls::TlsError),
     #[error("Zenoh cannot start")]
     Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
 }
@@ -142,6 +151,8 @@ pub struct Overrides {
     /// TOKENS.toml.
     pub tokens: Option<std::path::PathBuf>,
     pub allow_unauthenticated: bool,
+    pub tls_cert: Option<std::path::PathBuf>,
+    pub tls_key: Option<std::path::PathBuf>,
 }
 
 impl ServeConfig {
@@ -183,6 +194,11 @@ impl ServeConfig {
             c.tokens_file = Some(t.clone());
         }
         c.allow_unauthenticated |= flags.allow_unauthenticated;
+        c.tls_cert = flags.tls_cert.clone().or(c.tls_cert);
+        c.tls_key = flags.tls_key.clone().or(c.tls_key);
+        if c.tls_cert.is_some() != c.tls_key.is_some() {
+            return Err(ServeError::TlsPair);
+        }
         if let Some(t) = &c.tokens_file {
             c.auth = crate::auth::Auth::from_tokens_file(t)?;
         }
@@ -201,6 +217,14 @@ impl ServeConfig {
 }
 
 impl ServeConfig {
+    /// The TLS files, when TLS is on.
+    pub fn tls(&self) -> Option<crate::tls::TlsFiles> {
+        Some(crate::tls::TlsFiles {
+            cert: self.tls_cert.clone()?,
+            key: self.tls_key.clone()?,
+        })
+    }
+
     /// Secure by default: without authentication the service listens on loopback only.
     /// The built-in any-interface addresses move to loopback (and it is logged); another
     /// address that is not loopback, or one given as a flag or in the environment, is an
@@ -318,12 +342,19 @@ pub async fn run(
     } else {
         None
     };
+    let tls = config.tls();
+    let mut grpc_builder = tonic::transport::Server::builder();
+    if let Some(files) = &tls {
+        grpc_builder = grpc_builder
+            .tls_config(crate::tls::grpc_config(files)?)
+            .map_err(crate::tls::TlsError::from)?;
+    }
     let mut grpc_stop = stop_rx.clone();
     let grpc_task = tokio::spawn(supervised(
         engine.clone(),
         "gRPC",
         stop_rx.clone(),
-        tonic::transport::Server::builder()
+        grpc_builder
             .http2_keepalive_interval(Some(KEEPALIVE))
             .http2_keepalive_timeout(Some(KEEPALIVE))
             .add_service(health_service)
@@ -336,16 +367,32 @@ pub async fn run(
             ),
     ));
     let mut http_stop = stop_rx.clone();
-    let http_task = tokio::spawn(supervised(
-        engine.clone(),
-        "REST",
-        stop_rx.clone(),
-        axum::serve(http, crate::rest::router(engine.clone(), auth.clone()))
-            .with_graceful_shutdown(async move {
-                let _ = http_stop.wait_for(|s| *s).await;
-            })
-            .into_future(),
-    ));
+    let http_shutdown = async move {
+        let _ = http_stop.wait_for(|s| *s).await;
+    };
+    let router = crate::rest::router(engine.clone(), auth.clone());
+    let http_task = match &tls {
+        Some(files) => {
+            let listener = crate::tls::TlsListener::new(http, crate::tls::rest_config(files)?)
+                .map_err(ServeError::LocalAddr)?;
+            tokio::spawn(supervised(
+                engine.clone(),
+                "REST",
+                stop_rx.clone(),
+                axum::serve(listener, router)
+                    .with_graceful_shutdown(http_shutdown)
+                    .into_future(),
+            ))
+        }
+        None => tokio::spawn(supervised(
+            engine.clone(),
+            "REST",
+            stop_rx.clone(),
+            axum::serve(http, router)
+                .with_graceful_shutdown(http_shutdown)
+                .into_future(),
+        )),
+    };
     let zenoh_task = zenoh.map(|z| {
         tokio::spawn(supervised(
             engine.clone(),
@@ -354,8 +401,13 @@ pub async fn run(
             z.serve(stop_rx.clone()),
         ))
     });
+    let (scheme, tls_note) = if tls.is_some() {
+        ("https", " (TLS)")
+    } else {
+        ("http", "")
+    };
     eprintln!(
-        "stereonav serve: gRPC on {grpc_addr}, REST on http://{http_addr}, {} workers",
+        "stereonav serve: gRPC on {grpc_addr}{tls_note}, REST on {scheme}://{http_addr}, {} workers",
         config.workers
     );
     shutdown.await;

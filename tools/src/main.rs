@@ -214,6 +214,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
         let transport = stereonav_agent::transport::GrpcTransport {
             url: format!("http://127.0.0.1:{port}"),
             token: None,
+            ca_pem: None,
         };
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
