@@ -246,6 +246,7 @@ async fn the_agent_streams_with_its_token() -> TestResult {
         url: format!("http://127.0.0.1:{}", svc.grpc),
         token: Some(ROBOT.into()),
         ca_pem: None,
+        identity_pem: None,
     };
     let mut link = with.open().await?;
     link.frames.send(request(1)).await?;
@@ -258,6 +259,7 @@ async fn the_agent_streams_with_its_token() -> TestResult {
         url: format!("http://127.0.0.1:{}", svc.grpc),
         token: None,
         ca_pem: None,
+        identity_pem: None,
     };
     match without.open().await {
         Err(e) => assert!(format!("{e:#}").contains("no credentials"), "{e:#}"),
@@ -356,6 +358,7 @@ async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResul
             url: format!("https://127.0.0.1:{}", svc.grpc),
             token: Some(ROBOT.into()),
             ca_pem: Some(std::fs::read(ca)?),
+            identity_pem: None,
         })
     };
     // The handshake with the generated CA, and a frame answered over it.
@@ -419,4 +422,75 @@ async fn https_status(port: u16, path: &str, ca_pem: &[u8]) -> Result<u16, TestE
     let _ = tls.read_to_end(&mut text).await;
     let text = String::from_utf8_lossy(&text);
     Ok(text.split_whitespace().nth(1).ok_or("no status")?.parse()?)
+}
+
+#[tokio::test]
+async fn a_robot_certificate_authenticates_as_its_robot() -> TestResult {
+    let dir = std::env::temp_dir().join(format!("stereonav-mtls-{}", std::process::id()));
+    let out = Command::new(binary("stereonav")?)
+        .args(["certs", "--out-dir"])
+        .arg(&dir)
+        .args(["--robots", "scout-1"])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let path = |f: &str| dir.join(f).to_string_lossy().into_owned();
+    // No tokens: the client CA alone is the authentication.
+    let svc = serve(&[
+        "--no-zenoh",
+        "--tls-cert",
+        &path("server.pem"),
+        "--tls-key",
+        &path("server.key"),
+        "--client-ca",
+        &path("ca.pem"),
+    ])?;
+    let scene = stereonav_sim::scenes::room();
+    let camera = scene.camera_model()?;
+    let r = stereonav_sim::render(&scene)?;
+    let request = |robot: &str| FrameRequest {
+        robot_id: robot.into(),
+        sequence: 1,
+        capture_time_ns: 1,
+        camera: Some(camera.clone()),
+        images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
+        goal: None,
+        odom: None,
+        forget_blind_zone: false,
+    };
+    let transport = |with_certificate: bool| -> Result<GrpcTransport, TestError> {
+        Ok(GrpcTransport {
+            url: format!("https://127.0.0.1:{}", svc.grpc),
+            token: None,
+            ca_pem: Some(std::fs::read(dir.join("ca.pem"))?),
+            identity_pem: if with_certificate {
+                Some((
+                    std::fs::read(dir.join("scout-1.pem"))?,
+                    std::fs::read(dir.join("scout-1.key"))?,
+                ))
+            } else {
+                None
+            },
+        })
+    };
+    let mut link = transport(true)?.open().await?;
+    link.frames.send(request("scout-1")).await?;
+    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
+        .await?
+        .ok_or("no result for the certificate's robot")?;
+    assert_eq!(answer?.robot_id, "scout-1");
+    // Another robot's id under scout-1's certificate: the stream ends.
+    let mut link = transport(true)?.open().await?;
+    link.frames.send(request("scout-2")).await?;
+    let end = tokio::time::timeout(Duration::from_secs(30), link.results.recv()).await?;
+    assert!(end.is_none(), "a frame of scout-2 was answered: {end:?}");
+    // Neither a certificate nor a token: refused.
+    match transport(false)?.open().await {
+        Err(e) => assert!(format!("{e:#}").contains("no credentials"), "{e:#}"),
+        Ok(_) => return Err("a stream without credentials was opened".into()),
+    }
+    Ok(())
 }

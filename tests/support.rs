@@ -187,6 +187,7 @@ pub async fn drive(
         url: format!("http://127.0.0.1:{grpc}"),
         token: None,
         ca_pem: None,
+        identity_pem: None,
     };
     drive_with(scene, opts, &transport).await
 }

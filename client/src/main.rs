@@ -87,6 +87,12 @@ struct Cli {
     /// https:// --server URL.
     #[arg(long)]
     ca: Option<PathBuf>,
+    /// mTLS: the robot's client certificate (PEM, common name = its robot id).
+    #[arg(long, requires_all = ["key", "ca"])]
+    cert: Option<PathBuf>,
+    /// mTLS: the robot's private key (PEM).
+    #[arg(long, requires = "cert")]
+    key: Option<PathBuf>,
 }
 
 /// A scene file (TOML, see the README).
@@ -168,6 +174,14 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
                     std::fs::read(p).with_context(|| format!("cannot read the CA {}", p.display()))
                 })
                 .transpose()?,
+            identity_pem: match (&cli.cert, &cli.key) {
+                (Some(cert), Some(key)) => Some((
+                    std::fs::read(cert)
+                        .with_context(|| format!("cannot read {}", cert.display()))?,
+                    std::fs::read(key).with_context(|| format!("cannot read {}", key.display()))?,
+                )),
+                _ => None,
+            },
         }),
         (None, Some(endpoint)) => Box::new(ZenohTransport {
             endpoints: ZenohEndpoints::client_of(endpoint),

@@ -46,6 +46,8 @@ pub struct GrpcTransport {
     pub token: Option<String>,
     /// The CA that signed the service's certificate (PEM): TLS is on with it.
     pub ca_pem: Option<Vec<u8>>,
+    /// The robot's client certificate and key (PEM), for a service with `--client-ca`.
+    pub identity_pem: Option<(Vec<u8>, Vec<u8>)>,
 }
 
 impl std::fmt::Debug for GrpcTransport {
@@ -67,8 +69,11 @@ impl Transport for GrpcTransport {
         Box::pin(async move {
             let mut endpoint = tonic::transport::Endpoint::from_shared(self.url.clone())?;
             if let Some(ca) = &self.ca_pem {
-                let tls = tonic::transport::ClientTlsConfig::new()
+                let mut tls = tonic::transport::ClientTlsConfig::new()
                     .ca_certificate(tonic::transport::Certificate::from_pem(ca));
+                if let Some((cert, key)) = &self.identity_pem {
+                    tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
+                }
                 endpoint = endpoint.tls_config(tls)?;
             }
             let mut client = PerceptionClient::new(endpoint.connect().await?)

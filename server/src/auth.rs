@@ -119,6 +119,8 @@ struct TokenEntry {
 #[derive(Debug, Clone, Default)]
 pub struct Auth {
     tokens: Vec<([u8; 32], Identity)>,
+    /// Client certificates (mTLS) authenticate robots: a caller needs a token or one.
+    client_certificates: bool,
 }
 
 impl Auth {
@@ -129,7 +131,30 @@ impl Auth {
 
     /// Whether callers must authenticate.
     pub fn enabled(&self) -> bool {
-        !self.tokens.is_empty()
+        !self.tokens.is_empty() || self.client_certificates
+    }
+
+    /// Robots may also authenticate with a client certificate (`--client-ca`).
+    pub fn with_client_certificates(mut self) -> Self {
+        self.client_certificates = true;
+        self
+    }
+
+    /// The identity of a caller: its token when it sends one, else the robot its verified
+    /// client certificate names (`certificate_name`, the certificate's common name).
+    pub fn caller(
+        &self,
+        authorization: Option<&str>,
+        certificate_name: Option<String>,
+    ) -> Result<Option<Identity>, Denied> {
+        match (authorization, certificate_name) {
+            (None, Some(name)) if self.client_certificates => Ok(Some(Identity {
+                name: format!("certificate {name}"),
+                role: Role::Robot,
+                robot_id: Some(name),
+            })),
+            (authorization, _) => Ok(self.identify(authorization)?.cloned()),
+        }
     }
 
     /// Reads TOKENS.toml.
@@ -170,7 +195,10 @@ impl Auth {
                 ))
             })
             .collect::<Result<_, _>>()?;
-        Ok(Self { tokens })
+        Ok(Self {
+            tokens,
+            client_certificates: false,
+        })
     }
 
     /// The identity of an `authorization` header's value (`Bearer <token>`); `Ok(None)`

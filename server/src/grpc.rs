@@ -26,6 +26,22 @@ impl PerceptionService {
     }
 }
 
+/// Who makes a request: its token, or the robot its verified client certificate names.
+fn caller<T>(auth: &Auth, request: &Request<T>) -> Result<Option<Identity>, Denied> {
+    let certificate_name = request
+        .peer_certs()
+        .and_then(|certs| certs.first().and_then(|c| crate::tls::common_name(c)));
+    auth.caller(authorization(request), certificate_name)
+}
+
+/// Checks that the caller of `request` may do `action`.
+fn allow<T>(auth: &Auth, request: &Request<T>, action: Action<'_>) -> Result<(), Status> {
+    match caller(auth, request).map_err(denied)? {
+        None => Ok(()),
+        Some(identity) => auth.check_identity(&identity, action).map_err(denied),
+    }
+}
+
 /// A request's `authorization` metadata.
 fn authorization<T>(request: &Request<T>) -> Option<&str> {
     request
@@ -107,11 +123,7 @@ impl Perception for PerceptionService {
         request: Request<Streaming<pb::StereoFrame>>,
     ) -> Result<Response<ResultStream>, Status> {
         // Who streams is known at the stream's start; each frame's robot id is then checked.
-        let identity: Option<Identity> = self
-            .auth
-            .identify(authorization(&request))
-            .map_err(denied)?
-            .cloned();
+        let identity: Option<Identity> = caller(&self.auth, &request).map_err(denied)?;
         let auth = self.auth.clone();
         let mut frames = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(STREAM_RESULT_BUFFER);
@@ -186,9 +198,7 @@ impl Perception for PerceptionService {
         request: Request<pb::StereoFrame>,
     ) -> Result<Response<pb::FrameResult>, Status> {
         let frame = request.get_ref();
-        self.auth
-            .check(authorization(&request), Action::Stream(&frame.robot_id))
-            .map_err(denied)?;
+        allow(&self.auth, &request, Action::Stream(&frame.robot_id))?;
         let rx = submit(&self.engine, request.into_inner());
         match rx.await {
             Ok(Ok(answer)) => Ok(Response::new(pb::FrameResult::from(&answer))),
@@ -201,12 +211,11 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::CalibrationRequest>,
     ) -> Result<Response<pb::CalibrationState>, Status> {
-        self.auth
-            .check(
-                authorization(&request),
-                Action::ReadRobot(&request.get_ref().robot_id),
-            )
-            .map_err(denied)?;
+        allow(
+            &self.auth,
+            &request,
+            Action::ReadRobot(&request.get_ref().robot_id),
+        )?;
         let id = request.into_inner().robot_id;
         self.engine
             .session(&id)
@@ -218,9 +227,7 @@ impl Perception for PerceptionService {
         &self,
         request: Request<pb::CalibrationRequest>,
     ) -> Result<Response<pb::CalibrationState>, Status> {
-        self.auth
-            .check(authorization(&request), Action::Reset)
-            .map_err(denied)?;
+        allow(&self.auth, &request, Action::Reset)?;
         let id = request.into_inner().robot_id;
         self.engine
             .reset_calibration(&id)

@@ -124,6 +124,10 @@ enum Command {
         /// TLS: the service's private key, PEM.
         #[arg(long, requires = "tls_cert")]
         tls_key: Option<PathBuf>,
+        /// mTLS: robots may authenticate with a client certificate signed by this CA, its
+        /// common name their robot id.
+        #[arg(long, requires = "tls_cert")]
+        client_ca: Option<PathBuf>,
     },
     /// Make development certificates: a CA, a server certificate for the hosts, and one
     /// client certificate per robot (common name = robot id).
@@ -212,6 +216,7 @@ fn run(cli: Cli) -> Result<()> {
             allow_unauthenticated,
             tls_cert,
             tls_key,
+            client_ca,
         } => {
             stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
@@ -224,6 +229,7 @@ fn run(cli: Cli) -> Result<()> {
                 allow_unauthenticated,
                 tls_cert,
                 tls_key,
+                client_ca,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)

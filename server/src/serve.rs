@@ -47,6 +47,9 @@ pub struct ServeConfig {
     /// TLS for gRPC and REST: the service's certificate chain and key, PEM.
     pub tls_cert: Option<std::path::PathBuf>,
     pub tls_key: Option<std::path::PathBuf>,
+    /// mTLS: robots may authenticate with a client certificate signed by this CA (PEM),
+    /// its common name the robot id.
+    pub client_ca: Option<std::path::PathBuf>,
     /// The access rule read from `tokens_file`.
     #[serde(skip)]
     pub auth: crate::auth::Auth,
@@ -69,6 +72,7 @@ impl Default for ServeConfig {
             allow_unauthenticated: false,
             tls_cert: None,
             tls_key: None,
+            client_ca: None,
             auth: crate::auth::Auth::open(),
         }
     }
@@ -111,7 +115,7 @@ pub enum ServeError {
         "{what} would listen on {addr} without authentication: give --tokens TOKENS.toml, listen on loopback, or pass --allow-unauthenticated"
     )]
     Unauthenticated { what: &'static str, addr: String },
-    #[error("TLS needs both --tls-cert and --tls-key")]
+    #[error("TLS needs both --tls-cert and --tls-key (and --client-ca needs them)")]
     TlsPair,
     #[error("TLS cannot be set up")]
     Tls(#[from] crate::tls::TlsError),
@@ -153,6 +157,7 @@ pub struct Overrides {
     pub allow_unauthenticated: bool,
     pub tls_cert: Option<std::path::PathBuf>,
     pub tls_key: Option<std::path::PathBuf>,
+    pub client_ca: Option<std::path::PathBuf>,
 }
 
 impl ServeConfig {
@@ -196,11 +201,17 @@ impl ServeConfig {
         c.allow_unauthenticated |= flags.allow_unauthenticated;
         c.tls_cert = flags.tls_cert.clone().or(c.tls_cert);
         c.tls_key = flags.tls_key.clone().or(c.tls_key);
-        if c.tls_cert.is_some() != c.tls_key.is_some() {
+        c.client_ca = flags.client_ca.clone().or(c.client_ca);
+        if c.tls_cert.is_some() != c.tls_key.is_some()
+            || (c.client_ca.is_some() && c.tls_cert.is_none())
+        {
             return Err(ServeError::TlsPair);
         }
         if let Some(t) = &c.tokens_file {
             c.auth = crate::auth::Auth::from_tokens_file(t)?;
+        }
+        if c.client_ca.is_some() {
+            c.auth = std::mem::take(&mut c.auth).with_client_certificates();
         }
         c.secure_listen(flags)?;
         if c.max_sessions == 0 {
@@ -222,6 +233,7 @@ impl ServeConfig {
         Some(crate::tls::TlsFiles {
             cert: self.tls_cert.clone()?,
             key: self.tls_key.clone()?,
+            client_ca: self.client_ca.clone(),
         })
     }
 

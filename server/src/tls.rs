@@ -19,6 +19,8 @@ const ACCEPTED_BUFFER: usize = 64;
 pub struct TlsFiles {
     pub cert: PathBuf,
     pub key: PathBuf,
+    /// `--client-ca`: client certificates signed by it authenticate gRPC callers (mTLS).
+    pub client_ca: Option<PathBuf>,
 }
 
 /// Why TLS cannot be set up.
@@ -109,7 +111,23 @@ pub fn grpc_config(files: &TlsFiles) -> Result<tonic::transport::ServerTlsConfig
     certificates(&files.cert)?;
     private_key(&files.key)?;
     let identity = tonic::transport::Identity::from_pem(read(&files.cert)?, read(&files.key)?);
-    Ok(tonic::transport::ServerTlsConfig::new().identity(identity))
+    let mut config = tonic::transport::ServerTlsConfig::new().identity(identity);
+    if let Some(ca) = &files.client_ca {
+        certificates(ca)?;
+        // Optional: operators and admins come with tokens, robots with either.
+        config = config
+            .client_ca_root(tonic::transport::Certificate::from_pem(read(ca)?))
+            .client_auth_optional(true);
+    }
+    Ok(config)
+}
+
+/// The common name of a certificate's subject (a robot's client certificate names its
+/// robot id there).
+pub fn common_name(der: &[u8]) -> Option<String> {
+    let (_, cert) = x509_parser::parse_x509_certificate(der).ok()?;
+    let cn = cert.subject().iter_common_name().next()?;
+    cn.as_str().ok().map(str::to_owned)
 }
 
 /// A TCP listener whose connections come out TLS-handshaken; handshakes run in their own

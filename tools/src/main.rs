@@ -215,6 +215,7 @@ fn closed_loop_demo(scene: &stereonav_sim::Scene, goal: [f64; 2], out_dir: &Path
             url: format!("http://127.0.0.1:{port}"),
             token: None,
             ca_pem: None,
+            identity_pem: None,
         };
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
