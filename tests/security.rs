@@ -91,6 +91,44 @@ fn frame(robot: &str, seq: u64) -> Result<pb::StereoFrame, TestError> {
     })
 }
 
+/// The room's rendered pair as robot `robot`'s frame `seq`, as the agent sends it.
+fn room_request(robot: &str, seq: u64) -> Result<FrameRequest, TestError> {
+    let scene = stereonav_sim::scenes::room();
+    let r = stereonav_sim::render(&scene)?;
+    Ok(FrameRequest {
+        robot_id: robot.into(),
+        sequence: seq,
+        capture_time_ns: 1,
+        camera: Some(scene.camera_model()?),
+        images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
+        goal: None,
+        odom: None,
+        forget_blind_zone: false,
+    })
+}
+
+/// `stereonav certs` into `dir` for robot scout-1.
+fn make_certs(dir: &std::path::Path) -> Result<(), TestError> {
+    let out = Command::new(binary("stereonav")?)
+        .args(["certs", "--out-dir"])
+        .arg(dir)
+        .args(["--robots", "scout-1"])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Ok(())
+}
+
+/// The first answer on `link`, within 30 s.
+async fn first_answer(
+    link: &mut stereonav_agent::transport::Link,
+) -> Result<Option<Result<stereonav_proto::FrameAnswer, String>>, TestError> {
+    Ok(tokio::time::timeout(Duration::from_secs(30), link.results.recv()).await?)
+}
+
 fn with_token<T>(message: T, token: Option<&str>) -> Result<tonic::Request<T>, TestError> {
     let mut request = tonic::Request::new(message);
     if let Some(t) = token {
@@ -229,19 +267,6 @@ async fn rest_roles_are_allowed_and_refused() -> TestResult {
 #[tokio::test]
 async fn the_agent_streams_with_its_token() -> TestResult {
     let svc = start()?;
-    let scene = stereonav_sim::scenes::room();
-    let camera = scene.camera_model()?;
-    let r = stereonav_sim::render(&scene)?;
-    let request = |seq| FrameRequest {
-        robot_id: "scout-1".into(),
-        sequence: seq,
-        capture_time_ns: 1,
-        camera: Some(camera.clone()),
-        images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
-        goal: None,
-        odom: None,
-        forget_blind_zone: false,
-    };
     let with = GrpcTransport {
         url: format!("http://127.0.0.1:{}", svc.grpc),
         token: Some(ROBOT.into()),
@@ -249,10 +274,8 @@ async fn the_agent_streams_with_its_token() -> TestResult {
         identity_pem: None,
     };
     let mut link = with.open().await?;
-    link.frames.send(request(1)).await?;
-    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
-        .await?
-        .ok_or("no result")?;
+    link.frames.send(room_request("scout-1", 1)?).await?;
+    let answer = first_answer(&mut link).await?.ok_or("no result")?;
     assert_eq!(answer?.sequence, 1);
     // Without the token the service refuses the stream.
     let without = GrpcTransport {
@@ -312,22 +335,9 @@ fn without_tokens_it_will_not_listen_beyond_loopback() -> TestResult {
 #[tokio::test]
 async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResult {
     let dir = std::env::temp_dir().join(format!("stereonav-certs-{}", std::process::id()));
-    let make = |out: &std::path::Path| -> Result<(), TestError> {
-        let out = Command::new(binary("stereonav")?)
-            .args(["certs", "--out-dir"])
-            .arg(out)
-            .args(["--robots", "scout-1"])
-            .output()?;
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        Ok(())
-    };
-    make(&dir)?;
+    make_certs(&dir)?;
     let foreign = dir.join("foreign");
-    make(&foreign)?;
+    make_certs(&foreign)?;
     for f in [
         "ca.pem",
         "ca.key",
@@ -350,9 +360,6 @@ async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResul
         "--tls-key",
         &path("server.key"),
     ])?;
-    let scene = stereonav_sim::scenes::room();
-    let camera = scene.camera_model()?;
-    let r = stereonav_sim::render(&scene)?;
     let transport = |ca: &std::path::Path| -> Result<GrpcTransport, TestError> {
         Ok(GrpcTransport {
             url: format!("https://127.0.0.1:{}", svc.grpc),
@@ -363,21 +370,8 @@ async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResul
     };
     // The handshake with the generated CA, and a frame answered over it.
     let mut link = transport(&dir.join("ca.pem"))?.open().await?;
-    link.frames
-        .send(FrameRequest {
-            robot_id: "scout-1".into(),
-            sequence: 1,
-            capture_time_ns: 1,
-            camera: Some(camera.clone()),
-            images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
-            goal: None,
-            odom: None,
-            forget_blind_zone: false,
-        })
-        .await?;
-    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
-        .await?
-        .ok_or("no result over TLS")?;
+    link.frames.send(room_request("scout-1", 1)?).await?;
+    let answer = first_answer(&mut link).await?.ok_or("no result over TLS")?;
     assert_eq!(answer?.sequence, 1);
     // A client that trusts another CA refuses the service's certificate.
     match transport(&foreign.join("ca.pem"))?.open().await {
@@ -427,16 +421,7 @@ async fn https_status(port: u16, path: &str, ca_pem: &[u8]) -> Result<u16, TestE
 #[tokio::test]
 async fn a_robot_certificate_authenticates_as_its_robot() -> TestResult {
     let dir = std::env::temp_dir().join(format!("stereonav-mtls-{}", std::process::id()));
-    let out = Command::new(binary("stereonav")?)
-        .args(["certs", "--out-dir"])
-        .arg(&dir)
-        .args(["--robots", "scout-1"])
-        .output()?;
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    make_certs(&dir)?;
     let path = |f: &str| dir.join(f).to_string_lossy().into_owned();
     // No tokens: the client CA alone is the authentication.
     let svc = serve(&[
@@ -448,19 +433,6 @@ async fn a_robot_certificate_authenticates_as_its_robot() -> TestResult {
         "--client-ca",
         &path("ca.pem"),
     ])?;
-    let scene = stereonav_sim::scenes::room();
-    let camera = scene.camera_model()?;
-    let r = stereonav_sim::render(&scene)?;
-    let request = |robot: &str| FrameRequest {
-        robot_id: robot.into(),
-        sequence: 1,
-        capture_time_ns: 1,
-        camera: Some(camera.clone()),
-        images: stereonav_proto::EncodedPair::mono8(&r.left, &r.right),
-        goal: None,
-        odom: None,
-        forget_blind_zone: false,
-    };
     let transport = |with_certificate: bool| -> Result<GrpcTransport, TestError> {
         Ok(GrpcTransport {
             url: format!("https://127.0.0.1:{}", svc.grpc),
@@ -477,15 +449,15 @@ async fn a_robot_certificate_authenticates_as_its_robot() -> TestResult {
         })
     };
     let mut link = transport(true)?.open().await?;
-    link.frames.send(request("scout-1")).await?;
-    let answer = tokio::time::timeout(Duration::from_secs(30), link.results.recv())
+    link.frames.send(room_request("scout-1", 1)?).await?;
+    let answer = first_answer(&mut link)
         .await?
         .ok_or("no result for the certificate's robot")?;
     assert_eq!(answer?.robot_id, "scout-1");
     // Another robot's id under scout-1's certificate: the stream ends.
     let mut link = transport(true)?.open().await?;
-    link.frames.send(request("scout-2")).await?;
-    let end = tokio::time::timeout(Duration::from_secs(30), link.results.recv()).await?;
+    link.frames.send(room_request("scout-2", 1)?).await?;
+    let end = first_answer(&mut link).await?;
     assert!(end.is_none(), "a frame of scout-2 was answered: {end:?}");
     // Neither a certificate nor a token: refused.
     match transport(false)?.open().await {
