@@ -2,12 +2,10 @@
 //! over gRPC and REST, the probes left open, the agent's token, and the secure default
 //! (no authentication: loopback only unless `--allow-unauthenticated`).
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use stereonav_agent::transport::{GrpcTransport, Transport};
-use stereonav_e2e::{Service, TestError, TestResult, binary, serve};
+use stereonav_e2e::{Service, TestError, TestResult, binary, http, serve};
 use stereonav_proto::pb::perception_client::PerceptionClient;
 use stereonav_proto::{FrameRequest, pb};
 use stereonav_server::auth::token_digest;
@@ -48,30 +46,6 @@ fn start() -> Result<Service, TestError> {
         std::thread::sleep(Duration::from_millis(100));
     }
     Ok(svc)
-}
-
-/// An HTTP/1.1 request with an optional bearer token: (status, body).
-fn http(
-    port: u16,
-    method: &str,
-    path: &str,
-    token: Option<&str>,
-) -> Result<(u16, String), TestError> {
-    let mut s = TcpStream::connect(("127.0.0.1", port))?;
-    s.set_read_timeout(Some(Duration::from_secs(10)))?;
-    let auth = token.map_or(String::new(), |t| format!("Authorization: Bearer {t}\r\n"));
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Content-Length: 0\r\nConnection: close\r\n\r\n"
-    )?;
-    let mut text = String::new();
-    s.read_to_string(&mut text)?;
-    let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
-    let body = text
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_owned())
-        .unwrap_or_default();
-    Ok((status, body))
 }
 
 fn frame(robot: &str, seq: u64) -> Result<pb::StereoFrame, TestError> {

@@ -1,8 +1,6 @@
 //! `stereonav serve` as a real process on 127.0.0.1: gRPC streams and unary calls, REST,
 //! bad input, graceful shutdown.
 
-use std::io::{Read, Write};
-use std::net::TcpStream;
 use std::process::Command;
 use std::time::{Duration, Instant};
 use stereonav_e2e::{Service, TestError, TestResult, binary, free_port, serve};
@@ -29,20 +27,7 @@ fn start_with(extra: &[&str]) -> Result<Service, TestError> {
 
 /// A minimal HTTP/1.1 request: (status, body).
 fn http_request(port: u16, method: &str, path: &str) -> Result<(u16, String), TestError> {
-    let mut s = TcpStream::connect(("127.0.0.1", port))?;
-    s.set_read_timeout(Some(Duration::from_secs(10)))?;
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
-    )?;
-    let mut text = String::new();
-    s.read_to_string(&mut text)?;
-    let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
-    let body = text
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_owned())
-        .unwrap_or_default();
-    Ok((status, body))
+    stereonav_e2e::http(port, method, path, None)
 }
 
 fn room() -> Result<
