@@ -16,9 +16,13 @@ const ADMIN: &str = "admin-secret";
 
 /// TOKENS.toml with one robot (`scout-1`), one operator and one admin.
 fn tokens_file() -> Result<std::path::PathBuf, TestError> {
+    // One file per call: the tests run at once, and a file rewritten while another test's
+    // service reads it could be read half-written.
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let dir = std::env::temp_dir().join(format!("stereonav-security-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let path = dir.join("tokens.toml");
+    let path = dir.join(format!("tokens-{n}.toml"));
     std::fs::write(
         &path,
         format!(

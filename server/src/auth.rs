@@ -270,10 +270,11 @@ mod tests {
 
     type TestResult = Result<(), Box<dyn std::error::Error>>;
 
-    fn auth() -> Result<Auth, Box<dyn std::error::Error>> {
+    /// The test tokens, in a file of the test's own (`name`): the tests run at once.
+    fn auth(name: &str) -> Result<Auth, Box<dyn std::error::Error>> {
         let dir = std::env::temp_dir().join(format!("stereonav-auth-{}", std::process::id()));
         std::fs::create_dir_all(&dir)?;
-        let path = dir.join("tokens.toml");
+        let path = dir.join(format!("{name}.toml"));
         std::fs::write(
             &path,
             format!(
@@ -290,7 +291,7 @@ mod tests {
 
     #[test]
     fn roles_allow_what_the_contract_says() -> TestResult {
-        let a = auth()?;
+        let a = auth("roles")?;
         let robot = Some("Bearer robot-secret");
         let ops = Some("Bearer ops-secret");
         let admin = Some("Bearer admin-secret");
@@ -320,7 +321,7 @@ mod tests {
 
     #[test]
     fn missing_or_unknown_tokens_are_unauthenticated() -> TestResult {
-        let a = auth()?;
+        let a = auth("missing")?;
         for header in [
             None,
             Some("Bearer nope"),
