@@ -5,8 +5,7 @@
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use stereonav_agent::transport::{GrpcTransport, Transport};
-use stereonav_e2e::{Service, TestError, TestResult, binary, http, serve};
-use stereonav_proto::pb::perception_client::PerceptionClient;
+use stereonav_e2e::{Service, TestError, TestResult, binary, grpc_client as client, http, serve};
 use stereonav_proto::{FrameRequest, pb};
 use stereonav_server::auth::token_digest;
 
@@ -115,15 +114,6 @@ fn with_token<T>(message: T, token: Option<&str>) -> Result<tonic::Request<T>, T
             .insert("authorization", format!("Bearer {t}").parse()?);
     }
     Ok(request)
-}
-
-async fn client(port: u16) -> Result<PerceptionClient<tonic::transport::Channel>, TestError> {
-    Ok(
-        PerceptionClient::connect(format!("http://127.0.0.1:{port}"))
-            .await?
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20),
-    )
 }
 
 #[tokio::test]

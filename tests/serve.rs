@@ -3,7 +3,9 @@
 
 use std::process::Command;
 use std::time::{Duration, Instant};
-use stereonav_e2e::{Service, TestError, TestResult, binary, free_port, serve};
+use stereonav_e2e::{
+    Service, TestError, TestResult, binary, free_port, grpc_client as client, serve,
+};
 use stereonav_pipeline::image::{PngPixels, encode_png};
 use stereonav_proto::pb;
 use stereonav_proto::pb::perception_client::PerceptionClient;
@@ -58,15 +60,6 @@ fn frame(
         odom_pose: None,
         forget_blind_zone: false,
     }
-}
-
-async fn client(port: u16) -> Result<PerceptionClient<tonic::transport::Channel>, TestError> {
-    Ok(
-        PerceptionClient::connect(format!("http://127.0.0.1:{port}"))
-            .await?
-            .max_decoding_message_size(64 << 20)
-            .max_encoding_message_size(64 << 20),
-    )
 }
 
 /// `stereonav process` on the same pair, for comparison.

@@ -272,3 +272,20 @@ pub fn http(
         .unwrap_or_default();
     Ok((status, body))
 }
+
+/// A gRPC client of the service on 127.0.0.1:`port`, with message limits for full frames.
+pub async fn grpc_client(
+    port: u16,
+) -> Result<
+    stereonav_proto::pb::perception_client::PerceptionClient<tonic::transport::Channel>,
+    TestError,
+> {
+    Ok(
+        stereonav_proto::pb::perception_client::PerceptionClient::connect(format!(
+            "http://127.0.0.1:{port}"
+        ))
+        .await?
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20),
+    )
+}
