@@ -125,11 +125,18 @@ pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result
 
 impl PipelineConfig {
     /// The planner's configuration with the radii derived from `[robot]`: the robot's
-    /// radius plus its clearance, and plus the smaller clearance as the tight radius.
+    /// radius plus its clearance plus half a map cell, and plus the smaller clearance as the
+    /// tight radius.
+    ///
+    /// The half cell: the planner measures from occupied cell centres, but an obstacle's
+    /// surface may lie anywhere in its cell, up to half a cell nearer (issue 13: the true
+    /// clearance at box corners fell below `clearance_m`). The tight radius, only tried
+    /// where the full one finds no way, does without it so that a doorway 12 cm wider than
+    /// the robot stays passable.
     pub fn planner_config(&self) -> crate::plan::PlannerConfig {
         let half = self.robot.diameter_m / 2.0;
         crate::plan::PlannerConfig {
-            robot_radius_m: half + self.robot.clearance_m,
+            robot_radius_m: half + self.robot.clearance_m + self.map.resolution_m / 2.0,
             tight_radius_m: Some(half + self.robot.min_clearance_m.min(self.robot.clearance_m)),
             ..self.planner.clone()
         }
@@ -270,6 +277,45 @@ impl Pipeline {
     /// The re-calibration state.
     pub fn calibrator(&mut self) -> &mut GroundCalibrator {
         &mut self.ground
+    }
+
+    /// What a restart keeps: the re-calibration's state and the obstacle memory.
+    pub fn state(&self) -> crate::state::PipelineState {
+        crate::state::PipelineState {
+            calibration: self.ground.state(),
+            memory: self.local_map.as_ref().map(|m| m.snapshot()),
+        }
+    }
+
+    /// Takes up a state saved by [`Self::state`] (a pipeline for the same camera and
+    /// configuration); meant for a new pipeline. On an error the pipeline is left as new:
+    /// no estimate, an empty memory.
+    pub fn restore(
+        &mut self,
+        state: &crate::state::PipelineState,
+    ) -> Result<(), crate::state::StateError> {
+        use crate::state::StateError;
+        match (self.local_map.as_mut(), state.memory.as_ref()) {
+            (Some(m), Some(saved)) => m.restore(saved)?,
+            (None, None) => {}
+            (Some(_), None) => {
+                return Err(StateError::MemoryPresence {
+                    found: "no",
+                    expected: "keeps one",
+                });
+            }
+            (None, Some(_)) => {
+                return Err(StateError::MemoryPresence {
+                    found: "an",
+                    expected: "keeps none (local_map.enabled = false)",
+                });
+            }
+        }
+        if let Err(e) = self.ground.restore(&state.calibration) {
+            self.clear_obstacle_memory();
+            return Err(e);
+        }
+        Ok(())
     }
 
     /// Forgets the obstacle memory (e.g. when the robot's odometry was reset).

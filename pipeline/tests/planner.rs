@@ -135,6 +135,33 @@ fn collision_free(blocked: &[bool], w: usize, pts: &[[f64; 2]]) -> bool {
     })
 }
 
+/// The smallest distance from any point of the polyline (sampled each 1/100 cell) to the
+/// centre of an occupied cell, metres.
+fn nearest_occupied_centre(g: &OccupancyGrid, pts: &[[f64; 2]]) -> f64 {
+    let occupied: Vec<[f64; 2]> = (0..g.height)
+        .flat_map(|r| (0..g.width).map(move |c| (c, r)))
+        .filter(|&(c, r)| g.get(c, r) >= 50)
+        .map(|(c, r)| g.centre_of(c, r))
+        .collect();
+    let mut nearest = f64::INFINITY;
+    for p in pts.windows(2) {
+        let n = ((p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]) / RES * 100.0)
+            .ceil()
+            .max(1.0) as usize;
+        for k in 0..=n {
+            let t = k as f64 / n as f64;
+            let (x, y) = (
+                p[0][0] + t * (p[1][0] - p[0][0]),
+                p[0][1] + t * (p[1][1] - p[0][1]),
+            );
+            for o in &occupied {
+                nearest = nearest.min((o[0] - x).hypot(o[1] - y));
+            }
+        }
+    }
+    nearest
+}
+
 #[test]
 fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> TestResult {
     let mut rng = Rng(0x1234_5678_9abc_def1);
@@ -143,7 +170,7 @@ fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> Te
         ..Default::default()
     };
     let mut planner = Planner::new(config.clone())?;
-    let (mut found, mut none, mut worst) = (0, 0, 0.0f64);
+    let (mut found, mut none, mut worst, mut closest) = (0, 0, 0.0f64, f64::INFINITY);
     for _ in 0..60 {
         let (w, h) = (40u32, 40u32);
         let grid = random_map(&mut rng, w, h, 6)?;
@@ -173,6 +200,15 @@ fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> Te
                     "{:?}",
                     plan.waypoints_m
                 );
+                // Not only the cells: every point of the path keeps the radius (issue 13).
+                let nearest = nearest_occupied_centre(&grid, &plan.waypoints_m);
+                closest = closest.min(nearest);
+                assert!(
+                    nearest > config.robot_radius_m,
+                    "a path point {nearest} m from an obstacle centre, radius {} m: {:?}",
+                    config.robot_radius_m,
+                    plan.waypoints_m
+                );
                 let ratio = if best > 0.0 {
                     plan.length_m / (best * RES)
                 } else {
@@ -189,7 +225,9 @@ fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> Te
             }
         }
     }
-    println!("found {found}, no path {none}, worst length ratio {worst:.3}");
+    println!(
+        "found {found}, no path {none}, worst length ratio {worst:.3}, closest {closest:.3} m"
+    );
     assert!(
         found > 20 && none > 0,
         "the maps should give both answers: {found} found, {none} none"

@@ -128,6 +128,10 @@ enum Command {
         /// common name their robot id.
         #[arg(long, requires = "tls_cert")]
         client_ca: Option<PathBuf>,
+        /// Keep each robot's camera, calibration and obstacle memory in this folder across
+        /// restarts (one JSON file per robot).
+        #[arg(long)]
+        state_dir: Option<PathBuf>,
     },
     /// Make development certificates: a CA, a server certificate for the hosts, and one
     /// client certificate per robot (common name = robot id).
@@ -155,7 +159,7 @@ enum Command {
         #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
         goal: [f64; 2],
         /// The radius kept from obstacles, metres (default: as `process`, the robot's radius
-        /// plus its clearance from `[robot]`; 0.325 for the Nomad Scout).
+        /// plus its clearance and half a map cell; 0.35 m for the Nomad Scout).
         #[arg(long)]
         robot_radius: Option<f64>,
         /// Pipeline configuration, TOML (its `[robot]` and `[planner]`).
@@ -217,6 +221,7 @@ fn run(cli: Cli) -> Result<()> {
             tls_cert,
             tls_key,
             client_ca,
+            state_dir,
         } => {
             stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
@@ -230,6 +235,7 @@ fn run(cli: Cli) -> Result<()> {
                 tls_cert,
                 tls_key,
                 client_ca,
+                state_dir,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)
