@@ -218,6 +218,72 @@ async fn rest_reports_the_session_its_calibration_and_metrics() -> TestResult {
     Ok(())
 }
 
+/// SIGTERM, and the service's exit within 10 s.
+async fn stop(mut svc: Service) -> TestResult {
+    let pid = svc.pid().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()?
+            .success()
+    );
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while svc.try_wait()?.is_none() {
+        assert!(
+            Instant::now() < deadline,
+            "still running 10 s after SIGTERM"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    Ok(())
+}
+
+#[tokio::test]
+async fn a_restart_with_a_state_dir_keeps_the_robots_calibration() -> TestResult {
+    let dir = std::env::temp_dir().join(format!("stereonav-state-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let state_dir = dir.display().to_string();
+    let args = ["--no-zenoh", "--state-dir", state_dir.as_str()];
+    // The camera's nominal mount 4° off the scene's true 20°: the estimate replaces it.
+    let (mut cam, r) = room()?;
+    cam.mount = Some(stereonav_pipeline::camera::Mount::from_degrees(
+        24.0, 0.45, 0.0,
+    ));
+    let svc = start_with(&args)?;
+    let mut c = client(svc.grpc).await?;
+    three_frames(&mut c, &cam, &r).await?;
+    let calibration = |port| -> Result<serde_json::Value, TestError> {
+        let (status, body) = http_request(port, "GET", "/v1/robots/scout-1/calibration")?;
+        assert_eq!(status, 200, "{body}");
+        Ok(serde_json::from_str(&body)?)
+    };
+    let before = calibration(svc.http)?;
+    assert_eq!(before["source"], "estimated");
+    stop(svc).await?;
+    assert!(dir.join("robot-scout-1.json").exists());
+    // A corrupt file beside it is logged and ignored.
+    std::fs::write(dir.join("robot-broken.json"), b"\x00\x01 not json")?;
+    let svc = start_with(&args)?;
+    let after = calibration(svc.http)?;
+    assert_eq!(after["source"], "estimated", "{after}");
+    assert_eq!(after["current"], before["current"]);
+    assert_eq!(after["history"], before["history"]);
+    let pitch = after["current"]["pitch_deg"].as_f64().ok_or("no pitch")?;
+    assert!(
+        (pitch - 20.0).abs() < 0.5,
+        "pitch {pitch}°, not the true 20°"
+    );
+    let (_, robots) = http_request(svc.http, "GET", "/v1/robots")?;
+    assert!(!robots.contains("broken"), "{robots}");
+    // Its next frame goes on from the estimate: still estimated, not the nominal 24°.
+    let results = three_frames(&mut client(svc.grpc).await?, &cam, &r).await?;
+    assert!(results.iter().all(|f| f.error.is_none()));
+    assert_eq!(calibration(svc.http)?["source"], "estimated");
+    stop(svc).await?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(())
+}
+
 #[tokio::test]
 async fn grpc_calibration_calls_follow_the_session() -> TestResult {
     let svc = start()?;

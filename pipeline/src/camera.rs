@@ -66,7 +66,7 @@ impl Mount {
         }
     }
 
-    fn validate(&self) -> Result<(), CameraError> {
+    pub(crate) fn validate(&self) -> Result<(), CameraError> {
         check(
             "mount.pitch_deg",
             self.pitch_rad.to_degrees(),

@@ -17,6 +17,7 @@ pub mod ground;
 pub mod image;
 pub mod pipeline;
 pub mod segment;
+pub mod state;
 pub mod stereo;
 
 pub use pipeline::{FrameOutput, FrameReport, Pipeline, PipelineConfig, PipelineError};

@@ -233,6 +233,48 @@ impl LocalMap {
         self.obstacle_range_m
     }
 
+    /// The memory as a restart keeps it (see [`crate::state`]).
+    pub fn snapshot(&self) -> crate::state::MemoryState {
+        crate::state::MemoryState {
+            resolution_m: self.resolution_m,
+            side: self.side,
+            origin_m: self.origin,
+            evidence_runs: crate::state::MemoryState::encode(&self.evidence),
+            last_pose: self.last_pose,
+        }
+    }
+
+    /// Takes up a memory saved by [`Self::snapshot`] with the same cell size and side; on
+    /// an error nothing changes. Every cell counts as out of the current view until a frame
+    /// sees it again.
+    pub fn restore(
+        &mut self,
+        state: &crate::state::MemoryState,
+    ) -> Result<(), crate::state::StateError> {
+        use crate::state::StateError;
+        if state.resolution_m != self.resolution_m || state.side != self.side {
+            return Err(StateError::MemoryGeometry {
+                resolution_m: state.resolution_m,
+                side: state.side,
+                expected_resolution_m: self.resolution_m,
+                expected_side: self.side,
+            });
+        }
+        if !(state.origin_m[0].is_finite() && state.origin_m[1].is_finite()) {
+            return Err(StateError::NotFinite { what: "origin" });
+        }
+        if state.last_pose.is_some_and(|p| !p.is_finite()) {
+            return Err(StateError::NotFinite { what: "last pose" });
+        }
+        state.decode_into(&mut self.scratch, self.config.max_evidence)?;
+        std::mem::swap(&mut self.evidence, &mut self.scratch);
+        self.origin = state.origin_m;
+        self.last_pose = state.last_pose;
+        self.seen_in.fill(0);
+        self.frame = 0;
+        Ok(())
+    }
+
     /// Forgets everything.
     pub fn clear(&mut self) {
         self.evidence.fill(UNSEEN);

@@ -16,6 +16,7 @@ pub mod picture;
 pub mod rest;
 pub mod serve;
 pub mod sessions;
+pub mod state_dir;
 pub mod summary;
 pub mod tls;
 pub mod zenoh_transport;

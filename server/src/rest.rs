@@ -159,6 +159,7 @@ mod tests {
             session_idle: Duration::from_secs(60),
             max_image_pixels: 1 << 22,
             pipeline: PipelineConfig::default(),
+            state_dir: None,
         })
         .0
     }

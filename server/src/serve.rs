@@ -50,6 +50,9 @@ pub struct ServeConfig {
     /// mTLS: robots may authenticate with a client certificate signed by this CA (PEM),
     /// its common name the robot id.
     pub client_ca: Option<std::path::PathBuf>,
+    /// Each robot's camera, calibration and obstacle memory are kept here across restarts
+    /// (see [`crate::state_dir`]); `None`: nowhere.
+    pub state_dir: Option<std::path::PathBuf>,
     /// The access rule read from `tokens_file`.
     #[serde(skip)]
     pub auth: crate::auth::Auth,
@@ -73,6 +76,7 @@ impl Default for ServeConfig {
             tls_cert: None,
             tls_key: None,
             client_ca: None,
+            state_dir: None,
             auth: crate::auth::Auth::open(),
         }
     }
@@ -119,6 +123,10 @@ pub enum ServeError {
     TlsPair,
     #[error("TLS cannot be set up")]
     Tls(#[from] crate::tls::TlsError),
+    #[error("the state directory cannot be used")]
+    StateDir(#[from] crate::state_dir::StateDirError),
+    #[error("the pipeline workers cannot start")]
+    Workers(#[source] tokio::task::JoinError),
     #[error("Zenoh cannot start")]
     Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
 }
@@ -158,6 +166,7 @@ pub struct Overrides {
     pub tls_cert: Option<std::path::PathBuf>,
     pub tls_key: Option<std::path::PathBuf>,
     pub client_ca: Option<std::path::PathBuf>,
+    pub state_dir: Option<std::path::PathBuf>,
 }
 
 impl ServeConfig {
@@ -202,6 +211,7 @@ impl ServeConfig {
         c.tls_cert = flags.tls_cert.clone().or(c.tls_cert);
         c.tls_key = flags.tls_key.clone().or(c.tls_key);
         c.client_ca = flags.client_ca.clone().or(c.client_ca);
+        c.state_dir = flags.state_dir.clone().or(c.state_dir);
         if c.tls_cert.is_some() != c.tls_key.is_some()
             || (c.client_ca.is_some() && c.tls_cert.is_none())
         {
@@ -330,13 +340,23 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServeError> {
     config.workers = worker_count(config.workers);
-    let (engine, workers) = Engine::start(EngineConfig {
+    let state_dir = config
+        .state_dir
+        .as_deref()
+        .map(crate::state_dir::StateDir::open)
+        .transpose()?;
+    let engine_config = EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
         session_idle: std::time::Duration::from_secs_f64(config.session_idle_s),
         max_image_pixels: config.max_image_pixels,
         pipeline: config.pipeline.clone(),
-    });
+        state_dir,
+    };
+    // Reading the saved robot states is file work: off the async runtime.
+    let (engine, workers) = tokio::task::spawn_blocking(move || Engine::start(engine_config))
+        .await
+        .map_err(ServeError::Workers)?;
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter
@@ -439,13 +459,13 @@ pub async fn run(
     if tokio::time::timeout(SHUTDOWN_GRACE, finish).await.is_err() {
         tracing::warn!(grace = ?SHUTDOWN_GRACE, "streams still open after the grace period, exiting");
     }
-    drop(engine);
     // Workers exit once the engine's queue is closed and their frame is done; wait for
-    // them within what is left of the grace period.
+    // them within what is left of the grace period, then save every robot's state.
     let joined = tokio::task::spawn_blocking(move || {
         for w in workers {
             let _ = w.join();
         }
+        engine.save_all();
     });
     let _ = tokio::time::timeout(SHUTDOWN_GRACE, joined).await;
     Ok(())

@@ -11,9 +11,15 @@
 //! in work); with every session busier than that, the new robot is refused. Robots come and
 //! go on a shared server (renamed, replaced, restarted with a new id): without this, the
 //! table would fill up once and refuse every new robot until a restart.
+//!
+//! With a state directory ([`crate::state_dir`]) each session's camera, calibration and
+//! obstacle memory are saved by a thread of their own (at most every [`SAVE_INTERVAL`]
+//! while frames come, at once after a reset, and for every session at shutdown), and taken
+//! up again at start or when the robot's first frame comes with the camera it had.
 
+use crate::state_dir::{RobotState, StateDir};
 use std::collections::{HashMap, VecDeque};
-use std::sync::{Arc, Mutex, MutexGuard, mpsc};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
@@ -28,6 +34,10 @@ use crate::metrics::RobotSample;
 
 /// Calibration events kept per session.
 const HISTORY_LEN: usize = 50;
+/// A streaming robot's state is saved at most this often: a restart loses at most this
+/// much of its calibration and memory, and a fleet of robots at 10 Hz writes a few files
+/// a second rather than one per frame.
+pub const SAVE_INTERVAL: Duration = Duration::from_secs(2);
 /// Why a frame got no result.
 #[derive(Debug, thiserror::Error)]
 pub enum FrameError {
@@ -89,6 +99,8 @@ pub struct EngineConfig {
     /// Largest image accepted, pixels (width × height).
     pub max_image_pixels: u64,
     pub pipeline: PipelineConfig,
+    /// Where each robot's state is kept across restarts (`--state-dir`); `None`: nowhere.
+    pub state_dir: Option<StateDir>,
 }
 
 /// A calibration event of a session.
@@ -129,9 +141,13 @@ struct Waiting {
     last_frame: Option<Instant>,
 }
 
+#[derive(Default)]
 struct Work {
     camera: Option<CameraModel>,
     pipeline: Option<Pipeline>,
+    /// Whether the state directory was asked for this robot's saved state (once per
+    /// session, with its first camera).
+    restore_checked: bool,
 }
 
 #[derive(Default)]
@@ -147,6 +163,8 @@ struct Stats {
     estimated: bool,
     nominal: bool,
     history: VecDeque<CalibrationEvent>,
+    /// When the session was last handed to the saver.
+    save_requested: Option<Instant>,
 }
 
 struct Session {
@@ -169,6 +187,14 @@ struct Inner {
     /// Transports that died while the service ran.
     down: Mutex<Vec<&'static str>>,
     metrics: Metrics,
+    saver: Saver,
+}
+
+/// The sessions waiting to be saved, and whether the service stops.
+#[derive(Default)]
+struct Saver {
+    due: Mutex<(HashMap<String, Arc<Session>>, bool)>,
+    wake: Condvar,
 }
 
 /// The sessions and the worker pool. Cheap to clone.
@@ -204,9 +230,11 @@ impl Engine {
                 ready: Mutex::new(Some(tx)),
                 down: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
+                saver: Saver::default(),
             }),
         };
-        let handles = (0..workers)
+        engine.restore_saved_sessions();
+        let mut handles: Vec<_> = (0..workers)
             .map(|i| {
                 let (engine, rx) = (engine.clone(), rx.clone());
                 std::thread::Builder::new()
@@ -215,12 +243,205 @@ impl Engine {
                     .unwrap_or_else(|e| panic!("cannot start a worker thread: {e}"))
             })
             .collect();
+        if engine.inner.config.state_dir.is_some() {
+            let saver = engine.clone();
+            handles.push(
+                std::thread::Builder::new()
+                    .name("stereonav-state-saver".into())
+                    .spawn(move || saver.saver())
+                    .unwrap_or_else(|e| panic!("cannot start the state saver thread: {e}")),
+            );
+        }
         (engine, handles)
     }
 
-    /// Stops taking frames; workers finish what they have and exit.
+    /// Stops taking frames; workers finish what they have and exit, and so does the saver.
+    /// Call [`Self::save_all`] once the workers are done.
     pub fn shutdown(&self) {
         lock(&self.inner.ready).take();
+        lock(&self.inner.saver.due).1 = true;
+        self.inner.saver.wake.notify_all();
+    }
+
+    /// Saves every session's state now (at shutdown, after the workers finished); a no-op
+    /// without a state directory.
+    pub fn save_all(&self) {
+        let list: Vec<Arc<Session>> = lock(&self.inner.sessions).values().cloned().collect();
+        for s in list {
+            self.save(&s);
+        }
+    }
+
+    /// Whether a session that just processed a frame should be saved.
+    fn save_due(&self, session: &Session) -> bool {
+        self.inner.config.state_dir.is_some()
+            && lock(&session.stats)
+                .save_requested
+                .is_none_or(|t| t.elapsed() >= SAVE_INTERVAL)
+    }
+
+    /// Hands a session to the saver thread.
+    fn request_save(&self, session: &Arc<Session>) {
+        if self.inner.config.state_dir.is_none() {
+            return;
+        }
+        lock(&session.stats).save_requested = Some(Instant::now());
+        lock(&self.inner.saver.due)
+            .0
+            .insert(session.id.clone(), session.clone());
+        self.inner.saver.wake.notify_one();
+    }
+
+    /// The saver thread: writes the sessions handed to it until the service stops.
+    fn saver(&self) {
+        loop {
+            let batch = {
+                let mut due = lock(&self.inner.saver.due);
+                while due.0.is_empty() && !due.1 {
+                    due = self
+                        .inner
+                        .saver
+                        .wake
+                        .wait(due)
+                        .unwrap_or_else(|e| e.into_inner());
+                }
+                if due.1 {
+                    return;
+                }
+                std::mem::take(&mut due.0)
+            };
+            for s in batch.values() {
+                self.save(s);
+            }
+        }
+    }
+
+    /// Writes one session's state (a session without a pipeline yet has nothing to save).
+    fn save(&self, session: &Session) {
+        let Some(dir) = &self.inner.config.state_dir else {
+            return;
+        };
+        let (camera, pipeline) = {
+            let work = lock(&session.work);
+            let (Some(camera), Some(pipeline)) = (work.camera.as_ref(), work.pipeline.as_ref())
+            else {
+                return;
+            };
+            ((camera).into(), pipeline.state())
+        };
+        let state = {
+            let st = lock(&session.stats);
+            RobotState {
+                format: crate::state_dir::FORMAT.to_owned(),
+                version: crate::state_dir::VERSION,
+                robot_id: session.id.clone(),
+                saved_unix_ns: now_ns(),
+                camera,
+                estimated: st.estimated,
+                current: st.current.clone(),
+                history: st.history.iter().map(Into::into).collect(),
+                pipeline,
+            }
+        };
+        if let Err(e) = dir.save(&state) {
+            tracing::warn!(robot = %session.id, error = %crate::error_chain(&e), "robot state not saved");
+        }
+    }
+
+    /// A new session's saved state, taken up when it was saved for the camera the robot
+    /// now sends (another camera starts afresh).
+    fn restore_for_camera(&self, session: &Session, camera: &CameraModel) {
+        let Some(state) = self
+            .inner
+            .config
+            .state_dir
+            .as_ref()
+            .and_then(|d| d.load(&session.id))
+        else {
+            return;
+        };
+        match state.camera.to_camera() {
+            Ok(saved) if saved == *camera => {
+                self.take_up(session, camera, state);
+            }
+            _ => {
+                tracing::info!(robot = %session.id, "saved robot state not used: it was saved for another camera")
+            }
+        }
+    }
+
+    /// At start: a session for each robot saved in the state directory, newest first, up
+    /// to `max_sessions`.
+    fn restore_saved_sessions(&self) {
+        let Some(dir) = &self.inner.config.state_dir else {
+            return;
+        };
+        let saved = match dir.load_all() {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(error = %crate::error_chain(&e), "no robot state restored");
+                return;
+            }
+        };
+        let mut sessions = lock(&self.inner.sessions);
+        for state in saved {
+            if sessions.len() >= self.inner.config.max_sessions {
+                tracing::info!(robot = %state.robot_id, "robot state left in the state directory: the session table is full");
+                continue;
+            }
+            let session = Arc::new(Session {
+                id: state.robot_id.clone(),
+                waiting: Mutex::new(Waiting {
+                    // Evictable once idle as long as a session that streamed.
+                    last_frame: Some(Instant::now()),
+                    ..Default::default()
+                }),
+                work: Mutex::new(Work::default()),
+                stats: Mutex::new(Stats::default()),
+            });
+            let camera = match state.camera.to_camera() {
+                Ok(c) => c,
+                Err(e) => {
+                    tracing::warn!(robot = %state.robot_id, error = %crate::error_chain(&e), "robot state ignored: its camera is not valid");
+                    continue;
+                }
+            };
+            if self.take_up(&session, &camera, state) {
+                sessions.insert(session.id.clone(), session);
+            }
+        }
+    }
+
+    /// Builds the session's pipeline for `camera` from its saved state; whether it was
+    /// taken up (a state that does not fit the pipeline is logged and left).
+    fn take_up(&self, session: &Session, camera: &CameraModel, state: RobotState) -> bool {
+        let mut pipeline = match Pipeline::new(camera, &self.inner.config.pipeline) {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::warn!(robot = %session.id, error = %crate::error_chain(&e), "robot state ignored: no pipeline for its camera");
+                return false;
+            }
+        };
+        if let Err(e) = pipeline.restore(&state.pipeline) {
+            tracing::warn!(robot = %session.id, error = %crate::error_chain(&e), "robot state ignored: it does not fit this service's pipeline");
+            return false;
+        }
+        {
+            let mut work = lock(&session.work);
+            work.camera = Some(camera.clone());
+            work.pipeline = Some(pipeline);
+            work.restore_checked = true;
+        }
+        let mut st = lock(&session.stats);
+        st.estimated = state.estimated;
+        st.nominal = camera.mount.is_some();
+        st.current = state.current;
+        st.history = state.history.into_iter().map(Into::into).collect();
+        while st.history.len() > HISTORY_LEN {
+            st.history.pop_front();
+        }
+        tracing::info!(robot = %session.id, estimated = st.estimated, "robot state restored");
+        true
     }
 
     pub fn metrics(&self) -> &Metrics {
@@ -295,10 +516,7 @@ impl Engine {
                 let s = Arc::new(Session {
                     id: frame.robot_id.clone(),
                     waiting: Mutex::new(Waiting::default()),
-                    work: Mutex::new(Work {
-                        camera: None,
-                        pipeline: None,
-                    }),
+                    work: Mutex::new(Work::default()),
                     stats: Mutex::new(Stats::default()),
                 });
                 sessions.insert(frame.robot_id.clone(), s.clone());
@@ -362,6 +580,9 @@ impl Engine {
                 let job = lock(&session.waiting).job.take();
                 let Some(job) = job else { break };
                 let result = self.run_contained(&session, &job.frame);
+                if result.is_ok() && self.save_due(&session) {
+                    self.request_save(&session);
+                }
                 if let Err(e) = &result {
                     self.inner.metrics.frame_failed();
                     lock(&session.stats).errors += 1;
@@ -434,6 +655,14 @@ impl Engine {
         let (goal, odom) = (frame.goal, frame.odom);
         let mut work = lock(&session.work);
         if let Some(cam) = frame.camera.as_ref()
+            && !work.restore_checked
+        {
+            work.restore_checked = true;
+            drop(work);
+            self.restore_for_camera(session, cam);
+            work = lock(&session.work);
+        }
+        if let Some(cam) = frame.camera.as_ref()
             && work.camera.as_ref() != Some(cam)
         {
             let pipeline =
@@ -441,7 +670,9 @@ impl Engine {
             work.pipeline = Some(pipeline);
             work.camera = Some(cam.clone());
         }
-        let Work { camera, pipeline } = &mut *work;
+        let Work {
+            camera, pipeline, ..
+        } = &mut *work;
         let (Some(camera), Some(pipeline)) = (camera.as_ref(), pipeline.as_mut()) else {
             return Err(FrameError::NoCamera);
         };
@@ -547,6 +778,7 @@ impl Engine {
                 },
             });
         }
+        self.request_save(&s);
         Some(info(&s))
     }
 }
@@ -617,15 +849,88 @@ mod tests {
 
     type TestResult = Result<(), Box<dyn std::error::Error>>;
 
-    fn engine(max_sessions: usize, session_idle: Duration) -> Engine {
-        Engine::start(EngineConfig {
+    fn config(max_sessions: usize, session_idle: Duration) -> EngineConfig {
+        EngineConfig {
             workers: 1,
             max_sessions,
             session_idle,
             max_image_pixels: 1 << 22,
             pipeline: PipelineConfig::default(),
+            state_dir: None,
+        }
+    }
+
+    fn engine(max_sessions: usize, session_idle: Duration) -> Engine {
+        Engine::start(config(max_sessions, session_idle)).0
+    }
+
+    fn engine_saving_in(dir: &std::path::Path) -> Result<Engine, Box<dyn std::error::Error>> {
+        Ok(Engine::start(EngineConfig {
+            state_dir: Some(StateDir::open(dir)?),
+            ..config(4, Duration::from_secs(3600))
         })
-        .0
+        .0)
+    }
+
+    fn saved_pipeline_state(
+        engine: &Engine,
+        robot: &str,
+    ) -> Option<stereonav_pipeline::state::PipelineState> {
+        let s = lock(&engine.inner.sessions).get(robot).cloned()?;
+        let work = lock(&s.work);
+        work.pipeline.as_ref().map(Pipeline::state)
+    }
+
+    #[test]
+    fn the_next_engine_takes_up_the_saved_state_and_skips_bad_files() -> TestResult {
+        let dir = std::env::temp_dir().join(format!("stereonav-state-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let first = engine_saving_in(&dir)?;
+        let mut frame = testing::frame("scout-1", 1)?;
+        frame.odom = Some(stereonav_pipeline::geometry::Pose2 {
+            x: 0.5,
+            y: -0.25,
+            theta: 0.3,
+        });
+        first.submit(frame).blocking_recv()??;
+        let saved = saved_pipeline_state(&first, "scout-1").ok_or("no pipeline")?;
+        let memory = saved.memory.as_ref().ok_or("no memory")?;
+        assert!(
+            memory.evidence_runs.iter().any(|&(v, _)| v > 0),
+            "the wall ahead should be in the memory"
+        );
+        first.shutdown();
+        first.save_all();
+        // Beside it: not JSON, another format, another robot's state under this name.
+        std::fs::write(dir.join("robot-junk.json"), "not json {")?;
+        std::fs::write(
+            dir.join("robot-other.json"),
+            r#"{"format": "something-else", "version": 1}"#,
+        )?;
+        let text = std::fs::read_to_string(dir.join("robot-scout-1.json"))?;
+        std::fs::write(dir.join("robot-scout-2.json"), &text)?;
+        std::fs::write(dir.join("notes.txt"), "not a state file")?;
+        let second = engine_saving_in(&dir)?;
+        assert_eq!(robots(&second), ["scout-1"]);
+        assert_eq!(saved_pipeline_state(&second, "scout-1"), Some(saved));
+        let (a, b) = (
+            first.session("scout-1").ok_or("gone")?,
+            second.session("scout-1").ok_or("not restored")?,
+        );
+        assert_eq!((a.source, a.current), (b.source, b.current));
+        assert_eq!(a.history.len(), b.history.len());
+        // The robot's next frame, with the same camera, goes on from the restored state.
+        second
+            .submit(testing::frame("scout-1", 2)?)
+            .blocking_recv()??;
+        let after = saved_pipeline_state(&second, "scout-1").ok_or("no pipeline")?;
+        assert!(
+            after
+                .memory
+                .is_some_and(|m| m.evidence_runs.iter().any(|&(v, _)| v > 0))
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
     }
 
     fn run(engine: &Engine, robot: &str) -> Result<FrameAnswer, Box<dyn std::error::Error>> {

@@ -686,6 +686,49 @@ impl GroundCalibrator {
         self.nominal
     }
 
+    /// The state a restart keeps (see [`crate::state`]).
+    pub fn state(&self) -> crate::state::CalibrationState {
+        crate::state::CalibrationState {
+            last_accepted: self.last_accepted.map(Into::into),
+            anchor: self.anchor.map(Into::into),
+            learned: self.learned.clone(),
+        }
+    }
+
+    /// Takes up a state saved by [`Self::state`] for the same camera; on an error nothing
+    /// changes. A run of disagreeing estimates starts afresh.
+    pub fn restore(
+        &mut self,
+        state: &crate::state::CalibrationState,
+    ) -> Result<(), crate::state::StateError> {
+        use crate::state::StateError;
+        if state.learned.len() != self.learned.len() {
+            return Err(StateError::ProfileRows {
+                rows: state.learned.len(),
+                expected: self.learned.len(),
+            });
+        }
+        let max = self.camera.width as f32;
+        if let Some((row, &value)) = state
+            .learned
+            .iter()
+            .enumerate()
+            .find(|&(_, &d)| !(d == -1.0 || (d.is_finite() && d >= 0.0 && d <= max)))
+        {
+            return Err(StateError::ProfileValue { row, value });
+        }
+        let last_accepted = state
+            .last_accepted
+            .map(|m| m.to_mount("last accepted"))
+            .transpose()?;
+        let anchor = state.anchor.map(|m| m.to_mount("anchor")).transpose()?;
+        self.last_accepted = last_accepted;
+        self.anchor = anchor;
+        self.disagreeing = None;
+        self.learned.copy_from_slice(&state.learned);
+        Ok(())
+    }
+
     /// Forgets the estimates and returns to the nominal mount.
     pub fn reset(&mut self) {
         self.last_accepted = None;
