@@ -88,6 +88,20 @@ pub enum ProtoError {
     Camera(#[from] stereonav_pipeline::camera::CameraError),
     #[error("image")]
     Image(#[from] stereonav_pipeline::image::ImageError),
+    #[error("not a protobuf StereoFrame")]
+    Decode(#[from] prost::DecodeError),
+}
+
+/// A `StereoFrame` message's bytes (as Zenoh carries them), checked as a gRPC frame is.
+pub fn decode_frame(bytes: &[u8]) -> Result<FrameRequest, ProtoError> {
+    use prost::Message as _;
+    FrameRequest::try_from(pb::StereoFrame::decode(bytes)?)
+}
+
+/// A frame as `StereoFrame` message bytes.
+pub fn encode_frame(frame: FrameRequest) -> Vec<u8> {
+    use prost::Message as _;
+    pb::StereoFrame::from(frame).encode_to_vec()
 }
 
 impl TryFrom<&pb::Camera> for CameraModel {

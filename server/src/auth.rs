@@ -163,7 +163,12 @@ impl Auth {
             path: path.to_owned(),
             source,
         })?;
-        let file: TokensFile = toml::from_str(&text).map_err(|source| TokensError::Parse {
+        Self::from_tokens_text(&text, path)
+    }
+
+    /// Parses the text of TOKENS.toml; `path` names it in errors.
+    pub fn from_tokens_text(text: &str, path: &Path) -> Result<Self, TokensError> {
+        let file: TokensFile = toml::from_str(text).map_err(|source| TokensError::Parse {
             path: path.to_owned(),
             source,
         })?;
