@@ -84,12 +84,12 @@ fn room_request(robot: &str, seq: u64) -> Result<FrameRequest, TestError> {
     })
 }
 
-/// `stereonav certs` into `dir` for robot scout-1.
+/// `stereonav certs` into `dir` for robots scout-1 and scout-2.
 fn make_certs(dir: &std::path::Path) -> Result<(), TestError> {
     let out = Command::new(binary("stereonav")?)
         .args(["certs", "--out-dir"])
         .arg(dir)
-        .args(["--robots", "scout-1"])
+        .args(["--robots", "scout-1,scout-2"])
         .output()?;
     assert!(
         out.status.success(),
@@ -358,8 +358,19 @@ async fn tls_with_generated_certificates_and_a_foreign_ca_refused() -> TestResul
     Ok(())
 }
 
-/// The status of an HTTPS GET that trusts `ca_pem` (rustls over TCP, HTTP/1.1 by hand).
+/// The status of an HTTPS GET that trusts `ca_pem`.
 async fn https_status(port: u16, path: &str, ca_pem: &[u8]) -> Result<u16, TestError> {
+    Ok(https_get(port, path, ca_pem, None).await?.0)
+}
+
+/// An HTTPS GET that trusts `ca_pem` (rustls over TCP, HTTP/1.1 by hand), with a bearer
+/// token if given: status and body.
+async fn https_get(
+    port: u16,
+    path: &str,
+    ca_pem: &[u8],
+    token: Option<&str>,
+) -> Result<(u16, String), TestError> {
     use rustls::pki_types::pem::PemObject as _;
     use tokio::io::{AsyncReadExt as _, AsyncWriteExt as _};
     let mut roots = rustls::RootCertStore::empty();
@@ -377,13 +388,19 @@ async fn https_status(port: u16, path: &str, ca_pem: &[u8]) -> Result<u16, TestE
     let name = rustls::pki_types::ServerName::try_from("127.0.0.1")?;
     let mut tls = connector.connect(name, tcp).await?;
     tls.write_all(
-        format!("GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").as_bytes(),
+        format!(
+            "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n{}\r\n",
+            token.map_or(String::new(), |t| format!("Authorization: Bearer {t}\r\n"))
+        )
+        .as_bytes(),
     )
     .await?;
     let mut text = Vec::new();
     let _ = tls.read_to_end(&mut text).await;
     let text = String::from_utf8_lossy(&text);
-    Ok(text.split_whitespace().nth(1).ok_or("no status")?.parse()?)
+    let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
+    let body = text.split_once("\r\n\r\n").map_or("", |(_, b)| b).to_owned();
+    Ok((status, body))
 }
 
 #[tokio::test]
@@ -432,5 +449,97 @@ async fn a_robot_certificate_authenticates_as_its_robot() -> TestResult {
         Err(e) => assert!(format!("{e:#}").contains("no credentials"), "{e:#}"),
         Ok(_) => return Err("a stream without credentials was opened".into()),
     }
+    Ok(())
+}
+
+/// A Zenoh client of `endpoint` over TLS, with robot `robot`'s certificate (or none).
+async fn zenoh_robot(
+    endpoint: &str,
+    dir: &std::path::Path,
+    robot: Option<&str>,
+) -> Result<zenoh::Session, stereonav_common::zenoh_link::ZenohLinkError> {
+    stereonav_common::zenoh_link::ZenohEndpoints {
+        tls: Some(stereonav_common::zenoh_link::ZenohTls {
+            root_ca: Some(dir.join("ca.pem")),
+            certificate: robot.map(|r| dir.join(format!("{r}.pem"))),
+            private_key: robot.map(|r| dir.join(format!("{r}.key"))),
+            mtls: robot.is_some(),
+        }),
+        ..stereonav_common::zenoh_link::ZenohEndpoints::client_of(endpoint)
+    }
+    .open()
+    .await
+}
+
+/// Zenoh over TLS with the access control `stereonav certs` writes: scout-1's certificate
+/// streams under its own keys and gets results; its frames put under scout-2's key are
+/// refused by the ACL (no session for scout-2 ever appears); no certificate, no link.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn zenoh_acl_confines_a_robot_certificate_to_its_own_keys() -> TestResult {
+    use prost::Message as _;
+    let dir = std::env::temp_dir().join(format!("stereonav-zacl-{}", std::process::id()));
+    make_certs(&dir)?;
+    let path = |f: &str| dir.join(f).to_string_lossy().into_owned();
+    let endpoint = format!("tls/localhost:{}", stereonav_e2e::free_port()?);
+    let tokens = tokens_file()?;
+    let svc = serve(&[
+        "--tokens",
+        tokens.to_str().ok_or("temp path is not UTF-8")?,
+        "--zenoh-endpoint",
+        &endpoint,
+        "--tls-cert",
+        &path("server.pem"),
+        "--tls-key",
+        &path("server.key"),
+        "--client-ca",
+        &path("ca.pem"),
+        "--zenoh-acl",
+        &path("zenoh-acl.json5"),
+    ])?;
+    let z = zenoh_robot(&endpoint, &dir, Some("scout-1")).await?;
+    let results = z
+        .declare_subscriber("stereonav/scout-1/results")
+        .await
+        .map_err(|e| format!("subscriber: {e}"))?;
+    let put = |key: &'static str, robot: &'static str, seq: u64| {
+        let z = z.clone();
+        async move {
+            let bytes = frame(robot, seq)?.encode_to_vec();
+            z.put(key, bytes)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await
+                .map_err(|e| TestError::from(format!("put on {key}: {e}")))
+        }
+    };
+    // Another robot's key first, then its own, until a result comes (declarations
+    // propagate asynchronously).
+    let mut answered = None;
+    for seq in 1..=10u64 {
+        put("stereonav/scout-2/frames", "scout-2", seq).await?;
+        put("stereonav/scout-1/frames", "scout-1", seq).await?;
+        if let Ok(Ok(sample)) =
+            tokio::time::timeout(Duration::from_secs(3), results.recv_async()).await
+        {
+            answered = Some(pb::FrameResult::decode(
+                sample.payload().to_bytes().as_ref(),
+            )?);
+            break;
+        }
+    }
+    let answered = answered.ok_or("no result for scout-1 over Zenoh TLS")?;
+    assert_eq!(answered.robot_id, "scout-1");
+    let ca = std::fs::read(dir.join("ca.pem"))?;
+    let (status, robots) = https_get(svc.http, "/v1/robots", &ca, Some(OPERATOR)).await?;
+    assert_eq!(status, 200);
+    assert!(robots.contains("\"scout-1\""), "{robots}");
+    assert!(
+        !robots.contains("scout-2"),
+        "a frame under scout-2's key got through: {robots}"
+    );
+    // Without a client certificate the mTLS handshake fails: no session opens.
+    assert!(
+        zenoh_robot(&endpoint, &dir, None).await.is_err(),
+        "a Zenoh client without a certificate connected"
+    );
     Ok(())
 }

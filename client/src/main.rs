@@ -84,7 +84,7 @@ struct Cli {
     #[arg(long)]
     token_file: Option<PathBuf>,
     /// TLS: the CA certificate (PEM) that signed the service's certificate; use it with an
-    /// https:// --server URL.
+    /// https:// --server URL or a tls/ --zenoh endpoint.
     #[arg(long)]
     ca: Option<PathBuf>,
     /// mTLS: the robot's client certificate (PEM, common name = its robot id).
@@ -184,7 +184,19 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
             },
         }),
         (None, Some(endpoint)) => Box::new(ZenohTransport {
-            endpoints: ZenohEndpoints::client_of(endpoint),
+            endpoints: ZenohEndpoints {
+                // A tls/ endpoint: the service's CA, and under mTLS the robot's certificate.
+                tls: cli
+                    .ca
+                    .as_ref()
+                    .map(|ca| stereonav_common::zenoh_link::ZenohTls {
+                        root_ca: Some(ca.clone()),
+                        certificate: cli.cert.clone(),
+                        private_key: cli.key.clone(),
+                        mtls: cli.cert.is_some(),
+                    }),
+                ..ZenohEndpoints::client_of(endpoint)
+            },
             key_prefix: cli.zenoh_prefix.clone(),
             robot_id: cli.robot_id.clone(),
         }),

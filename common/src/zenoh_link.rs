@@ -8,6 +8,8 @@
 //! - `<prefix>/<robot>/errors`: why a frame got no result (UTF-8 text);
 //! - `<prefix>/<robot>/calibration`: a queryable answering `CalibrationState`.
 
+use std::path::{Path, PathBuf};
+
 /// Why a Zenoh session cannot be configured or opened.
 #[derive(Debug, thiserror::Error)]
 pub enum ZenohLinkError {
@@ -31,6 +33,11 @@ pub struct ZenohEndpoints {
     pub listen: Vec<String>,
     pub connect: Vec<String>,
     pub multicast_scouting: bool,
+    /// Certificates for `tls/` endpoints.
+    pub tls: Option<ZenohTls>,
+    /// Zenoh's access control: the JSON5 object of its `access_control` setting (rules,
+    /// subjects such as certificate common names, policies); `None`: none.
+    pub access_control: Option<String>,
 }
 
 impl Default for ZenohEndpoints {
@@ -40,8 +47,27 @@ impl Default for ZenohEndpoints {
             listen: Vec::new(),
             connect: Vec::new(),
             multicast_scouting: false,
+            tls: None,
+            access_control: None,
         }
     }
+}
+
+/// The certificates of Zenoh's TLS links (`transport/link/tls/*`), PEM files.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohTls {
+    /// The CA that signed the other side's certificate (the server's for a connector, the
+    /// clients' with `mtls` for a listener).
+    pub root_ca: Option<PathBuf>,
+    /// This side's certificate and key, for listening (a service) and for connecting with
+    /// a client certificate (a robot under mTLS).
+    pub certificate: Option<PathBuf>,
+    pub private_key: Option<PathBuf>,
+    /// Mutual TLS (Zenoh's `enable_mtls`): a listener asks connectors for a certificate
+    /// the CA signed (its common name is then the subject access control matches), and a
+    /// connector presents `certificate` (it does not otherwise).
+    pub mtls: bool,
 }
 
 impl ZenohEndpoints {
@@ -93,6 +119,38 @@ impl ZenohEndpoints {
             json_list(&self.connect),
             format!("connect endpoints {:?}", self.connect),
         )?;
+        if let Some(tls) = &self.tls {
+            let path =
+                |p: &Path| serde_json::to_string(&p.display().to_string()).unwrap_or_default();
+            let mut keys = vec![("enable_mtls", tls.mtls.to_string())];
+            if let Some(ca) = &tls.root_ca {
+                keys.push(("root_ca_certificate", path(ca)));
+            }
+            if let (Some(cert), Some(key)) = (&tls.certificate, &tls.private_key) {
+                keys.extend([
+                    ("listen_certificate", path(cert)),
+                    ("listen_private_key", path(key)),
+                    ("connect_certificate", path(cert)),
+                    ("connect_private_key", path(key)),
+                ]);
+            }
+            for (key, value) in keys {
+                set(
+                    &mut c,
+                    &format!("transport/link/tls/{key}"),
+                    value,
+                    format!("TLS setting {key}"),
+                )?;
+            }
+        }
+        if let Some(acl) = &self.access_control {
+            set(
+                &mut c,
+                "access_control",
+                acl.clone(),
+                "access control".into(),
+            )?;
+        }
         Ok(c)
     }
 

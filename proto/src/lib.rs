@@ -274,7 +274,7 @@ pub fn decode_pose(
 /// A frame as the service takes it off the wire: every field decoded and checked except the
 /// images, which stay encoded until a worker thread decodes them ([`EncodedPair::decode`]):
 /// PNG decoding is CPU work that does not belong on the async runtime.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct FrameRequest {
     pub robot_id: String,
     pub sequence: u64,
@@ -291,7 +291,7 @@ pub struct FrameRequest {
 }
 
 /// The two images of a frame as they came (raw or PNG).
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct EncodedPair {
     left: Option<pb::Image>,
     right: Option<pb::Image>,

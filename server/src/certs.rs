@@ -1,6 +1,9 @@
 //! `stereonav certs`: a development certificate authority, a server certificate for the
 //! given host names, and one client certificate per robot (its common name the robot id),
 //! made with rcgen, so that TLS can be tried in one command. Not for production keys.
+//!
+//! Beside them, `zenoh-acl.json5`: Zenoh access control ([`zenoh_acl`]) that confines each
+//! robot's certificate to its own keys, for `serve --zenoh-acl`.
 
 use rcgen::{
     BasicConstraints, CertificateParams, CertifiedIssuer, DnType, ExtendedKeyUsagePurpose, IsCa,
@@ -103,5 +106,106 @@ pub fn make(dir: &Path, robots: &[String], hosts: &[String]) -> Result<Written, 
             &mut files,
         )?;
     }
+    write(
+        dir,
+        "zenoh-acl.json5",
+        &zenoh_acl(robots, DEFAULT_KEY_PREFIX),
+        &mut files,
+    )?;
     Ok(Written { files })
+}
+
+/// The service's default Zenoh key prefix.
+const DEFAULT_KEY_PREFIX: &str = "stereonav";
+
+/// Every message kind Zenoh's access control filters.
+const ACL_MESSAGES: [&str; 9] = [
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+];
+
+/// Zenoh access control (its `access_control` object, as JSON, which is JSON5) for a
+/// service that robots reach with client certificates: by default everything is denied;
+/// what a robot sends (ingress: frames, subscriptions, queries) is allowed only under its
+/// own `<prefix>/<robot>/**`, its certificate's common name being the robot id; what the
+/// service sends a robot (egress) is allowed under `<prefix>/**`, which reaches the robot
+/// only where it could subscribe or query, so under its own keys.
+pub fn zenoh_acl(robots: &[String], prefix: &str) -> String {
+    let mut rules = vec![serde_json::json!({
+        "id": "service-to-robots",
+        "messages": ACL_MESSAGES,
+        "flows": ["egress"],
+        "permission": "allow",
+        "key_exprs": [format!("{prefix}/**")],
+    })];
+    let (mut subjects, mut policies) = (Vec::new(), Vec::new());
+    for robot in robots {
+        rules.push(serde_json::json!({
+            "id": format!("{robot}-own-keys"),
+            "messages": ACL_MESSAGES,
+            "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [format!("{prefix}/{robot}/**")],
+        }));
+        subjects.push(serde_json::json!({
+            "id": robot,
+            "cert_common_names": [robot],
+        }));
+        policies.push(serde_json::json!({
+            "id": robot,
+            "rules": [format!("{robot}-own-keys"), "service-to-robots"],
+            "subjects": [robot],
+        }));
+    }
+    let acl = serde_json::json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    });
+    serde_json::to_string_pretty(&acl).unwrap_or_default() + "\n"
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_deployed_acl_is_the_one_certs_writes() {
+        let robots = ["scout-1".to_owned(), "scout-2".to_owned()];
+        assert_eq!(
+            include_str!("../../deploy/zenoh/acl.json5"),
+            zenoh_acl(&robots, DEFAULT_KEY_PREFIX),
+            "deploy/zenoh/acl.json5 is stereonav certs' file for scout-1 and scout-2"
+        );
+    }
+
+    #[test]
+    fn each_robot_is_confined_to_its_own_keys() -> Result<(), Box<dyn std::error::Error>> {
+        let acl: serde_json::Value =
+            serde_json::from_str(&zenoh_acl(&["a".into(), "b".into()], "p"))?;
+        assert_eq!(acl["default_permission"], "deny");
+        let rule = |id: &str| {
+            acl["rules"]
+                .as_array()
+                .and_then(|r| r.iter().find(|r| r["id"] == id))
+                .cloned()
+        };
+        let own = rule("b-own-keys").ok_or("no rule for b")?;
+        assert_eq!(own["key_exprs"], serde_json::json!(["p/b/**"]));
+        assert_eq!(own["flows"], serde_json::json!(["ingress"]));
+        assert_eq!(
+            acl["subjects"][1],
+            serde_json::json!({"id": "b", "cert_common_names": ["b"]})
+        );
+        Ok(())
+    }
 }

@@ -132,11 +132,16 @@ enum Command {
         /// restarts (one JSON file per robot).
         #[arg(long)]
         state_dir: Option<PathBuf>,
+        /// Zenoh access control (JSON5, zenoh's `access_control` object): with tls/
+        /// endpoints and --client-ca, confines each robot's certificate to its own keys.
+        #[arg(long)]
+        zenoh_acl: Option<PathBuf>,
     },
     /// Make development certificates: a CA, a server certificate for the hosts, and one
     /// client certificate per robot (common name = robot id).
     Certs {
-        /// Folder for ca.pem/ca.key, server.pem/server.key, ROBOT.pem/ROBOT.key.
+        /// Folder for ca.pem/ca.key, server.pem/server.key, ROBOT.pem/ROBOT.key, and
+        /// zenoh-acl.json5 (Zenoh access control confining each robot to its keys).
         #[arg(long)]
         out_dir: PathBuf,
         /// Robot ids, comma-separated.
@@ -222,6 +227,7 @@ fn run(cli: Cli) -> Result<()> {
             tls_key,
             client_ca,
             state_dir,
+            zenoh_acl,
         } => {
             stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
@@ -236,6 +242,7 @@ fn run(cli: Cli) -> Result<()> {
                 tls_key,
                 client_ca,
                 state_dir,
+                zenoh_acl,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)

@@ -123,6 +123,12 @@ pub enum ServeError {
     TlsPair,
     #[error("TLS cannot be set up")]
     Tls(#[from] crate::tls::TlsError),
+    #[error("cannot read the Zenoh access control file {}", path.display())]
+    ReadAcl {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("the state directory cannot be used")]
     StateDir(#[from] crate::state_dir::StateDirError),
     #[error("the pipeline workers cannot start")]
@@ -167,6 +173,8 @@ pub struct Overrides {
     pub tls_key: Option<std::path::PathBuf>,
     pub client_ca: Option<std::path::PathBuf>,
     pub state_dir: Option<std::path::PathBuf>,
+    /// Zenoh's access control file (JSON5).
+    pub zenoh_acl: Option<std::path::PathBuf>,
 }
 
 impl ServeConfig {
@@ -212,6 +220,8 @@ impl ServeConfig {
         c.tls_key = flags.tls_key.clone().or(c.tls_key);
         c.client_ca = flags.client_ca.clone().or(c.client_ca);
         c.state_dir = flags.state_dir.clone().or(c.state_dir);
+        c.zenoh.access_control_file = flags.zenoh_acl.clone().or(c.zenoh.access_control_file);
+        c.zenoh_security()?;
         if c.tls_cert.is_some() != c.tls_key.is_some()
             || (c.client_ca.is_some() && c.tls_cert.is_none())
         {
@@ -238,6 +248,35 @@ impl ServeConfig {
 }
 
 impl ServeConfig {
+    /// Zenoh's TLS (from the service's certificate, and mTLS with `client_ca`) and its
+    /// access control file's text.
+    fn zenoh_security(&mut self) -> Result<(), ServeError> {
+        if let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) {
+            self.zenoh.tls = Some(stereonav_common::zenoh_link::ZenohTls {
+                root_ca: self.client_ca.clone(),
+                certificate: Some(cert.clone()),
+                private_key: Some(key.clone()),
+                mtls: self.client_ca.is_some(),
+            });
+        }
+        if let Some(path) = &self.zenoh.access_control_file {
+            let text = std::fs::read_to_string(path).map_err(|source| ServeError::ReadAcl {
+                path: path.clone(),
+                source,
+            })?;
+            self.zenoh.access_control = Some(text);
+        }
+        Ok(())
+    }
+
+    /// Whether Zenoh authenticates its peers: every listen endpoint is `tls/`, robots
+    /// present certificates the client CA signed, and access control confines them.
+    fn zenoh_authenticated(&self) -> bool {
+        self.zenoh.tls.as_ref().is_some_and(|t| t.mtls)
+            && self.zenoh.access_control.is_some()
+            && self.zenoh.listen.iter().all(|e| e.starts_with("tls/"))
+    }
+
     /// The TLS files, when TLS is on.
     pub fn tls(&self) -> Option<crate::tls::TlsFiles> {
         Some(crate::tls::TlsFiles {
@@ -250,8 +289,8 @@ impl ServeConfig {
     /// Secure by default: without authentication the service listens on loopback only.
     /// The built-in any-interface addresses move to loopback (and it is logged); another
     /// address that is not loopback, or one given as a flag or in the environment, is an
-    /// error unless `allow_unauthenticated`. Zenoh has no tokens (its frames are not
-    /// authenticated), so its listen endpoints are held to loopback in any case.
+    /// error unless `allow_unauthenticated`. Zenoh has no tokens: its listen endpoints are held
+    /// to loopback unless it authenticates (see [`Self::zenoh_authenticated`]).
     fn secure_listen(&mut self, flags: &Overrides) -> Result<(), ServeError> {
         if self.allow_unauthenticated {
             return Ok(());
@@ -274,11 +313,11 @@ impl ServeConfig {
                 "REST",
             )?;
         }
-        if self.zenoh.enabled {
+        if self.zenoh.enabled && !self.zenoh_authenticated() {
             for endpoint in &mut self.zenoh.listen {
                 if defaults.zenoh.listen.contains(endpoint) && flags.zenoh_endpoint.is_none() {
                     *endpoint = endpoint.replace("0.0.0.0", "127.0.0.1");
-                    tracing::warn!(%endpoint, "Zenoh frames are not authenticated: listening on loopback only (--allow-unauthenticated to listen wider)");
+                    tracing::warn!(%endpoint, "Zenoh frames are not authenticated: listening on loopback only (tls/ endpoints with --client-ca and --zenoh-acl, or --allow-unauthenticated, to listen wider)");
                 } else if !zenoh_endpoint_is_loopback(endpoint) {
                     return Err(ServeError::Unauthenticated {
                         what: "Zenoh",

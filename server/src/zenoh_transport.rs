@@ -28,6 +28,16 @@ pub struct ZenohConfig {
     pub connect: Vec<String>,
     pub multicast_scouting: bool,
     pub key_prefix: String,
+    /// Zenoh's access control, a JSON5 file of its `access_control` object (see
+    /// `deploy/zenoh/`, or the one `stereonav certs` writes for its robots).
+    pub access_control_file: Option<std::path::PathBuf>,
+    /// TLS of `tls/` endpoints: the service's `--tls-cert`/`--tls-key`, and with
+    /// `--client-ca` mTLS (a robot's certificate common name is its access-control subject).
+    #[serde(skip)]
+    pub tls: Option<stereonav_common::zenoh_link::ZenohTls>,
+    /// The text of `access_control_file`, read at load.
+    #[serde(skip)]
+    pub access_control: Option<String>,
 }
 
 impl Default for ZenohConfig {
@@ -39,6 +49,9 @@ impl Default for ZenohConfig {
             connect: Vec::new(),
             multicast_scouting: false,
             key_prefix: "stereonav".into(),
+            access_control_file: None,
+            tls: None,
+            access_control: None,
         }
     }
 }
@@ -52,6 +65,8 @@ impl ZenohConfig {
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             multicast_scouting: self.multicast_scouting,
+            tls: self.tls.clone(),
+            access_control: self.access_control.clone(),
         }
         .session_config()
     }

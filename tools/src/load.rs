@@ -1,13 +1,19 @@
 //! `stereonav-tools load` (also `stereonav load`): N simulated robots streaming frames at R Hz for T seconds to one
 //! service over gRPC. Prints capture-to-result latency (p50/p99), the latency added over
-//! running the pipeline in-process, frames dropped, and the service's CPU use when its pid
-//! is given.
+//! running the pipeline in-process, frames dropped, and the service's CPU use and resident
+//! memory (sampled every [`RSS_SAMPLE_INTERVAL`]) when its pid is given. The robots stream
+//! through the agent's own gRPC transport, so TLS (`--ca`) and a bearer token
+//! (`--token-file`) are measured as a robot pays for them.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use stereonav_agent::transport::{GrpcTransport, Transport};
 use stereonav_pipeline::{Pipeline, PipelineConfig};
-use stereonav_proto::pb;
-use stereonav_proto::pb::perception_client::PerceptionClient;
+use stereonav_proto::{EncodedPair, FrameRequest};
+
+/// How often the service's resident memory is sampled: a soak of minutes gets a
+/// series to tell a flat line from a slow leak.
+const RSS_SAMPLE_INTERVAL: Duration = Duration::from_secs(10);
 
 /// Options of `stereonav load`.
 #[derive(Debug, Clone)]
@@ -17,6 +23,20 @@ pub struct LoadOptions {
     pub rate_hz: f64,
     pub seconds: f64,
     pub server_pid: Option<u32>,
+    /// The CA (PEM) of an `https://` service.
+    pub ca_pem: Option<Vec<u8>>,
+    /// A bearer token every robot sends (the service must allow it for `load-<n>`: an
+    /// operator's or admin's token does not stream; a robot token names one robot, so
+    /// authenticated load runs with `--robots 1` and a token for `load-0`).
+    pub token: Option<String>,
+}
+
+/// Resident memory of a process, MiB, from /proc.
+fn rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 fn now_ns() -> i64 {
@@ -75,33 +95,42 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
         .build()?;
     let cpu0 = opts.server_pid.and_then(cpu_seconds);
     let wall0 = Instant::now();
+    let rss = std::sync::Arc::new(std::sync::Mutex::new(Vec::<f64>::new()));
     let (latencies, sent, received) = runtime.block_on(async {
+        if let Some(pid) = opts.server_pid {
+            let rss = rss.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(RSS_SAMPLE_INTERVAL);
+                loop {
+                    tick.tick().await;
+                    if let (Some(mib), Ok(mut series)) = (rss_mib(pid), rss.lock()) {
+                        series.push(mib);
+                    }
+                }
+            });
+        }
         let mut tasks = Vec::new();
         for robot in 0..opts.robots {
-            let server = opts.server.clone();
-            let template = pb::StereoFrame {
+            let transport = GrpcTransport {
+                url: opts.server.clone(),
+                token: opts.token.clone(),
+                ca_pem: opts.ca_pem.clone(),
+                identity_pem: None,
+            };
+            let template = FrameRequest {
                 robot_id: format!("load-{robot}"),
                 sequence: 0,
                 capture_time_ns: 0,
-                camera: Some(pb::Camera::from(&camera)),
-                left: Some(stereonav_proto::raw_mono8(&rendered.left)),
-                right: Some(stereonav_proto::raw_mono8(&rendered.right)),
+                camera: Some(camera.clone()),
+                images: EncodedPair::mono8(&rendered.left, &rendered.right),
                 goal: None,
-                odom_pose: None,
+                odom: None,
                 forget_blind_zone: false,
             };
             let (rate, seconds) = (opts.rate_hz, opts.seconds);
             tasks.push(tokio::spawn(async move {
-                let mut client = PerceptionClient::connect(server.clone())
-                    .await
-                    .with_context(|| format!("cannot connect to {server}"))?
-                    .max_decoding_message_size(64 << 20)
-                    .max_encoding_message_size(64 << 20);
-                let (tx, rx) = tokio::sync::mpsc::channel(2);
-                let mut results = client
-                    .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
-                    .await?
-                    .into_inner();
+                let link = transport.open().await?;
+                let (tx, mut results) = (link.frames, link.results);
                 let frames = (rate * seconds).round() as u64;
                 let sender = tokio::spawn(async move {
                     let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
@@ -117,8 +146,10 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
                     frames
                 });
                 let mut lat = Vec::new();
-                while let Some(r) = results.message().await? {
-                    lat.push((now_ns() - r.capture_time_ns) as f64 / 1e6);
+                while let Some(r) = results.recv().await {
+                    if let Ok(answer) = r {
+                        lat.push((now_ns() - answer.capture_time_ns) as f64 / 1e6);
+                    }
                 }
                 let sent = sender.await.unwrap_or(0);
                 anyhow::Ok((lat, sent))
@@ -155,6 +186,15 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
         println!(
             "service CPU: {:.0} % of one core over {wall:.1} s",
             100.0 * (c1 - c0) / wall
+        );
+    }
+    let series = rss.lock().map(|s| s.clone()).unwrap_or_default();
+    if !series.is_empty() {
+        let list: Vec<String> = series.iter().map(|m| format!("{m:.1}")).collect();
+        println!(
+            "service RSS MiB every {} s: {}",
+            RSS_SAMPLE_INTERVAL.as_secs(),
+            list.join(" ")
         );
     }
     Ok(())

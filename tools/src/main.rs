@@ -63,9 +63,15 @@ enum Command {
         /// How long to stream, seconds.
         #[arg(long, default_value_t = 10.0)]
         seconds: f64,
-        /// The service's process id, to report its CPU use.
+        /// The service's process id, to report its CPU use and resident memory.
         #[arg(long)]
         server_pid: Option<u32>,
+        /// The CA (PEM) of an https:// service.
+        #[arg(long)]
+        ca: Option<std::path::PathBuf>,
+        /// A file holding the bearer token the robots send.
+        #[arg(long)]
+        token_file: Option<std::path::PathBuf>,
     },
 }
 
@@ -89,12 +95,24 @@ fn run(cli: Cli) -> Result<()> {
             rate,
             seconds,
             server_pid,
+            ca,
+            token_file,
         } => load::run(&load::LoadOptions {
             server,
             robots,
             rate_hz: rate,
             seconds,
             server_pid,
+            ca_pem: ca
+                .map(|p| std::fs::read(&p).with_context(|| format!("cannot read {}", p.display())))
+                .transpose()?,
+            token: token_file
+                .map(|p| {
+                    std::fs::read_to_string(&p)
+                        .map(|t| t.trim().to_owned())
+                        .with_context(|| format!("cannot read {}", p.display()))
+                })
+                .transpose()?,
         }),
     }
 }
