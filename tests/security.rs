@@ -399,7 +399,10 @@ async fn https_get(
     let _ = tls.read_to_end(&mut text).await;
     let text = String::from_utf8_lossy(&text);
     let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
-    let body = text.split_once("\r\n\r\n").map_or("", |(_, b)| b).to_owned();
+    let body = text
+        .split_once("\r\n\r\n")
+        .map_or("", |(_, b)| b)
+        .to_owned();
     Ok((status, body))
 }
 

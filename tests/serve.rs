@@ -284,6 +284,96 @@ async fn a_restart_with_a_state_dir_keeps_the_robots_calibration() -> TestResult
     Ok(())
 }
 
+/// Issue 16: a small unary call on loopback is not held back by the peer's delayed ACK (40 ms
+/// on Linux). Without `TCP_NODELAY` on accepted connections, an answer of more than about
+/// 250 bytes went out as two segments and `GetCalibration` took 44 ms instead of 0.2 ms.
+#[tokio::test]
+async fn a_small_unary_call_does_not_wait_for_a_delayed_ack() -> TestResult {
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    three_frames(&mut c, &cam, &r).await?;
+    let mut fastest = Duration::MAX;
+    for _ in 0..10 {
+        let asked = Instant::now();
+        let state = c
+            .get_calibration(pb::CalibrationRequest {
+                robot_id: "scout-1".into(),
+            })
+            .await?
+            .into_inner();
+        fastest = fastest.min(asked.elapsed());
+        // Three history events and the current report: far more than 250 bytes.
+        assert_eq!(state.history.len(), 3);
+    }
+    // The fastest of ten: a busy machine may slow some calls, never all by 30 ms.
+    assert!(
+        fastest < Duration::from_millis(30),
+        "the fastest of 10 calls took {fastest:?}"
+    );
+    Ok(())
+}
+
+/// Resident memory of a process, KiB.
+fn rss_kib(pid: u32) -> Result<u64, TestError> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status"))?;
+    let line = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .ok_or("no VmRSS")?;
+    Ok(line.split_whitespace().nth(1).ok_or("no value")?.parse()?)
+}
+
+/// Issue 15: a client that streams frames but never reads its results does not grow the
+/// service's memory. The stream's channels are bounded: the frames it sends faster than the
+/// pipeline runs are dropped (latest wins) and answered with short rejections, and once
+/// HTTP/2's window of unread answers is full the service stops reading that stream's frames
+/// and flow control holds the client's sends.
+#[tokio::test]
+async fn a_client_that_never_reads_its_results_does_not_grow_the_service() -> TestResult {
+    /// More frames than any buffer could hold: 200 room frames are 120 MB.
+    const FRAMES: u64 = 200;
+    let svc = start()?;
+    let (cam, r) = room()?;
+    let mut c = client(svc.grpc).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    // Held, never read.
+    let _results = c
+        .stream(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    let mut sent = 0;
+    let mut warm = None;
+    for seq in 1..=FRAMES {
+        let send = tx.send(frame("deaf", seq, &cam, &r));
+        if tokio::time::timeout(Duration::from_secs(3), send)
+            .await
+            .is_err()
+        {
+            break;
+        }
+        sent = seq;
+        if seq == 3 {
+            warm = Some(rss_kib(svc.pid())?);
+        }
+    }
+    let warm = warm.ok_or("not even 3 frames were taken")?;
+    let grown_mib = (rss_kib(svc.pid())?.saturating_sub(warm)) as f64 / 1024.0;
+    println!("{sent} frames taken, the service grew by {grown_mib:.1} MiB");
+    assert!(
+        grown_mib < 40.0,
+        "the service grew by {grown_mib:.1} MiB over {sent} frames"
+    );
+    // The service still serves others.
+    assert_eq!(
+        three_frames(&mut client(svc.grpc).await?, &cam, &r)
+            .await?
+            .len(),
+        3
+    );
+    Ok(())
+}
+
 #[tokio::test]
 async fn grpc_calibration_calls_follow_the_session() -> TestResult {
     let svc = start()?;

@@ -431,7 +431,7 @@ pub async fn run(
             .add_service(health_service)
             .add_service(perception)
             .serve_with_incoming_shutdown(
-                tokio_stream::wrappers::TcpListenerStream::new(grpc),
+                no_delay(tokio_stream::wrappers::TcpListenerStream::new(grpc)),
                 async move {
                     let _ = grpc_stop.wait_for(|s| *s).await;
                 },
@@ -459,9 +459,12 @@ pub async fn run(
             engine.clone(),
             "REST",
             stop_rx.clone(),
-            axum::serve(http, router)
-                .with_graceful_shutdown(http_shutdown)
-                .into_future(),
+            axum::serve(
+                axum::serve::ListenerExt::tap_io(http, |tcp| set_no_delay(tcp)),
+                router,
+            )
+            .with_graceful_shutdown(http_shutdown)
+            .into_future(),
         )),
     };
     let zenoh_task = zenoh.map(|z| {
@@ -508,6 +511,24 @@ pub async fn run(
     });
     let _ = tokio::time::timeout(SHUTDOWN_GRACE, joined).await;
     Ok(())
+}
+
+/// The accepted gRPC connections with `TCP_NODELAY` (see [`set_no_delay`]). tonic's own
+/// `tcp_nodelay` applies only to listeners it binds itself, not to an incoming stream.
+fn no_delay(
+    incoming: tokio_stream::wrappers::TcpListenerStream,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt as _;
+    incoming.map(|accepted| accepted.inspect(|tcp| set_no_delay(tcp)))
+}
+
+/// Sets `TCP_NODELAY` on an accepted connection: without it an answer written as two
+/// segments (HTTP/2 data, then trailers) waits for the peer's delayed ACK, 40 ms on Linux,
+/// before its second part leaves (issue 16: a `GetCalibration` took 44 ms, not 0.2).
+pub fn set_no_delay(tcp: &tokio::net::TcpStream) {
+    if let Err(e) = tcp.set_nodelay(true) {
+        tracing::debug!(error = %e, "cannot set TCP_NODELAY on a connection");
+    }
 }
 
 /// Runs a transport; when it ends before the service stops (an error, or a server task

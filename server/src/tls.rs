@@ -159,6 +159,7 @@ impl TlsListener {
                         continue;
                     }
                 };
+                crate::serve::set_no_delay(&stream);
                 let (acceptor, handed_to) = (acceptor.clone(), tx.clone());
                 tokio::spawn(async move {
                     match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(stream)).await {

@@ -148,7 +148,8 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
                 let mut lat = Vec::new();
                 while let Some(r) = results.recv().await {
                     if let Ok(answer) = r {
-                        lat.push((now_ns() - answer.capture_time_ns) as f64 / 1e6);
+                        let total = (now_ns() - answer.capture_time_ns) as f64 / 1e6;
+                        lat.push((total, total - answer.report.timing_ms.total_ms));
                     }
                 }
                 let sent = sender.await.unwrap_or(0);
@@ -165,8 +166,9 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
         anyhow::Ok((all, sent, received))
     })?;
     let wall = wall0.elapsed().as_secs_f64();
-    let mut lat = latencies;
+    let (mut lat, mut outside): (Vec<f64>, Vec<f64>) = latencies.into_iter().unzip();
     lat.sort_by(f64::total_cmp);
+    outside.sort_by(f64::total_cmp);
     let (p50, p99) = (percentile(&lat, 0.5), percentile(&lat, 0.99));
     println!(
         "robots {} × {:.1} Hz × {:.0} s: sent {sent}, results {received}, dropped {} ({:.1} %)",
@@ -179,6 +181,11 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
     println!(
         "latency capture→result: p50 {p50:.1} ms, p99 {p99:.1} ms; in-process pipeline {inproc_ms:.1} ms; added p50 {:.1} ms",
         p50 - inproc_ms
+    );
+    println!(
+        "outside the pipeline (capture→result minus the service's own total, per frame): p50 {:.2} ms, p90 {:.2} ms",
+        percentile(&outside, 0.5),
+        percentile(&outside, 0.9)
     );
     if let (Some(pid), Some(c0)) = (opts.server_pid, cpu0)
         && let Some(c1) = cpu_seconds(pid)
