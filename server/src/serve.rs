@@ -519,7 +519,7 @@ fn no_delay(
     incoming: tokio_stream::wrappers::TcpListenerStream,
 ) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
     use tokio_stream::StreamExt as _;
-    incoming.map(|accepted| accepted.inspect(|tcp| set_no_delay(tcp)))
+    incoming.map(|accepted| accepted.inspect(set_no_delay))
 }
 
 /// Sets `TCP_NODELAY` on an accepted connection: without it an answer written as two
