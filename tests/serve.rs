@@ -218,8 +218,8 @@ async fn rest_reports_the_session_its_calibration_and_metrics() -> TestResult {
     Ok(())
 }
 
-/// SIGTERM, and the service's exit within 10 s.
-async fn stop(mut svc: Service) -> TestResult {
+/// Sends the service SIGTERM.
+fn sigterm(svc: &Service) -> TestResult {
     let pid = svc.pid().to_string();
     assert!(
         Command::new("kill")
@@ -227,15 +227,29 @@ async fn stop(mut svc: Service) -> TestResult {
             .status()?
             .success()
     );
+    Ok(())
+}
+
+/// Waits (10 s at most) for the service to exit, and checks it exited with success.
+async fn exits_cleanly(mut svc: Service) -> TestResult {
     let deadline = Instant::now() + Duration::from_secs(10);
-    while svc.try_wait()?.is_none() {
+    loop {
+        if let Some(code) = svc.try_wait()? {
+            assert!(code.success(), "{code:?}");
+            return Ok(());
+        }
         assert!(
             Instant::now() < deadline,
             "still running 10 s after SIGTERM"
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    Ok(())
+}
+
+/// SIGTERM, and the service's clean exit within 10 s.
+async fn stop(svc: Service) -> TestResult {
+    sigterm(&svc)?;
+    exits_cleanly(svc).await
 }
 
 #[tokio::test]
@@ -371,6 +385,71 @@ async fn a_client_that_never_reads_its_results_does_not_grow_the_service() -> Te
             .len(),
         3
     );
+    Ok(())
+}
+
+/// Issue 16: `stereonav load --json` prints one object with the contract's keys, and its
+/// robots send goal and odometry (the service plans for them).
+#[test]
+fn load_json_has_the_contract_keys() -> TestResult {
+    let svc = start()?;
+    let out = Command::new(binary("stereonav-tools")?)
+        .args([
+            "load",
+            "--server",
+            &svc.url(),
+            "--robots",
+            "2",
+            "--rate",
+            "2",
+        ])
+        .args([
+            "--seconds",
+            "3",
+            "--server-pid",
+            &svc.pid().to_string(),
+            "--json",
+        ])
+        .output()?;
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    for key in [
+        "robots",
+        "rate_hz",
+        "seconds",
+        "sent",
+        "answered",
+        "dropped",
+        "errors",
+        "latency_ms",
+        "per_robot",
+        "service_cpu_percent",
+        "inproc_total_ms",
+    ] {
+        assert!(v.get(key).is_some(), "no {key} in {v}");
+    }
+    for key in ["p50", "p90", "p99", "max"] {
+        assert!(v["latency_ms"][key].is_number(), "latency_ms.{key} in {v}");
+    }
+    assert_eq!(v["robots"], 2);
+    assert_eq!(v["sent"], 12);
+    let per_robot = v["per_robot"].as_array().ok_or("per_robot")?;
+    assert_eq!(per_robot.len(), 2);
+    assert_eq!(per_robot[0]["robot_id"], "load-0");
+    assert!(v["answered"].as_u64().unwrap_or(0) > 0, "{v}");
+    // The robots sent goals with odometry: the service planned paths for them.
+    let (_, metrics) = http_request(svc.http, "GET", "/metrics")?;
+    let planned_s: f64 = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("stereonav_stage_latency_seconds_sum{stage=\"plan\"} "))
+        .ok_or("no plan stage in /metrics")?
+        .trim()
+        .parse()?;
+    assert!(planned_s > 0.0, "no time spent planning: {metrics}");
     Ok(())
 }
 
@@ -527,7 +606,7 @@ async fn a_zenoh_port_in_use_fails_the_start() -> TestResult {
 
 #[tokio::test]
 async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
-    let mut svc = start()?;
+    let svc = start()?;
     let (cam, r) = room()?;
     let mut c = client(svc.grpc).await?;
     let call = tokio::spawn(async move { c.process(frame("late", 1, &cam, &r)).await });
@@ -541,28 +620,10 @@ async fn sigterm_finishes_the_frame_in_flight_then_exits() -> TestResult {
         assert!(Instant::now() < deadline, "the frame never arrived");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    let pid = svc.pid().to_string();
-    assert!(
-        Command::new("kill")
-            .args(["-TERM", &pid])
-            .status()?
-            .success()
-    );
+    sigterm(&svc)?;
     let result = call.await??.into_inner();
     assert_eq!(result.sequence, 1, "the frame in flight is answered");
-    let deadline = Instant::now() + Duration::from_secs(10);
-    loop {
-        if let Some(code) = svc.try_wait()? {
-            assert!(code.success(), "{code:?}");
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "still running 10 s after SIGTERM"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    Ok(())
+    exits_cleanly(svc).await
 }
 
 #[tokio::test]

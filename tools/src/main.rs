@@ -72,6 +72,12 @@ enum Command {
         /// A file holding the bearer token the robots send.
         #[arg(long)]
         token_file: Option<std::path::PathBuf>,
+        /// Send PNG images instead of raw mono8.
+        #[arg(long)]
+        png: bool,
+        /// Print one JSON object instead of the table.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -97,7 +103,11 @@ fn run(cli: Cli) -> Result<()> {
             server_pid,
             ca,
             token_file,
+            png,
+            json,
         } => load::run(&load::LoadOptions {
+            png,
+            json,
             server,
             robots,
             rate_hz: rate,
