@@ -350,6 +350,9 @@ async fn a_client_that_never_reads_its_results_does_not_grow_the_service() -> Te
     let svc = start()?;
     let (cam, r) = room()?;
     let mut c = client(svc.grpc).await?;
+    // scout-1's session and pipeline exist (and were used) before the measurement starts.
+    three_frames(&mut c, &cam, &r).await?;
+    let warm = rss_kib(svc.pid())?;
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     // Held, never read.
     let _results = c
@@ -357,34 +360,29 @@ async fn a_client_that_never_reads_its_results_does_not_grow_the_service() -> Te
         .await?
         .into_inner();
     let mut sent = 0;
-    let mut warm = None;
-    for seq in 1..=FRAMES {
-        let send = tx.send(frame("deaf", seq, &cam, &r));
+    for seq in 4..4 + FRAMES {
+        let send = tx.send(frame("scout-1", seq, &cam, &r));
         if tokio::time::timeout(Duration::from_secs(3), send)
             .await
             .is_err()
         {
             break;
         }
-        sent = seq;
-        if seq == 3 {
-            warm = Some(rss_kib(svc.pid())?);
-        }
+        sent += 1;
     }
-    let warm = warm.ok_or("not even 3 frames were taken")?;
     let grown_mib = (rss_kib(svc.pid())?.saturating_sub(warm)) as f64 / 1024.0;
     println!("{sent} frames taken, the service grew by {grown_mib:.1} MiB");
     assert!(
         grown_mib < 40.0,
         "the service grew by {grown_mib:.1} MiB over {sent} frames"
     );
-    // The service still serves others.
-    assert_eq!(
-        three_frames(&mut client(svc.grpc).await?, &cam, &r)
-            .await?
-            .len(),
-        3
-    );
+    // The service still serves another robot.
+    let other = client(svc.grpc)
+        .await?
+        .process(frame("other", 1, &cam, &r))
+        .await?
+        .into_inner();
+    assert_eq!((other.robot_id.as_str(), other.sequence), ("other", 1));
     Ok(())
 }
 
