@@ -576,9 +576,8 @@ impl Engine {
         loop {
             let next = lock(rx).recv();
             let Ok(session) = next else { return };
-            loop {
-                let job = lock(&session.waiting).job.take();
-                let Some(job) = job else { break };
+            let job = lock(&session.waiting).job.take();
+            if let Some(job) = job {
                 let result = self.run_contained(&session, &job.frame);
                 if result.is_ok() && self.save_due(&session) {
                     self.request_save(&session);
@@ -590,7 +589,11 @@ impl Engine {
                 }
                 let _ = job.reply.send(result);
             }
-            // Unqueue, unless a frame arrived after the last take (then run it too).
+            // One frame per turn: a session whose next frame arrived meanwhile goes to the
+            // back of the queue, behind every robot that waited. (Running it again at once
+            // starved the others: a robot streaming faster than its pipeline runs always
+            // has a frame waiting, and at 4 robots × 10 Hz on 2 workers two robots got
+            // 105 answers in 20 s and two got 1.)
             let mut w = lock(&session.waiting);
             if w.job.is_some() {
                 drop(w);
@@ -966,6 +969,39 @@ mod tests {
         assert_eq!(run(&e, "b")?.robot_id, "b");
         let info = e.session(&robot).ok_or("the session is gone")?;
         assert_eq!(info.errors, 2);
+        Ok(())
+    }
+
+    /// Robots that always have a frame waiting take turns: one worker, two robots whose
+    /// frames come faster than they are processed, and each gets about half the answers.
+    #[test]
+    fn robots_that_always_have_a_frame_waiting_take_turns() -> TestResult {
+        let e = engine(4, Duration::from_secs(3600));
+        let mut pending = Vec::new();
+        let until = Instant::now() + Duration::from_secs(2);
+        let mut seq = 0;
+        while Instant::now() < until {
+            seq += 1;
+            for robot in ["a", "b"] {
+                pending.push((robot, e.submit(testing::frame(robot, seq)?)));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let mut answered = HashMap::new();
+        for (robot, rx) in pending {
+            if let Ok(Ok(_)) = rx.blocking_recv() {
+                *answered.entry(robot).or_insert(0u32) += 1;
+            }
+        }
+        let (a, b) = (
+            answered.get("a").copied().unwrap_or(0),
+            answered.get("b").copied().unwrap_or(0),
+        );
+        assert!(a + b >= 10, "too few answers to tell: {a} and {b}");
+        assert!(
+            a.min(b) * 3 >= a.max(b),
+            "one robot starves the other: {a} and {b} answers"
+        );
         Ok(())
     }
 
