@@ -125,18 +125,11 @@ pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result
 
 impl PipelineConfig {
     /// The planner's configuration with the radii derived from `[robot]`: the robot's
-    /// radius plus its clearance plus half a map cell, and plus the smaller clearance as the
-    /// tight radius.
-    ///
-    /// The half cell: the planner measures from occupied cell centres, but an obstacle's
-    /// surface may lie anywhere in its cell, up to half a cell nearer (issue 13: the true
-    /// clearance at box corners fell below `clearance_m`). The tight radius, only tried
-    /// where the full one finds no way, does without it so that a doorway 12 cm wider than
-    /// the robot stays passable.
+    /// radius plus its clearance, and plus the smaller clearance as the tight radius.
     pub fn planner_config(&self) -> crate::plan::PlannerConfig {
         let half = self.robot.diameter_m / 2.0;
         crate::plan::PlannerConfig {
-            robot_radius_m: half + self.robot.clearance_m + self.map.resolution_m / 2.0,
+            robot_radius_m: half + self.robot.clearance_m,
             tight_radius_m: Some(half + self.robot.min_clearance_m.min(self.robot.clearance_m)),
             ..self.planner.clone()
         }
