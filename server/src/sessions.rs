@@ -103,8 +103,9 @@ pub struct EngineConfig {
     pub state_dir: Option<StateDir>,
 }
 
-/// A calibration event of a session.
-#[derive(Debug, Clone)]
+/// A calibration event of a session (also as the state directory saves it).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CalibrationEvent {
     pub time_ns: i64,
     pub calibration: CalibrationReport,
@@ -339,7 +340,7 @@ impl Engine {
                 camera,
                 estimated: st.estimated,
                 current: st.current.clone(),
-                history: st.history.iter().map(Into::into).collect(),
+                history: st.history.iter().cloned().collect(),
                 pipeline,
             }
         };
@@ -436,7 +437,7 @@ impl Engine {
         st.estimated = state.estimated;
         st.nominal = camera.mount.is_some();
         st.current = state.current;
-        st.history = state.history.into_iter().map(Into::into).collect();
+        st.history = state.history.into();
         while st.history.len() > HISTORY_LEN {
             st.history.pop_front();
         }

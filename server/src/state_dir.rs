@@ -86,34 +86,8 @@ pub struct RobotState {
     pub estimated: bool,
     /// The last frame's calibration report.
     pub current: Option<CalibrationReport>,
-    pub history: Vec<SavedEvent>,
+    pub history: Vec<CalibrationEvent>,
     pub pipeline: PipelineState,
-}
-
-/// A calibration event as saved.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SavedEvent {
-    pub time_ns: i64,
-    pub calibration: CalibrationReport,
-}
-
-impl From<&CalibrationEvent> for SavedEvent {
-    fn from(e: &CalibrationEvent) -> Self {
-        Self {
-            time_ns: e.time_ns,
-            calibration: e.calibration.clone(),
-        }
-    }
-}
-
-impl From<SavedEvent> for CalibrationEvent {
-    fn from(e: SavedEvent) -> Self {
-        Self {
-            time_ns: e.time_ns,
-            calibration: e.calibration,
-        }
-    }
 }
 
 /// The state directory.
