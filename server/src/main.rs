@@ -91,6 +91,11 @@ enum Command {
         /// Pipeline configuration, TOML.
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Plan to this goal "X,Y" (metres, ground frame: x forward, y left) every frame,
+        /// the frame fused into the obstacle memory at the origin, as an agent's frames are:
+        /// the `plan` stage then times memory and planner.
+        #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
+        goal: Option<[f64; 2]>,
     },
     /// Serve the pipeline to robots: gRPC streams and REST health/calibration.
     Serve {
@@ -213,7 +218,12 @@ fn run(cli: Cli) -> Result<()> {
             repeat,
             config,
         } => disparity(&pair, &out, repeat, config.as_deref()),
-        Command::Bench { pair, n, config } => bench(&pair, n, config.as_deref()),
+        Command::Bench {
+            pair,
+            n,
+            config,
+            goal,
+        } => bench(&pair, n, config.as_deref(), goal),
         Command::Serve {
             config,
             grpc_addr,
@@ -451,15 +461,16 @@ fn disparity(pair: &PairArgs, out: &Path, repeat: u32, config: Option<&Path>) ->
     Ok(())
 }
 
-fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
+fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>) -> Result<()> {
     let config = load_config(config)?;
     let (camera, left, right) = load_pair(pair)?;
     let mut pipeline = Pipeline::new(&camera, &config)?;
+    let odom = goal.map(|_| stereonav_pipeline::geometry::Pose2::default());
     // One warm-up frame: first-touch page faults of the buffers and the thread pool.
-    pipeline.process(&left, &right)?;
+    pipeline.process_at(&left, &right, goal, odom)?;
     let mut runs: Vec<stereonav_pipeline::pipeline::StageTiming> = Vec::new();
     for _ in 0..n.max(1) {
-        runs.push(pipeline.process(&left, &right)?.timing);
+        runs.push(pipeline.process_at(&left, &right, goal, odom)?.timing);
     }
     outln!(
         "{}x{}, {} disparities, SGM paths {}, costs {}, {} runs ({} threads)",
@@ -483,7 +494,7 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         "median",
         "max"
     );
-    let stages: [(&str, StageField); 11] = [
+    let stages: [(&str, StageField); 13] = [
         ("stereo", |t| t.stereo_ms),
         ("  census", |t| t.census_ms),
         ("  cost", |t| t.cost_ms),
@@ -494,6 +505,8 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>) -> Result<()> {
         ("floor", |t| t.floor_ms),
         ("segment", |t| t.segment_ms),
         ("map", |t| t.map_ms),
+        ("plan (memory, planner)", |t| t.plan_ms),
+        ("checks", |t| t.checks_ms),
         ("total", |t| t.total_ms),
     ];
     for (name, f) in stages {

@@ -448,7 +448,7 @@ impl MapView<'_, '_> {
     /// The diffusion field's cells (ln u over the planner's window), else the map's.
     fn field_rgb(&self) -> Vec<u8> {
         let field = self.frame.planner.and_then(|p| p.last_field());
-        let (lo, hi) = field.map_or((0.0, 0.0), |(_, f)| {
+        let (lo, hi) = field.as_ref().map_or((0.0, 0.0), |(_, f)| {
             f.iter()
                 .filter(|v| v.is_finite())
                 .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
@@ -457,7 +457,9 @@ impl MapView<'_, '_> {
         });
         map_rgb(self.map, |c, r, v| {
             let base = self.cell(c, r, v);
-            let Some((win, f)) = field else { return base };
+            let Some((win, f)) = field.as_ref() else {
+                return base;
+            };
             if c < win.c0 || c >= win.c1 || r < win.r0 || r >= win.r1 || hi <= lo {
                 return base;
             }

@@ -8,20 +8,21 @@
 //!    window the diffusion runs on: the cells on some path at most `window_slack`·L long
 //!    (the paper's Fig. 8).
 //! 3. Eq. 9–10 on the window: `u' = (Σ_neighbours u + u)/(1 + M) − τ·g·u`, the goal held at
-//!    1, blocked cells at 0, K = `iteration_factor`·L iterations (the paper's 3×).
+//!    1, blocked cells and cells outside the window at 0, K = `iteration_factor`·L
+//!    iterations (the paper's 3×).
 //! 4. Steepest ascent of u from the start, then line-of-sight shortcuts against the inflated
 //!    obstacles give the waypoints.
 //!
-//! Numeric range: far from the goal u falls roughly like e^(−L/4) after 3·L iterations (and
-//! faster with decay), which underflows `f32` beyond a few hundred cells. The field is solved
-//! rescaled, `v = u·e^(β·D)` with D the wavefront distance to the goal, which is an exact
-//! change of variables: neighbours differ in D by at most one step, so the update only
-//! needs the three factors e^(−β), 1, e^(β); v stays near 1 where u would underflow. It is
-//! kept in `f64`, which leaves ample room for a mismatched β.
+//! The window holds exactly the cells on paths at most `window_slack`·L long (not their
+//! bounding box). The field is solved rescaled so that its range fits `f32`, as a separable
+//! 3×3 sum in loops the compiler vectorises (see [`field`]); where the ascent meets a cell
+//! whose value `f32` lost, it is solved again in `f64`.
 
 use crate::map::{OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
+
+mod field;
 
 /// Errors of the planner: invalid input only ("no path" is a normal answer).
 #[derive(Debug, thiserror::Error)]
@@ -168,14 +169,33 @@ pub struct Planner {
     from_goal: Vec<u32>,
     from_start: Vec<u32>,
     queue: VecDeque<u32>,
-    field: Vec<f64>,
-    next: Vec<f64>,
-    /// Wavefront distance to the goal over the padded window.
-    dist: Vec<i32>,
-    /// Cells the diffusion updates (reachable, not the goal).
+    /// The field in `f32`, and in `f64` where `f32`'s range did not hold.
+    field32: field::Field<f32>,
+    field64: field::Field<f64>,
+    /// Over the padded window: wavefront distance to the goal, and the cells the
+    /// diffusion updates (reachable, not the goal).
+    dist: Vec<u32>,
     active: Vec<bool>,
-    last_field: Vec<f64>,
-    last_window: Option<Window>,
+    /// The rescaling ψ per padded column and row (see [`field`]).
+    psi_col: Vec<f64>,
+    psi_row: Vec<f64>,
+    last: Option<LastField>,
+}
+
+/// Where the last request's field is.
+#[derive(Debug, Clone, Copy)]
+struct LastField {
+    window: Window,
+    goal: usize,
+    precision: Precision,
+    iterations: u32,
+}
+
+/// Which of the planner's fields holds the last solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Precision {
+    F32,
+    F64,
 }
 
 /// A rectangle of cells [c0, c1) × [r0, r1).
@@ -190,6 +210,10 @@ pub struct Window {
 impl Window {
     fn width(&self) -> usize {
         (self.c1 - self.c0) as usize
+    }
+
+    fn height(&self) -> usize {
+        (self.r1 - self.r0) as usize
     }
 }
 
@@ -256,9 +280,41 @@ impl Planner {
         &self.blocked
     }
 
-    /// The diffusion window and its field (rescaled back to ln u) of the last request.
-    pub fn last_field(&self) -> Option<(Window, &[f64])> {
-        self.last_window.map(|w| (w, &self.last_field[..]))
+    /// The diffusion window and its field, ln u per cell of the window row-major (−∞ where
+    /// u = 0), of the last request.
+    pub fn last_field(&self) -> Option<(Window, Vec<f64>)> {
+        let last = self.last?;
+        let (ww, wh) = (last.window.width(), last.window.height());
+        let field = (0..wh)
+            .flat_map(|y| (0..ww).map(move |x| (x, y)))
+            .map(|(x, y)| self.ln_u_local(&last, x, y))
+            .collect();
+        Some((last.window, field))
+    }
+
+    /// Whether cell (x, y) of the last window lost its value to the precision: the front
+    /// has reached it (it is within the iterations' distance of the goal) but it holds 0.
+    fn precision_lost(&self, last: &LastField, x: usize, y: usize) -> bool {
+        let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
+        let zero = match last.precision {
+            Precision::F32 => self.field32.v[k] <= 0.0,
+            Precision::F64 => self.field64.v[k] <= 0.0,
+        };
+        zero && self.active[k] && self.dist[k] <= last.iterations
+    }
+
+    /// ln u at cell (x, y) of the last window (−∞ where u = 0).
+    fn ln_u_local(&self, last: &LastField, x: usize, y: usize) -> f64 {
+        let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
+        let (v, psi_row) = match last.precision {
+            Precision::F32 => (self.field32.v[k].into(), &self.field32.psi_row),
+            Precision::F64 => (self.field64.v[k], &self.field64.psi_row),
+        };
+        if v > 0.0 && (self.active[k] || k == last.goal) {
+            v.ln() - self.psi_col[x + 1] - psi_row[y + 1]
+        } else {
+            f64::NEG_INFINITY
+        }
     }
 
     /// Plans from `start` to `goal` (ground frame, metres) on `grid`.
@@ -298,7 +354,7 @@ impl Planner {
             }
         }
         let t0 = std::time::Instant::now();
-        self.last_window = None;
+        self.last = None;
         let (w, h) = (grid.width as usize, grid.height as usize);
         self.obstacles(grid, self.config.robot_radius_m, start, horizon_m);
         let t1 = std::time::Instant::now();
@@ -397,11 +453,16 @@ impl Planner {
         if si != gi {
             let window = self.window(w, h, lee);
             let iterations = (self.config.iteration_factor * f64::from(lee)).ceil() as u32;
-            self.diffuse(window, w, gi, iterations);
+            self.diffuse(window, w, (si, gi), (Precision::F32, lee, iterations));
+            let (path, lost) = self.ascend(window, w, si, gi);
+            cells = path;
+            // The ascent met a cell whose value f32 could not hold: solve again in f64.
+            if lost {
+                self.diffuse(window, w, (si, gi), (Precision::F64, lee, iterations));
+                cells = self.ascend(window, w, si, gi).0;
+            }
             plan.iterations = iterations;
-            let t3 = std::time::Instant::now();
-            plan.timing_ms.diffusion_ms = ms(t2, t3);
-            cells = self.ascend(window, w, si, gi);
+            plan.timing_ms.diffusion_ms = ms(t2, std::time::Instant::now());
         }
         if let Some(from) = escaped_from {
             cells.insert(0, from);
@@ -587,9 +648,14 @@ impl Planner {
         }
     }
 
+    /// The longest path, cells, whose cells the window holds.
+    fn window_limit(&self, lee: u32) -> u64 {
+        (self.config.window_slack * f64::from(lee)).ceil() as u64 + 1
+    }
+
     /// The bounding box of the cells on paths at most `window_slack`·L long, one cell wider.
     fn window(&self, w: usize, h: usize, lee: u32) -> Window {
-        let limit = (self.config.window_slack * f64::from(lee)).ceil() as u64 + 1;
+        let limit = self.window_limit(lee);
         let (mut c0, mut r0, mut c1, mut r1) = (w, h, 0, 0);
         for (i, (&a, &b)) in self.from_goal.iter().zip(&self.from_start).enumerate() {
             if a != UNREACHED && b != UNREACHED && u64::from(a) + u64::from(b) <= limit {
@@ -605,117 +671,102 @@ impl Planner {
         }
     }
 
-    /// Runs eq. 9–10 on the window, rescaled (see the module doc). Leaves ln u in
-    /// `last_field` (−∞ where u = 0).
-    fn diffuse(&mut self, win: Window, w: usize, goal: usize, iterations: u32) {
-        use rayon::prelude::*;
-        let ww = win.width();
-        let wh = (win.r1 - win.r0) as usize;
-        // Padded by one cell on every side (zero field, never updated): the stencil needs
-        // no bounds checks.
-        let pw = ww + 2;
-        let n = pw * (wh + 2);
-        let c = &self.config;
-        // Decay rate of the transient front after K = F·L iterations, plus the steady decay.
-        let beta = 1.0 / (2.0 * STEP_VARIANCE * c.iteration_factor)
-            + (c.decay * 9.0 / STEP_VARIANCE).sqrt();
-        let (up, down) = (beta.exp() - 1.0, (-beta).exp() - 1.0);
-        let a = 1.0 / 9.0;
-        let b = c.decay;
-        // Wavefront distance to the goal; the field of unreachable cells stays 0.
+    /// Runs eq. 9–10 on the window (see [`field`]) in the given precision.
+    fn diffuse(
+        &mut self,
+        win: Window,
+        w: usize,
+        (start, goal): (usize, usize),
+        (precision, lee, iterations): (Precision, u32, u32),
+    ) {
+        let limit = self.window_limit(lee);
+        let (ww, wh) = (win.width(), win.height());
+        let (pw, ph) = (field::padded_width(ww), wh + 2);
+        let n = pw * ph;
         self.dist.clear();
-        self.dist.resize(n, i32::MAX / 2);
+        self.dist.resize(n, UNREACHED);
         self.active.clear();
         self.active.resize(n, false);
-        self.field.clear();
-        self.field.resize(n, 0.0);
-        self.next.clear();
-        self.next.resize(n, 0.0);
         for y in 0..wh {
+            let row = (win.r0 as usize + y) * w + win.c0 as usize;
             for x in 0..ww {
-                let d = self.from_goal[(win.r0 as usize + y) * w + win.c0 as usize + x];
+                let d = self.from_goal[row + x];
                 let k = (y + 1) * pw + x + 1;
-                if d != UNREACHED {
-                    self.dist[k] = d as i32;
+                let s = self.from_start[row + x];
+                // Only the cells on paths at most the window's length: every other cell
+                // is outside the window (the paper's Fig. 8), its bounding box only holds it.
+                if d != UNREACHED && s != UNREACHED && u64::from(d) + u64::from(s) <= limit {
+                    self.dist[k] = d;
                     self.active[k] = true;
                 }
             }
         }
         let goal_local = (goal / w - win.r0 as usize + 1) * pw + (goal % w - win.c0 as usize + 1);
         self.active[goal_local] = false;
-        self.field[goal_local] = 1.0;
-        self.next[goal_local] = 1.0;
-        let (dist, active) = (&self.dist, &self.active);
-        for _ in 0..iterations {
-            let field = &self.field;
-            self.next[pw..n - pw]
-                .par_chunks_mut(pw)
-                .enumerate()
-                .for_each(|(y, out)| {
-                    let y = y + 1;
-                    let rows =
-                        |v: usize| (&field[v * pw..(v + 1) * pw], &dist[v * pw..(v + 1) * pw]);
-                    let ((fu, du), (fm, dm), (fd, dd)) = (rows(y - 1), rows(y), rows(y + 1));
-                    let act = &active[y * pw..(y + 1) * pw];
-                    for x in 1..=ww {
-                        if !act[x] {
-                            out[x] = fm[x];
-                            continue;
-                        }
-                        let dk = dm[x];
-                        // u_j = v_j e^(−β D_j); in v_k's scale a neighbour weighs e^(β (D_k − D_j)),
-                        // one of e^(−β), 1, e^(β) since wavefront neighbours differ by ≤ 1.
-                        let wgt = |dj: i32| {
-                            1.0 + if dk > dj {
-                                up
-                            } else if dk < dj {
-                                down
-                            } else {
-                                0.0
-                            }
-                        };
-                        let sum = fm[x]
-                            + fm[x - 1] * wgt(dm[x - 1])
-                            + fm[x + 1] * wgt(dm[x + 1])
-                            + fu[x - 1] * wgt(du[x - 1])
-                            + fu[x] * wgt(du[x])
-                            + fu[x + 1] * wgt(du[x + 1])
-                            + fd[x - 1] * wgt(dd[x - 1])
-                            + fd[x] * wgt(dd[x])
-                            + fd[x + 1] * wgt(dd[x + 1]);
-                        out[x] = (a * sum - b * fm[x]).max(0.0);
-                    }
-                });
-            std::mem::swap(&mut self.field, &mut self.next);
+        self.rescaling(win, w, (start, goal), iterations);
+        let layout = field::Layout {
+            pw,
+            ph,
+            active: &self.active,
+            dist: &self.dist,
+            goal: goal_local,
+            psi_col: &self.psi_col,
+            psi_row: &self.psi_row,
+        };
+        let (a, b) = (1.0 / 9.0, self.config.decay);
+        match precision {
+            Precision::F32 => self.field32.solve(&layout, a, b, iterations),
+            Precision::F64 => self.field64.solve(&layout, a, b, iterations),
         }
-        // ln u over the window (unpadded), −∞ where u = 0.
-        self.last_field.clear();
-        for y in 0..wh {
-            for x in 0..ww {
-                let k = (y + 1) * pw + x + 1;
-                let v = self.field[k];
-                let reachable = self.active[k] || k == goal_local;
-                self.last_field.push(if v > 0.0 && reachable {
-                    v.ln() - beta * f64::from(self.dist[k])
-                } else {
-                    f64::NEG_INFINITY
-                });
-            }
-        }
-        self.last_window = Some(win);
+        self.last = Some(LastField {
+            window: win,
+            goal: goal_local,
+            precision,
+            iterations,
+        });
+    }
+
+    /// ψ of [`field`] per padded column and row of the window: α = 1/(2·var·K) for the
+    /// transient front after K iterations, β = √(9·τg/var) for the steady decay, along the
+    /// direction from the goal to the start.
+    fn rescaling(&mut self, win: Window, w: usize, (start, goal): (usize, usize), iterations: u32) {
+        let alpha = 1.0 / (2.0 * STEP_VARIANCE * f64::from(iterations.max(1)));
+        let beta = (self.config.decay * 9.0 / STEP_VARIANCE).sqrt();
+        let (gc, gr) = ((goal % w) as f64, (goal / w) as f64);
+        let (dc, dr) = ((start % w) as f64 - gc, (start / w) as f64 - gr);
+        let norm = dc.hypot(dr).max(1.0);
+        let psi = |offset: f64, along: f64| alpha * offset * offset + beta * along / norm * offset;
+        self.psi_col.clear();
+        self.psi_col.extend(
+            (0..field::padded_width(win.width()))
+                .map(|x| psi(f64::from(win.c0) + x as f64 - 1.0 - gc, dc)),
+        );
+        self.psi_row.clear();
+        self.psi_row.extend(
+            (0..win.height() + 2).map(|y| psi(f64::from(win.r0) + y as f64 - 1.0 - gr, dr)),
+        );
     }
 
     /// Steepest ascent of ln u from the start; falls back to descending the Lee wavefront
-    /// where the field is flat (never through a blocked cell either way).
-    fn ascend(&self, win: Window, w: usize, start: usize, goal: usize) -> Vec<(u32, u32)> {
-        let ww = win.width();
-        let wh = (win.r1 - win.r0) as usize;
-        let local = |i: usize| -> Option<usize> {
+    /// where the field is flat (never through a blocked cell either way). Also says
+    /// whether it met a cell whose value the precision lost.
+    fn ascend(&self, win: Window, w: usize, start: usize, goal: usize) -> (Vec<(u32, u32)>, bool) {
+        let (ww, wh) = (win.width(), win.height());
+        let lost = std::cell::Cell::new(false);
+        let ln_u = |i: usize| -> f64 {
             let (c, r) = (i % w, i / w);
             let (c0, r0) = (win.c0 as usize, win.r0 as usize);
-            (c >= c0 && r >= r0 && c < c0 + ww && r < r0 + wh).then(|| (r - r0) * ww + (c - c0))
+            match self.last {
+                Some(last) if c >= c0 && r >= r0 && c < c0 + ww && r < r0 + wh => {
+                    let (x, y) = (c - c0, r - r0);
+                    if self.precision_lost(&last, x, y) {
+                        lost.set(true);
+                    }
+                    self.ln_u_local(&last, x, y)
+                }
+                _ => f64::NEG_INFINITY,
+            }
         };
-        let ln_u = |i: usize| local(i).map_or(f64::NEG_INFINITY, |k| self.last_field[k]);
         let mut path = vec![((start % w) as u32, (start / w) as u32)];
         let mut cur = start;
         let h = self.blocked.len() / w;
@@ -755,7 +806,7 @@ impl Planner {
             cur = next;
             path.push(((cur % w) as u32, (cur / w) as u32));
         }
-        path
+        (path, lost.get())
     }
 
     /// Keeps the cells of `path` needed for straight, collision-free segments between them.
@@ -937,5 +988,145 @@ fn wavefront(
                 queue.push_back(j as u32);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::map::{FREE, OCCUPIED};
+
+    type TestResult = Result<(), Box<dyn std::error::Error>>;
+
+    /// A 48 × 40 room with three boxes and a wall with a gap.
+    fn room() -> Result<OccupancyGrid, Box<dyn std::error::Error>> {
+        let mut g = OccupancyGrid::filled(0.05, [0.0, 0.0], 48, 40, FREE)?;
+        for (c0, r0, c1, r1) in [
+            (10, 5, 16, 12),
+            (25, 20, 31, 34),
+            (36, 4, 40, 9),
+            (20, 0, 22, 14),
+        ] {
+            for r in r0..r1 {
+                for c in c0..c1 {
+                    g.set(c, r, OCCUPIED);
+                }
+            }
+        }
+        Ok(g)
+    }
+
+    /// ln u by eq. 9–10 as written, in f64 without rescaling, on the planner's last active
+    /// cells (the iterations are few enough for f64's range).
+    fn reference(p: &Planner, b: f64) -> Option<Vec<f64>> {
+        let last = p.last?;
+        let (pw, ph) = (
+            field::padded_width(last.window.width()),
+            last.window.height() + 2,
+        );
+        let mut u = vec![0.0; pw * ph];
+        u[last.goal] = 1.0;
+        for _ in 0..last.iterations {
+            let mut next = u.clone();
+            for y in 1..ph - 1 {
+                for x in 1..pw - 1 {
+                    let k = y * pw + x;
+                    if !p.active[k] {
+                        continue;
+                    }
+                    let sum: f64 = (y - 1..=y + 1)
+                        .flat_map(|yy| (x - 1..=x + 1).map(move |xx| yy * pw + xx))
+                        .map(|j| u[j])
+                        .sum();
+                    next[k] = sum / 9.0 - b * u[k];
+                }
+            }
+            u = next;
+        }
+        let ww = last.window.width();
+        Some(
+            (0..last.window.height())
+                .flat_map(|y| (0..ww).map(move |x| (y + 1) * pw + x + 1))
+                .map(|k| {
+                    if u[k] > 0.0 {
+                        u[k].ln()
+                    } else {
+                        f64::NEG_INFINITY
+                    }
+                })
+                .collect(),
+        )
+    }
+
+    /// The rescaled, separable, span-limited, renormalised field is eq. 9–10's, in f32 and
+    /// in f64, with and without decay.
+    #[test]
+    fn the_field_is_eq_9_10() -> TestResult {
+        let g = room()?;
+        for decay in [0.0, 0.002] {
+            let mut p = Planner::new(PlannerConfig {
+                decay,
+                ..Default::default()
+            })?;
+            let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
+            assert_eq!(plan.status, PlanStatus::Found);
+            assert!(plan.iterations > 100, "{} iterations", plan.iterations);
+            let want = reference(&p, decay).ok_or("no field")?;
+            for precision in [Precision::F32, Precision::F64] {
+                if precision == Precision::F64 {
+                    // Solve it again in f64.
+                    let lee = plan.lee_length_cells.ok_or("no Lee length")?;
+                    let w = g.width as usize;
+                    let win = p.last.ok_or("no field")?.window;
+                    let (si, gi) = (3 * w + 3, 36 * w + 44);
+                    p.diffuse(win, w, (si, gi), (Precision::F64, lee, plan.iterations));
+                }
+                assert_eq!(p.last.ok_or("no field")?.precision, precision);
+                let (_, got) = p.last_field().ok_or("no field")?;
+                let mut compared = 0;
+                for (k, (&g, &w)) in got.iter().zip(&want).enumerate() {
+                    if w.is_finite() {
+                        // f32 keeps about 7 digits per value and the sum rounds each step.
+                        let tol = if precision == Precision::F32 {
+                            1e-3
+                        } else {
+                            1e-9
+                        };
+                        assert!(
+                            (g - w).abs() <= tol * w.abs().max(1.0),
+                            "decay {decay}, {precision:?}, cell {k}: ln u {g} vs {w}"
+                        );
+                        compared += 1;
+                    } else {
+                        assert_eq!(g, f64::NEG_INFINITY, "cell {k}");
+                    }
+                }
+                assert!(compared > 500, "{compared} cells compared");
+            }
+        }
+        Ok(())
+    }
+
+    /// A cell on the ascent whose f32 value was flushed to 0 is reported, so the field is
+    /// solved again in f64.
+    #[test]
+    fn the_ascent_reports_a_value_the_precision_lost() -> TestResult {
+        let g = room()?;
+        let mut p = Planner::new(PlannerConfig::default())?;
+        let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
+        assert_eq!(plan.status, PlanStatus::Found);
+        let w = g.width as usize;
+        let (si, gi) = (3 * w + 3, 36 * w + 44);
+        let last = p.last.ok_or("no field")?;
+        assert_eq!(last.precision, Precision::F32);
+        let (cells, lost) = p.ascend(last.window, w, si, gi);
+        assert!(!lost);
+        // Zero the field at the path's third cell, as a flush would.
+        let (c, r) = cells[2];
+        let pw = field::padded_width(last.window.width());
+        let k = (r - last.window.r0 + 1) as usize * pw + (c - last.window.c0 + 1) as usize;
+        p.field32.v[k] = 0.0;
+        assert!(p.ascend(last.window, w, si, gi).1);
+        Ok(())
     }
 }

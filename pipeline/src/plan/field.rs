@@ -1,0 +1,403 @@
+//! The diffusion field of eq. 9–10, rescaled so that its range fits `f32`, and summed
+//! separably.
+//!
+//! Eq. 9–10 on the window: `u' = a·Σ₃ₓ₃ u − b·u` on the active cells (a = 1/(1+M), M = 8
+//! neighbours; b = τ·g), the goal held at 1, every other cell at 0.
+//!
+//! **Rescaling.** Far from the goal u falls like the transient front of a random walk,
+//! `e^(−3r²/4K)` after K iterations at r cells (a step of the 9-point average has variance
+//! 2/3 per axis), which leaves `f32` (and beyond a few thousand cells `f64`) behind. The
+//! field is solved as `v = u·e^ψ` with `ψ(c, r) = ψc(c) + ψr(r)`,
+//! `ψ = α·|x − g|² + β·p·(x − g)`: α = 3/(4K) cancels the front's fall-off, β the steady
+//! decay of a decaying field along p, the direction from the goal to the start. This is an
+//! exact change of variables: in v's scale a neighbour j of k weighs `e^(ψk − ψj)`, which is
+//! a column factor times a row factor because ψ is a sum of a function of the column and
+//! one of the row.
+//!
+//! **Separable sum.** So the weighted 3×3 sum stays separable: each row is summed over its
+//! three columns (`h = wl·v₋ + v + wr·v₊`), then each output over three rows of h
+//! (`wu·h₋ + h + wd·h₊`): four multiply-adds a cell, in loops the compiler vectorises.
+//!
+//! **Skipped work.** A row is summed only over the span of its active cells (inactive
+//! cells stay 0), and only once the front can have reached it: a cell D wavefront steps
+//! from the goal is 0 for the first D iterations.
+//!
+//! What is left of u's range after the rescaling (detours, narrow passages) mostly fits
+//! `f32`; values below [`Real::FLUSH`] are set to 0. Where the path's ascent meets such a
+//! cell that the front has reached, [`super::Planner`] solves the field again in `f64`.
+
+/// The arithmetic the kernel needs of `f32` and `f64`.
+pub(super) trait Real:
+    Copy
+    + Default
+    + PartialOrd
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::fmt::Debug
+{
+    const ZERO: Self;
+    const ONE: Self;
+    /// Values below this are set to 0 (2^20 above the smallest normal number): products
+    /// of them and the weights would be subnormal, which x86 computes a hundred times
+    /// slower, and they have no precision left anyway.
+    const FLUSH: Self;
+    fn of(x: f64) -> Self;
+    fn to_f64(self) -> f64;
+    /// The largest of non-negative values (0 for none), in a loop that vectorises: the
+    /// bits of non-negative floats order as the floats do.
+    fn max_of(values: &[Self]) -> Self;
+}
+
+impl Real for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    const FLUSH: Self = f32::MIN_POSITIVE * 1_048_576.0;
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+    fn to_f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn max_of(values: &[Self]) -> Self {
+        f32::from_bits(values.iter().map(|v| v.to_bits()).fold(0, u32::max))
+    }
+}
+
+impl Real for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    const FLUSH: Self = f64::MIN_POSITIVE * 1_048_576.0;
+    fn of(x: f64) -> Self {
+        x
+    }
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn max_of(values: &[Self]) -> Self {
+        f64::from_bits(values.iter().map(|v| v.to_bits()).fold(0, u64::max))
+    }
+}
+
+/// Cells a row's spans are rounded up to: AVX-512's 16 `f32`, so that the vectorised loops
+/// have no scalar remainder.
+const LANES: usize = 16;
+
+/// The padded width of a window `width` cells wide: a zero cell on each side (never
+/// updated, so the stencil needs no bounds checks), rounded up to [`LANES`].
+pub(super) fn padded_width(width: usize) -> usize {
+    (width + 2).div_ceil(LANES) * LANES
+}
+
+/// Rounds the span [lo, hi] up to whole [`LANES`], within the interior columns
+/// 1..=`pw` − 2 (cells past the active ones have mask 0 and stay 0).
+fn whole_lanes((lo, hi): (usize, usize), pw: usize) -> (usize, usize) {
+    if lo > hi {
+        return (lo, hi);
+    }
+    (
+        lo,
+        (lo + (hi - lo + 1).div_ceil(LANES) * LANES - 1).min(pw - 2),
+    )
+}
+
+/// Where the field lives: the window padded by zero cells (one on every side, and to
+/// [`padded_width`] on the right; never updated), row-major, `pw` wide.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Layout<'a> {
+    /// Padded width.
+    pub pw: usize,
+    /// Padded height.
+    pub ph: usize,
+    /// Active cells (updated), padded.
+    pub active: &'a [bool],
+    /// Wavefront distance to the goal, padded (`u32::MAX` where unreachable).
+    pub dist: &'a [u32],
+    /// The goal's padded index.
+    pub goal: usize,
+    /// ψc per padded column, ψr per padded row (the field renormalises its own copy of
+    /// ψr: [`Field::psi_row`]).
+    pub psi_col: &'a [f64],
+    pub psi_row: &'a [f64],
+}
+
+/// The kernel's buffers; they grow to the largest window seen and are reused.
+#[derive(Debug, Default)]
+pub(super) struct Field<T> {
+    /// v after the last solve, padded.
+    pub v: Vec<T>,
+    next: Vec<T>,
+    mask: Vec<T>,
+    /// Three rows of column sums, by row modulo 3, and which row each holds.
+    h: [Vec<T>; 3],
+    h_row: [usize; 3],
+    /// Column weights `e^(ψc(x) − ψc(x∓1))`, row weights `a·e^(ψr(y) − ψr(y∓1))`, and a.
+    wl: Vec<T>,
+    wr: Vec<T>,
+    wu: Vec<T>,
+    wd: Vec<T>,
+    a: T,
+    /// ψr per padded row: the layout's, plus each row's renormalisation.
+    pub psi_row: Vec<f64>,
+    /// The goal's v (u = 1): e^ψ at the goal.
+    goal_value: T,
+    /// Per padded row: the span [lo, hi] of its active cells and the goal (lo > hi when
+    /// none), the span its column sums are needed over, and the least distance in it.
+    span: Vec<(usize, usize)>,
+    h_span: Vec<(usize, usize)>,
+    row_min_dist: Vec<u32>,
+}
+
+/// A row index no ring slot holds.
+const NO_ROW: usize = usize::MAX;
+/// Rows are renormalised every this many iterations: a row's values change by less than
+/// e^3 an iteration, so 8 iterations stay far inside `f32`'s range (2^±126).
+const RENORM_EVERY: u32 = 8;
+/// A row whose largest value is off 1 by more than this power of two is brought back.
+const RENORM_MIN_EXP: i32 = 16;
+
+impl<T: Real> Field<T> {
+    /// Runs `iterations` steps of the update with `a` and `b` (see the module doc) and
+    /// leaves v in `self.v`.
+    pub fn solve(&mut self, lay: &Layout, a: f64, b: f64, iterations: u32) {
+        self.prepare(lay, a);
+        let b = T::of(b);
+        if b > T::ZERO {
+            simd::iterate::<T, true>(self, lay, b, iterations);
+        } else {
+            simd::iterate::<T, false>(self, lay, b, iterations);
+        }
+    }
+
+    /// The iterations; `DECAY`: whether b is not 0 (the default is 0: a term less).
+    #[inline(always)]
+    fn iterate<const DECAY: bool>(&mut self, lay: &Layout, b: T, iterations: u32) {
+        for t in 0..iterations {
+            self.h_row = [NO_ROW; 3];
+            for y in 1..lay.ph - 1 {
+                let (lo, hi) = self.span[y];
+                if lo > hi || self.row_min_dist[y] > t + 1 {
+                    continue;
+                }
+                for yy in y - 1..=y + 1 {
+                    self.column_sums(lay.pw, yy);
+                }
+                self.output_row::<DECAY>(lay.pw, y, b);
+            }
+            self.next[lay.goal] = self.goal_value;
+            std::mem::swap(&mut self.v, &mut self.next);
+            if (t + 1) % RENORM_EVERY == 0 {
+                self.renormalise(lay);
+            }
+        }
+    }
+
+    /// Brings each row's largest value back near 1 by a power of two, folded into ψr: the
+    /// rows the path crosses keep their precision whatever the field's range (ψ is fixed
+    /// before the solve and only approximates it).
+    fn renormalise(&mut self, lay: &Layout) {
+        let goal_row = lay.goal / lay.pw;
+        let mut changed = false;
+        for y in 1..lay.ph - 1 {
+            let (lo, hi) = self.span[y];
+            if lo > hi {
+                continue;
+            }
+            let row = &mut self.v[y * lay.pw + lo..=y * lay.pw + hi];
+            let largest = T::max_of(row).to_f64();
+            if largest <= 0.0 {
+                continue;
+            }
+            let exponent = -(largest.log2().round() as i32);
+            if exponent.abs() < RENORM_MIN_EXP {
+                continue;
+            }
+            let scale = T::of(2f64.powi(exponent));
+            for v in row.iter_mut() {
+                *v = *v * scale;
+            }
+            self.psi_row[y] += f64::from(exponent) * std::f64::consts::LN_2;
+            if y == goal_row {
+                self.goal_value = self.goal_value * scale;
+            }
+            changed = true;
+        }
+        if changed {
+            self.row_weights(lay.ph);
+        }
+    }
+
+    /// The row weights `a·e^(ψr(y) − ψr(y∓1))` from `psi_row`.
+    fn row_weights(&mut self, ph: usize) {
+        let step = |psi: &[f64], k: usize, j: usize| T::of((psi[k] - psi[j]).exp());
+        self.wu.clear();
+        self.wd.clear();
+        self.wu.push(T::ZERO);
+        self.wd.push(T::ZERO);
+        for y in 1..ph - 1 {
+            self.wu.push(self.a * step(&self.psi_row, y, y - 1));
+            self.wd.push(self.a * step(&self.psi_row, y, y + 1));
+        }
+        self.wu.push(T::ZERO);
+        self.wd.push(T::ZERO);
+    }
+
+    /// Buffers, weights (the row weights with `a` folded in) and spans for a solve.
+    fn prepare(&mut self, lay: &Layout, a: f64) {
+        let n = lay.pw * lay.ph;
+        for buf in [&mut self.v, &mut self.next, &mut self.mask] {
+            buf.clear();
+            buf.resize(n, T::ZERO);
+        }
+        for (m, &on) in self.mask.iter_mut().zip(lay.active) {
+            if on {
+                *m = T::ONE;
+            }
+        }
+        self.goal_value = T::ONE;
+        self.v[lay.goal] = T::ONE;
+        self.next[lay.goal] = T::ONE;
+        for h in &mut self.h {
+            h.clear();
+            h.resize(lay.pw, T::ZERO);
+        }
+        let step = |psi: &[f64], k: usize, j: usize| T::of((psi[k] - psi[j]).exp());
+        let (pw, ph) = (lay.pw, lay.ph);
+        self.wl.clear();
+        self.wr.clear();
+        self.wl.push(T::ZERO);
+        self.wr.push(T::ZERO);
+        for x in 1..pw - 1 {
+            self.wl.push(step(lay.psi_col, x, x - 1));
+            self.wr.push(step(lay.psi_col, x, x + 1));
+        }
+        self.wl.push(T::ZERO);
+        self.wr.push(T::ZERO);
+        self.a = T::of(a);
+        self.psi_row.clear();
+        self.psi_row.extend_from_slice(lay.psi_row);
+        self.row_weights(ph);
+        self.spans(lay);
+    }
+
+    /// The active span and least distance of every row, and the spans of column sums.
+    fn spans(&mut self, lay: &Layout) {
+        let (pw, ph) = (lay.pw, lay.ph);
+        self.span.clear();
+        self.row_min_dist.clear();
+        for y in 0..ph {
+            let (mut lo, mut hi, mut least) = (usize::MAX, 0, u32::MAX);
+            for x in 1..pw.saturating_sub(1) {
+                let k = y * pw + x;
+                if lay.active[k] || k == lay.goal {
+                    lo = lo.min(x);
+                    hi = hi.max(x);
+                    least = least.min(lay.dist[k]);
+                }
+            }
+            self.span.push(whole_lanes((lo, hi), pw));
+            self.row_min_dist.push(least);
+        }
+        self.h_span.clear();
+        for y in 0..ph {
+            let rows = y.saturating_sub(1)..=(y + 1).min(ph - 1);
+            let lo = rows
+                .clone()
+                .map(|r| self.span[r].0)
+                .min()
+                .unwrap_or(usize::MAX);
+            let hi = rows.map(|r| self.span[r].1).max().unwrap_or(0);
+            self.h_span.push(whole_lanes((lo, hi), pw));
+        }
+    }
+
+    /// h of row `y` over its span, into its ring slot (once per iteration).
+    #[inline(always)]
+    fn column_sums(&mut self, pw: usize, y: usize) {
+        let slot = y % 3;
+        if self.h_row[slot] == y {
+            return;
+        }
+        self.h_row[slot] = y;
+        let (lo, hi) = self.h_span[y];
+        if lo > hi {
+            return;
+        }
+        let v = &self.v[y * pw..(y + 1) * pw];
+        let h = &mut self.h[slot][lo..=hi];
+        let (left, mid, right) = (&v[lo - 1..hi], &v[lo..=hi], &v[lo + 1..=hi + 1]);
+        let (wl, wr) = (&self.wl[lo..=hi], &self.wr[lo..=hi]);
+        for (((((h, &l), &m), &r), &wl), &wr) in
+            h.iter_mut().zip(left).zip(mid).zip(right).zip(wl).zip(wr)
+        {
+            *h = wl * l + m + wr * r;
+        }
+    }
+
+    /// The update of row `y` over its span, from the column sums of rows y − 1 to y + 1.
+    #[inline(always)]
+    fn output_row<const DECAY: bool>(&mut self, pw: usize, y: usize, b: T) {
+        let (lo, hi) = self.span[y];
+        let (up, mid, down) = (
+            &self.h[(y - 1) % 3][lo..=hi],
+            &self.h[y % 3][lo..=hi],
+            &self.h[(y + 1) % 3][lo..=hi],
+        );
+        let (wu, a, wd) = (self.wu[y], self.a, self.wd[y]);
+        let row = y * pw;
+        let v = &self.v[row + lo..=row + hi];
+        let mask = &self.mask[row + lo..=row + hi];
+        let out = &mut self.next[row + lo..=row + hi];
+        for (((((o, &u), &m), &d), &v), &k) in
+            out.iter_mut().zip(up).zip(mid).zip(down).zip(v).zip(mask)
+        {
+            let sum = wu * u + a * m + wd * d;
+            let value = k * if DECAY { sum - b * v } else { sum };
+            *o = if value < T::FLUSH { T::ZERO } else { value };
+        }
+    }
+}
+
+/// Runs the kernel compiled for the widest vector instructions this CPU has: the loops are
+/// plain Rust, inlined (`#[inline(always)]`) into a function built with AVX-512 or AVX2
+/// enabled, which the compiler vectorises 16 or 8 `f32` wide instead of the build's 4
+/// (x86-64-v2).
+#[allow(unsafe_code)]
+mod simd {
+    use super::{Field, Layout, Real};
+
+    /// [`Field::iterate`] with the CPU's widest vector instructions.
+    #[inline(always)]
+    pub(super) fn iterate<T: Real, const DECAY: bool>(
+        field: &mut Field<T>,
+        lay: &Layout,
+        b: T,
+        iterations: u32,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the one precondition of a `target_feature` function is that the
+                // CPU has the features, which was just detected.
+                return unsafe { avx512::<T, DECAY>(field, lay, b, iterations) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: as above.
+                return unsafe { avx2::<T, DECAY>(field, lay, b, iterations) };
+            }
+        }
+        field.iterate::<DECAY>(lay, b, iterations);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,avx2")]
+    fn avx512<T: Real, const DECAY: bool>(f: &mut Field<T>, lay: &Layout, b: T, n: u32) {
+        f.iterate::<DECAY>(lay, b, n);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn avx2<T: Real, const DECAY: bool>(f: &mut Field<T>, lay: &Layout, b: T, n: u32) {
+        f.iterate::<DECAY>(lay, b, n);
+    }
+}
