@@ -10,6 +10,8 @@ use stereonav_e2e::{
 
 /// The Scout's radius, metres.
 const RADIUS_M: f64 = 0.205;
+/// `robot.clearance_m` at the defaults: what the planner keeps beyond the robot's radius.
+const PLANNED_CLEARANCE_M: f64 = 0.12;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reaches_the_goal_without_collision_in_several_scenes() -> TestResult {
@@ -293,7 +295,9 @@ async fn passes_a_doorway_of_0_65_m() -> TestResult {
     let (traj, clearance) = arrives("doorway.toml", [3.0, 0.0], 150).await?;
     let end = traj.poses.last().copied().unwrap_or_default();
     assert!(end[1] > 1.7, "did not go through: {end:?}");
-    assert!(clearance > 0.03, "clearance {clearance:.3} m");
+    // The tight clearance (`robot.min_clearance_m`) is what a gap this narrow is planned
+    // with.
+    assert!(clearance >= 0.05, "clearance {clearance:.3} m");
     Ok(())
 }
 
@@ -345,9 +349,19 @@ async fn a_phantom_at_its_feet_does_not_hold_it() -> TestResult {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn keeps_to_one_route_round_a_box() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
-    let (traj, _) = arrives("clutter.toml", [3.8, 0.0], 90).await?;
+    let (traj, clearance) = arrives("clutter.toml", [3.8, 0.0], 90).await?;
+    // Issue 13, 5: the planned clearance (`robot.clearance_m`) is kept in truth; 0.116 m
+    // here before the inflation took in half a cell.
+    assert!(
+        clearance >= PLANNED_CLEARANCE_M,
+        "clearance {clearance:.3} m"
+    );
     let sides = sides_at(&traj, 1.7);
     let flips = sides.windows(2).filter(|s| s[0] != s[1]).count();
+    println!(
+        "clutter: {flips} switches of side over {} paths, clearance {clearance:.3} m",
+        sides.len()
+    );
     assert!(
         flips <= 8,
         "{flips} switches of side over {} paths",
@@ -358,12 +372,15 @@ async fn keeps_to_one_route_round_a_box() -> TestResult {
     Ok(())
 }
 
-/// Issue 13, 5: the true clearance at box corners the camera never sees from behind stays
-/// near the planned one.
+/// Issue 13, 5: the true clearance at box corners the camera never sees from behind is at
+/// least the planned one.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn keeps_its_clearance_round_box_corners() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
     let (_, clearance) = arrives("box-corners.toml", [3.5, 0.0], 90).await?;
-    assert!(clearance > 0.1, "clearance {clearance:.3} m");
+    assert!(
+        clearance >= PLANNED_CLEARANCE_M,
+        "clearance {clearance:.3} m"
+    );
     Ok(())
 }

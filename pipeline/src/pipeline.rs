@@ -125,12 +125,23 @@ pub(crate) fn derived_field<'de, D: serde::Deserializer<'de>, T>(_: D) -> Result
 
 impl PipelineConfig {
     /// The planner's configuration with the radii derived from `[robot]`: the robot's
-    /// radius plus its clearance, and plus the smaller clearance as the tight radius.
+    /// radius plus its clearance plus half a map cell, and plus the smaller clearance as the
+    /// tight radius.
+    ///
+    /// The half cell: the planner measures from occupied cell centres, but an obstacle's
+    /// surface may lie anywhere in its cell, up to half a cell nearer (issue 13: the true
+    /// clearance at box corners fell below `clearance_m`). The tight radius, only tried
+    /// where the full one finds no way, does without it so that a doorway 12 cm wider than
+    /// the robot stays passable. The route the robot is on is kept while it clears the
+    /// obstacles without the half cell (`keep_radius_m`): with it, the larger radius alone
+    /// made the route commitment let go of the route round a box (13 and 9 switches of
+    /// side in clutter, where 8 are allowed).
     pub fn planner_config(&self) -> crate::plan::PlannerConfig {
         let half = self.robot.diameter_m / 2.0;
         crate::plan::PlannerConfig {
-            robot_radius_m: half + self.robot.clearance_m,
+            robot_radius_m: half + self.robot.clearance_m + self.map.resolution_m / 2.0,
             tight_radius_m: Some(half + self.robot.min_clearance_m.min(self.robot.clearance_m)),
+            keep_radius_m: Some(half + self.robot.clearance_m),
             ..self.planner.clone()
         }
     }
@@ -558,7 +569,7 @@ impl Pipeline {
                 plan.trusted = trusted;
                 if let Some(pose) = odom.filter(|_| horizon.is_some()) {
                     commit_route(
-                        &self.planner,
+                        &mut self.planner,
                         map,
                         pose,
                         g,
@@ -855,7 +866,7 @@ fn ms(a: Instant, b: Instant) -> f64 {
 }
 
 fn commit_route(
-    planner: &crate::plan::Planner,
+    planner: &mut crate::plan::Planner,
     map: &crate::map::OccupancyGrid,
     pose: crate::geometry::Pose2,
     goal: [f64; 2],

@@ -169,7 +169,7 @@ enum Command {
         #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
         goal: [f64; 2],
         /// The radius kept from obstacles, metres (default: as `process`, the robot's radius
-        /// plus its clearance from `[robot]`; 0.325 for the Nomad Scout).
+        /// plus its clearance and half a map cell; 0.35 m for the Nomad Scout).
         #[arg(long)]
         robot_radius: Option<f64>,
         /// Pipeline configuration, TOML (its `[robot]` and `[planner]`).

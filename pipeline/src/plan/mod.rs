@@ -74,6 +74,14 @@ pub struct PlannerConfig {
     /// there is an error.
     #[serde(deserialize_with = "crate::pipeline::derived_field")]
     pub tight_radius_m: Option<f64>,
+    /// The route the robot is on (see [`Planner::committed_route`]) is kept while it clears
+    /// the obstacles by this radius, metres, less than `robot_radius_m`: hysteresis, so that
+    /// the margin a new plan keeps does not by itself make the robot give up its route
+    /// at every frame's noise. `None`: by the radius of the last plan. A route planned with
+    /// the tight radius is always checked with it.
+    /// In a pipeline config file this is derived (`[robot]`): setting it there is an error.
+    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    pub keep_radius_m: Option<f64>,
 }
 
 impl Default for PlannerConfig {
@@ -87,6 +95,7 @@ impl Default for PlannerConfig {
             toward_outside_goal: true,
             toward_unreachable_goal: false,
             tight_radius_m: None,
+            keep_radius_m: None,
         }
     }
 }
@@ -180,6 +189,18 @@ pub struct Planner {
     psi_col: Vec<f64>,
     psi_row: Vec<f64>,
     last: Option<LastField>,
+    /// The last request's start, horizon and the radius its plan was made with.
+    last_request: Option<LastRequest>,
+    /// The obstacles inflated by `keep_radius_m` for the route commitment.
+    keep_blocked: Vec<bool>,
+}
+
+/// What [`Planner::committed_route`] needs of the last request.
+#[derive(Debug, Clone, Copy)]
+struct LastRequest {
+    start: [f64; 2],
+    horizon_m: Option<f64>,
+    radius_m: f64,
 }
 
 /// Where the last request's field is.
@@ -253,6 +274,13 @@ impl Planner {
                 "tight_radius_m",
                 c.tight_radius_m.unwrap_or(0.0),
                 c.tight_radius_m
+                    .is_none_or(|r| r >= 0.0 && r <= c.robot_radius_m),
+                "0 to robot_radius_m metres",
+            ),
+            (
+                "keep_radius_m",
+                c.keep_radius_m.unwrap_or(0.0),
+                c.keep_radius_m
                     .is_none_or(|r| r >= 0.0 && r <= c.robot_radius_m),
                 "0 to robot_radius_m metres",
             ),
@@ -357,6 +385,11 @@ impl Planner {
         self.last = None;
         let (w, h) = (grid.width as usize, grid.height as usize);
         self.obstacles(grid, self.config.robot_radius_m, start, horizon_m);
+        self.last_request = Some(LastRequest {
+            start,
+            horizon_m,
+            radius_m: self.config.robot_radius_m,
+        });
         let t1 = std::time::Instant::now();
         let mut plan = Plan {
             status: PlanStatus::Found,
@@ -410,7 +443,11 @@ impl Planner {
             && !reachable(self, gi)
         {
             self.reach_from(grid, tight, (start, horizon_m), si);
-            if !reachable(self, gi) {
+            if reachable(self, gi) {
+                if let Some(req) = self.last_request.as_mut() {
+                    req.radius_m = tight;
+                }
+            } else {
                 self.reach_from(grid, self.config.robot_radius_m, (start, horizon_m), si);
             }
         }
@@ -584,42 +621,6 @@ impl Planner {
         self.start_wavefront(grid.width as usize, grid.height as usize, si);
     }
 
-    /// Marks cells within the robot radius of an obstacle (and unknown cells, if so
-    /// configured) as blocked.
-    fn inflate(&mut self, grid: &OccupancyGrid, radius_m: f64) {
-        let (w, h) = (grid.width as i64, grid.height as i64);
-        self.blocked.clear();
-        self.blocked.resize((w * h) as usize, false);
-        let rad = radius_m / grid.resolution_m;
-        let reach = rad.floor() as i64;
-        // Disk offsets: a cell is blocked when its centre is within the radius of an
-        // obstacle cell's centre.
-        let r2 = rad * rad;
-        for r in 0..h {
-            for c in 0..w {
-                let v = grid.data[(r * w + c) as usize];
-                let obstacle =
-                    v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !self.config.unknown_is_free);
-                if !obstacle {
-                    continue;
-                }
-                for dr in -reach..=reach {
-                    let rr = r + dr;
-                    if rr < 0 || rr >= h {
-                        continue;
-                    }
-                    for dc in -reach..=reach {
-                        let cc = c + dc;
-                        if cc < 0 || cc >= w || ((dc * dc + dr * dr) as f64) > r2 {
-                            continue;
-                        }
-                        self.blocked[(rr * w + cc) as usize] = true;
-                    }
-                }
-            }
-        }
-    }
-
     /// The cells a path may not enter: obstacles inflated by `radius_m`, and with a
     /// horizon the cells beyond it.
     fn obstacles(
@@ -629,23 +630,14 @@ impl Planner {
         start: [f64; 2],
         horizon_m: Option<f64>,
     ) {
-        self.inflate(grid, radius_m);
-        if let Some(r) = horizon_m {
-            self.block_beyond(grid, start, r);
-        }
-    }
-
-    /// Blocks the cells whose centres lie more than `radius_m` from `start`.
-    fn block_beyond(&mut self, grid: &OccupancyGrid, start: [f64; 2], radius_m: f64) {
-        let w = grid.width as usize;
-        let r2 = radius_m * radius_m;
-        for (i, b) in self.blocked.iter_mut().enumerate() {
-            let p = grid.centre_of((i % w) as u32, (i / w) as u32);
-            let (dx, dy) = (p[0] - start[0], p[1] - start[1]);
-            if dx * dx + dy * dy > r2 {
-                *b = true;
-            }
-        }
+        let unknown_is_free = self.config.unknown_is_free;
+        obstacles_into(
+            &mut self.blocked,
+            grid,
+            (radius_m, unknown_is_free),
+            start,
+            horizon_m,
+        );
     }
 
     /// The longest path, cells, whose cells the window holds.
@@ -830,11 +822,11 @@ impl Planner {
 
     /// The rest of the route the robot was on (`previous`, in this request's frame),
     /// from the point of it nearest to `start`, when it still leads where `plan` leads and
-    /// is free of the last request's inflated obstacles, and `plan` is not clearly shorter
-    /// (see [`ROUTE_SWITCH_GAIN`]), with its length in metres; `None` when `plan` should be
-    /// taken.
+    /// is free of the last request's obstacles inflated by `keep_radius_m` (or by the
+    /// radius of its plan), and `plan` is not clearly shorter (see [`ROUTE_SWITCH_GAIN`]),
+    /// with its length in metres; `None` when `plan` should be taken.
     pub fn committed_route(
-        &self,
+        &mut self,
         grid: &OccupancyGrid,
         start: [f64; 2],
         previous: &[[f64; 2]],
@@ -858,8 +850,9 @@ impl Planner {
         route.extend_from_slice(&previous[segment + 1..]);
         route.dedup_by(|a, b| (a[0] - b[0]).hypot(a[1] - b[1]) < 1e-9);
         let (w, h) = (grid.width as usize, grid.height as usize);
+        let blocked = self.keep_mask(grid);
         let start_cell = grid.cell_of(start[0], start[1])?;
-        let start_free = !self.blocked[start_cell.1 as usize * w + start_cell.0 as usize];
+        let start_free = !blocked[start_cell.1 as usize * w + start_cell.0 as usize];
         for (k, pair) in route.windows(2).enumerate() {
             // A robot standing in the inflation (escaping it) may not have a free first leg.
             if k == 0 && !start_free {
@@ -867,7 +860,7 @@ impl Planner {
             }
             let a = grid.cell_of(pair[0][0], pair[0][1])?;
             let b = grid.cell_of(pair[1][0], pair[1][1])?;
-            if !self.line_free(a, b, w, h) {
+            if !line_free_on(blocked, a, b, w, h) {
                 return None;
             }
         }
@@ -876,62 +869,87 @@ impl Planner {
         (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some((route, length))
     }
 
-    /// Whether the segment between two cell centres crosses only free cells: a grid
-    /// traversal (Amanatides & Woo) visits every cell the segment touches; through an exact
-    /// corner both side cells must be free.
+    /// The obstacles a kept route is checked against: inflated by `keep_radius_m` when the
+    /// last plan was made with the full radius, else the last plan's.
+    fn keep_mask(&mut self, grid: &OccupancyGrid) -> &[bool] {
+        match (self.config.keep_radius_m, self.last_request) {
+            (Some(keep), Some(req)) if req.radius_m == self.config.robot_radius_m => {
+                let unknown_is_free = self.config.unknown_is_free;
+                obstacles_into(
+                    &mut self.keep_blocked,
+                    grid,
+                    (keep, unknown_is_free),
+                    req.start,
+                    req.horizon_m,
+                );
+                &self.keep_blocked
+            }
+            _ => &self.blocked,
+        }
+    }
+
+    /// Whether the segment between two cell centres crosses only free cells of the last
+    /// request's obstacles (see [`line_free_on`]).
     pub fn line_free(&self, a: (u32, u32), b: (u32, u32), w: usize, h: usize) -> bool {
-        /// Crossings closer than this (in units of the segment) count as one corner.
-        const CORNER_EPS: f64 = 1e-9;
-        let free = |c: i64, r: i64| {
-            c >= 0
-                && r >= 0
-                && (c as usize) < w
-                && (r as usize) < h
-                && !self.blocked[r as usize * w + c as usize]
-        };
-        let (mut c, mut r) = (i64::from(a.0), i64::from(a.1));
-        let (tc, tr) = (i64::from(b.0), i64::from(b.1));
-        let (dx, dy) = ((tc - c) as f64, (tr - r) as f64);
-        let (sx, sy) = (dx.signum() as i64, dy.signum() as i64);
-        // From a cell centre the first boundary is half a cell away.
-        let (delta_x, delta_y) = (
-            if dx != 0.0 {
-                1.0 / dx.abs()
-            } else {
-                f64::INFINITY
-            },
-            if dy != 0.0 {
-                1.0 / dy.abs()
-            } else {
-                f64::INFINITY
-            },
-        );
-        let (mut tx, mut ty) = (0.5 * delta_x, 0.5 * delta_y);
+        line_free_on(&self.blocked, a, b, w, h)
+    }
+}
+
+/// Whether the segment between two cell centres crosses only cells free in `blocked`: a grid
+/// traversal (Amanatides & Woo) visits every cell the segment touches; through an exact
+/// corner both side cells must be free.
+fn line_free_on(blocked: &[bool], a: (u32, u32), b: (u32, u32), w: usize, h: usize) -> bool {
+    /// Crossings closer than this (in units of the segment) count as one corner.
+    const CORNER_EPS: f64 = 1e-9;
+    let free = |c: i64, r: i64| {
+        c >= 0
+            && r >= 0
+            && (c as usize) < w
+            && (r as usize) < h
+            && !blocked[r as usize * w + c as usize]
+    };
+    let (mut c, mut r) = (i64::from(a.0), i64::from(a.1));
+    let (tc, tr) = (i64::from(b.0), i64::from(b.1));
+    let (dx, dy) = ((tc - c) as f64, (tr - r) as f64);
+    let (sx, sy) = (dx.signum() as i64, dy.signum() as i64);
+    // From a cell centre the first boundary is half a cell away.
+    let (delta_x, delta_y) = (
+        if dx != 0.0 {
+            1.0 / dx.abs()
+        } else {
+            f64::INFINITY
+        },
+        if dy != 0.0 {
+            1.0 / dy.abs()
+        } else {
+            f64::INFINITY
+        },
+    );
+    let (mut tx, mut ty) = (0.5 * delta_x, 0.5 * delta_y);
+    if !free(c, r) {
+        return false;
+    }
+    while (c, r) != (tc, tr) {
+        if (tx - ty).abs() < CORNER_EPS {
+            if !free(c + sx, r) || !free(c, r + sy) {
+                return false;
+            }
+            c += sx;
+            r += sy;
+            tx += delta_x;
+            ty += delta_y;
+        } else if tx < ty {
+            c += sx;
+            tx += delta_x;
+        } else {
+            r += sy;
+            ty += delta_y;
+        }
         if !free(c, r) {
             return false;
         }
-        while (c, r) != (tc, tr) {
-            if (tx - ty).abs() < CORNER_EPS {
-                if !free(c + sx, r) || !free(c, r + sy) {
-                    return false;
-                }
-                c += sx;
-                r += sy;
-                tx += delta_x;
-                ty += delta_y;
-            } else if tx < ty {
-                c += sx;
-                tx += delta_x;
-            } else {
-                r += sy;
-                ty += delta_y;
-            }
-            if !free(c, r) {
-                return false;
-            }
-        }
-        true
     }
+    true
 }
 
 /// The point of the polyline nearest to `p`: the index of its segment, the point and its
@@ -987,6 +1005,69 @@ fn wavefront(
                 dist[j] = next;
                 queue.push_back(j as u32);
             }
+        }
+    }
+}
+
+/// Into `blocked`: the cells within `radius_m` of an obstacle (and unknown cells, unless
+/// `unknown_is_free`), and with a horizon the cells beyond `horizon_m` from `start`.
+fn obstacles_into(
+    blocked: &mut Vec<bool>,
+    grid: &OccupancyGrid,
+    (radius_m, unknown_is_free): (f64, bool),
+    start: [f64; 2],
+    horizon_m: Option<f64>,
+) {
+    inflate(blocked, grid, radius_m, unknown_is_free);
+    if let Some(r) = horizon_m {
+        block_beyond(blocked, grid, start, r);
+    }
+}
+
+/// Marks cells within `radius_m` of an obstacle (and unknown cells, unless
+/// `unknown_is_free`) as blocked.
+fn inflate(blocked: &mut Vec<bool>, grid: &OccupancyGrid, radius_m: f64, unknown_is_free: bool) {
+    let (w, h) = (grid.width as i64, grid.height as i64);
+    blocked.clear();
+    blocked.resize((w * h) as usize, false);
+    let rad = radius_m / grid.resolution_m;
+    let reach = rad.floor() as i64;
+    // Disk offsets: a cell is blocked when its centre is within the radius of an
+    // obstacle cell's centre.
+    let r2 = rad * rad;
+    for r in 0..h {
+        for c in 0..w {
+            let v = grid.data[(r * w + c) as usize];
+            let obstacle = v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free);
+            if !obstacle {
+                continue;
+            }
+            for dr in -reach..=reach {
+                let rr = r + dr;
+                if rr < 0 || rr >= h {
+                    continue;
+                }
+                for dc in -reach..=reach {
+                    let cc = c + dc;
+                    if cc < 0 || cc >= w || ((dc * dc + dr * dr) as f64) > r2 {
+                        continue;
+                    }
+                    blocked[(rr * w + cc) as usize] = true;
+                }
+            }
+        }
+    }
+}
+
+/// Blocks the cells whose centres lie more than `radius_m` from `start`.
+fn block_beyond(blocked: &mut [bool], grid: &OccupancyGrid, start: [f64; 2], radius_m: f64) {
+    let w = grid.width as usize;
+    let r2 = radius_m * radius_m;
+    for (i, b) in blocked.iter_mut().enumerate() {
+        let p = grid.centre_of((i % w) as u32, (i / w) as u32);
+        let (dx, dy) = (p[0] - start[0], p[1] - start[1]);
+        if dx * dx + dy * dy > r2 {
+            *b = true;
         }
     }
 }
@@ -1127,6 +1208,36 @@ mod tests {
         let k = (r - last.window.r0 + 1) as usize * pw + (c - last.window.c0 + 1) as usize;
         p.field32.v[k] = 0.0;
         assert!(p.ascend(last.window, w, si, gi).1);
+        Ok(())
+    }
+
+    /// The route commitment's hysteresis: a route that clears a box by more than
+    /// `keep_radius_m` but less than the full radius is kept; without a keep radius it is
+    /// given up.
+    #[test]
+    fn a_route_is_kept_while_it_clears_the_keep_radius() -> TestResult {
+        let mut g = OccupancyGrid::filled(0.05, [0.0, 0.0], 60, 40, FREE)?;
+        for r in 0..16 {
+            for c in 28..32 {
+                g.set(c, r, OCCUPIED);
+            }
+        }
+        let (start, goal) = (g.centre_of(5, 28), g.centre_of(55, 28));
+        // A route passing 7 cells (0.35 m) above the box's top row: inside the full radius
+        // (7.5 cells), outside the keep radius (6.5 cells).
+        let previous = [start, g.centre_of(20, 22), g.centre_of(40, 22), goal];
+        let mut kept = Vec::new();
+        for keep_radius_m in [Some(0.325), None] {
+            let mut p = Planner::new(PlannerConfig {
+                robot_radius_m: 0.375,
+                keep_radius_m,
+                ..Default::default()
+            })?;
+            let plan = p.plan(&g, start, goal)?;
+            assert_eq!(plan.status, PlanStatus::Found);
+            kept.push(p.committed_route(&g, start, &previous, &plan).is_some());
+        }
+        assert_eq!(kept, [true, false], "kept with a keep radius, without");
         Ok(())
     }
 }
