@@ -64,32 +64,44 @@ impl std::fmt::Debug for GrpcTransport {
 /// Results buffered from the service before the loop reads them.
 const RESULT_BUFFER: usize = 4;
 
+impl GrpcTransport {
+    /// A client of the service, over TLS with `ca_pem`.
+    async fn connect(&self) -> anyhow::Result<PerceptionClient<tonic::transport::Channel>> {
+        let mut endpoint = tonic::transport::Endpoint::from_shared(self.url.clone())?;
+        if let Some(ca) = &self.ca_pem {
+            let mut tls = tonic::transport::ClientTlsConfig::new()
+                .ca_certificate(tonic::transport::Certificate::from_pem(ca));
+            if let Some((cert, key)) = &self.identity_pem {
+                tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
+            }
+            endpoint = endpoint.tls_config(tls)?;
+        }
+        Ok(PerceptionClient::new(endpoint.connect().await?)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20))
+    }
+
+    /// `request` with the robot's bearer token, if it has one.
+    fn authorized<T>(&self, mut request: tonic::Request<T>) -> anyhow::Result<tonic::Request<T>> {
+        if let Some(token) = &self.token {
+            let value = format!("Bearer {token}")
+                .parse()
+                .map_err(|_| anyhow::anyhow!("the token is not a valid header value"))?;
+            request.metadata_mut().insert("authorization", value);
+        }
+        Ok(request)
+    }
+}
+
 impl Transport for GrpcTransport {
     fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
         Box::pin(async move {
-            let mut endpoint = tonic::transport::Endpoint::from_shared(self.url.clone())?;
-            if let Some(ca) = &self.ca_pem {
-                let mut tls = tonic::transport::ClientTlsConfig::new()
-                    .ca_certificate(tonic::transport::Certificate::from_pem(ca));
-                if let Some((cert, key)) = &self.identity_pem {
-                    tls = tls.identity(tonic::transport::Identity::from_pem(cert, key));
-                }
-                endpoint = endpoint.tls_config(tls)?;
-            }
-            let mut client = PerceptionClient::new(endpoint.connect().await?)
-                .max_decoding_message_size(64 << 20)
-                .max_encoding_message_size(64 << 20);
+            let mut client = self.connect().await?;
             let (ftx, frx) = mpsc::channel(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             let frames =
                 tokio_stream::wrappers::ReceiverStream::new(frx).map(pb::StereoFrame::from);
-            let mut request = tonic::Request::new(frames);
-            if let Some(token) = &self.token {
-                let value = format!("Bearer {token}")
-                    .parse()
-                    .map_err(|_| anyhow::anyhow!("the token is not a valid header value"))?;
-                request.metadata_mut().insert("authorization", value);
-            }
+            let request = self.authorized(tonic::Request::new(frames))?;
             let mut stream = client.stream(request).await?.into_inner();
             tokio::spawn(async move {
                 loop {
@@ -103,6 +115,46 @@ impl Transport for GrpcTransport {
                         // The service answers a rejected frame inside the stream, which
                         // goes on; a status ends it (the link is then lost and reopened).
                         Err(_) => break,
+                    }
+                }
+            });
+            Ok(Link {
+                frames: ftx,
+                results: rrx,
+            })
+        })
+    }
+}
+
+/// gRPC with one unary `Process` call per frame instead of the stream (a client that
+/// cannot stream, or to measure the unary path): a frame waits for the one before it.
+#[derive(Debug, Clone)]
+pub struct UnaryGrpcTransport(pub GrpcTransport);
+
+impl Transport for UnaryGrpcTransport {
+    fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
+        Box::pin(async move {
+            let mut client = self.0.connect().await?;
+            let (ftx, mut frx) = mpsc::channel::<FrameRequest>(1);
+            let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
+            let transport = self.0.clone();
+            tokio::spawn(async move {
+                while let Some(frame) = frx.recv().await {
+                    let request = match transport
+                        .authorized(tonic::Request::new(pb::StereoFrame::from(frame)))
+                    {
+                        Ok(r) => r,
+                        Err(e) => {
+                            let _ = rtx.send(Err(e.to_string())).await;
+                            break;
+                        }
+                    };
+                    let result = match client.process(request).await {
+                        Ok(r) => answer(&r.into_inner()),
+                        Err(status) => Err(format!("{} ({:?})", status.message(), status.code())),
+                    };
+                    if rtx.send(result).await.is_err() {
+                        break;
                     }
                 }
             });

@@ -171,7 +171,11 @@ pub struct StageTiming {
     pub plan_ms: f64,
     /// The half-resolution swap check (only on frames with a low match rate).
     pub checks_ms: f64,
+    /// The pipeline's own total: every stage above, not `decode_ms`.
     pub total_ms: f64,
+    /// Decoding the frame's images (PNG) before the pipeline, by its caller (the service);
+    /// 0 for raw images and where the caller does not time it.
+    pub decode_ms: f64,
 }
 
 /// The stages, built once per camera.

@@ -238,6 +238,7 @@ fn timing(t: &std::collections::HashMap<String, f64>) -> StageTiming {
         plan_ms: ms("plan"),
         checks_ms: ms("checks"),
         total_ms: ms("total"),
+        decode_ms: ms("decode"),
     }
 }
 
@@ -302,7 +303,9 @@ mod tests {
             timing_ms: StageTiming {
                 stereo_ms: 12.0,
                 plan_ms: 3.0,
+                checks_ms: 0.5,
                 total_ms: 20.0,
+                decode_ms: 4.0,
                 ..Default::default()
             },
         };

@@ -460,7 +460,9 @@ impl From<&FrameReport> for pb::FrameResult {
             ("segment", t.segment_ms),
             ("map", t.map_ms),
             ("plan", t.plan_ms),
+            ("checks", t.checks_ms),
             ("total", t.total_ms),
+            ("decode", t.decode_ms),
         ];
         pb::FrameResult {
             robot_id: String::new(),

@@ -432,6 +432,7 @@ fn plan(
     if let Some(r) = robot_radius {
         config.robot_radius_m = r;
         config.tight_radius_m = config.tight_radius_m.map(|t| t.min(r));
+        config.keep_radius_m = config.keep_radius_m.map(|k| k.min(r));
     }
     let mut planner = Planner::new(config)?;
     let plan = planner.plan(&grid, start, goal)?;

@@ -67,6 +67,7 @@ pub struct Metrics {
     dropped: Counter,
     results_dropped: Counter,
     evicted: Counter,
+    alone: Counter,
     sessions: Gauge,
     stage_latency: Family<StageLabel, Histogram, fn() -> Histogram>,
     robots: RobotGauges,
@@ -87,6 +88,7 @@ impl Metrics {
             dropped: Counter::default(),
             results_dropped: Counter::default(),
             evicted: Counter::default(),
+            alone: Counter::default(),
             sessions: Gauge::default(),
             stage_latency: Family::new_with_constructor(latency_histogram),
             robots: RobotGauges::default(),
@@ -117,6 +119,11 @@ impl Metrics {
             "stereonav_sessions_evicted",
             "Idle robot sessions removed to make room for a new robot.",
             m.evicted.clone(),
+        );
+        registry.register(
+            "stereonav_frames_alone",
+            "Frames run on their worker's own thread because another worker was busy (the others spread over every core).",
+            m.alone.clone(),
         );
         registry.register("stereonav_sessions", "Robot sessions.", m.sessions.clone());
         registry.register_with_unit(
@@ -194,12 +201,18 @@ impl Metrics {
             ("map", t.map_ms),
             ("plan", t.plan_ms),
             ("total", t.total_ms),
+            ("decode", t.decode_ms),
         ];
         for (stage, ms) in stages {
             self.stage_latency
                 .get_or_create(&[("stage", stage)])
                 .observe(ms / 1000.0);
         }
+    }
+
+    /// A frame run on its worker's own thread (see `Engine::run_turn`).
+    pub fn frame_alone(&self) {
+        self.alone.inc();
     }
 
     pub fn frame_failed(&self) {
@@ -227,6 +240,11 @@ impl Metrics {
     /// Sessions evicted so far.
     pub fn evicted(&self) -> u64 {
         self.evicted.get()
+    }
+
+    /// Frames run on their worker's own thread so far.
+    pub fn frames_alone(&self) -> u64 {
+        self.alone.get()
     }
 
     /// The OpenMetrics text of every metric, with the per-robot gauges set from `robots`.

@@ -19,6 +19,7 @@
 
 use crate::state_dir::{RobotState, StateDir};
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
@@ -189,6 +190,8 @@ struct Inner {
     down: Mutex<Vec<&'static str>>,
     metrics: Metrics,
     saver: Saver,
+    /// Workers running a frame now.
+    busy: AtomicUsize,
 }
 
 /// The sessions waiting to be saved, and whether the service stops.
@@ -232,6 +235,7 @@ impl Engine {
                 down: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
                 saver: Saver::default(),
+                busy: AtomicUsize::new(0),
             }),
         };
         engine.restore_saved_sessions();
@@ -574,12 +578,23 @@ impl Engine {
     }
 
     fn worker(&self, rx: &Mutex<mpsc::Receiver<Arc<Session>>>) {
+        // With one worker no other is ever busy: no thread of its own.
+        let alone = (self.inner.config.workers > 1)
+            .then(|| {
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(1)
+                    .thread_name(|_| "stereonav-worker-alone".into())
+                    .build()
+                    .inspect_err(|e| tracing::warn!(error = %e, "cannot start a worker's own thread: its frames share rayon's pool under load too"))
+                    .ok()
+            })
+            .flatten();
         loop {
             let next = lock(rx).recv();
             let Ok(session) = next else { return };
             let job = lock(&session.waiting).job.take();
             if let Some(job) = job {
-                let result = self.run_contained(&session, &job.frame);
+                let result = self.run_turn(alone.as_ref(), &session, &job.frame);
                 if result.is_ok() && self.save_due(&session) {
                     self.request_save(&session);
                 }
@@ -605,6 +620,29 @@ impl Engine {
                 w.queued = false;
             }
         }
+    }
+
+    /// Runs one frame: on a thread of its own (`alone`, a one-thread pool) while another
+    /// worker is running a frame too, else spread over rayon's global pool. N workers
+    /// each spreading their stereo strips over the global pool kept 2N threads runnable
+    /// on N cores; under load each frame now keeps to one core, and a robot alone still
+    /// gets them all.
+    fn run_turn(
+        &self,
+        alone: Option<&rayon::ThreadPool>,
+        session: &Session,
+        frame: &FrameRequest,
+    ) -> Result<FrameAnswer, FrameError> {
+        let others = self.inner.busy.fetch_add(1, Ordering::SeqCst);
+        let result = match alone {
+            Some(pool) if others > 0 => {
+                self.inner.metrics.frame_alone();
+                pool.install(|| self.run_contained(session, frame))
+            }
+            _ => self.run_contained(session, frame),
+        };
+        self.inner.busy.fetch_sub(1, Ordering::SeqCst);
+        result
     }
 
     /// [`Self::run_frame`], a panic caught: that frame is answered with an internal error,
@@ -639,7 +677,9 @@ impl Engine {
             panic!("fault injected for {}", frame.robot_id);
         }
         let limit = self.inner.config.max_image_pixels;
+        let decode_start = Instant::now();
         let (left, right) = frame.images.decode()?;
+        let decode_ms = decode_start.elapsed().as_secs_f64() * 1e3;
         for (what, img) in [("left", &left), ("right", &right)] {
             let px = u64::from(img.width()) * u64::from(img.height());
             if px > limit {
@@ -690,7 +730,8 @@ impl Engine {
         let out = pipeline
             .process_at(&left, &right, goal, odom)
             .map_err(FrameError::Pipeline)?;
-        let report = out.values();
+        let mut report = out.values();
+        report.timing_ms.decode_ms = decode_ms;
         let nominal = camera.mount.is_some();
         drop(work);
         self.inner.metrics.frame_processed(&report.timing_ms);
@@ -1006,6 +1047,62 @@ mod tests {
         Ok(())
     }
 
+    /// Issue 16, 6: while another worker is running a frame, a frame keeps to its worker's
+    /// own thread; a robot alone is spread over rayon's pool.
+    #[test]
+    fn frames_keep_to_one_core_while_another_worker_is_busy() -> TestResult {
+        let e = Engine::start(EngineConfig {
+            workers: 2,
+            ..config(4, Duration::from_secs(3600))
+        })
+        .0;
+        for _ in 0..4 {
+            run(&e, "a")?;
+        }
+        assert_eq!(
+            e.metrics().frames_alone(),
+            0,
+            "one robot, one frame at a time"
+        );
+        for seq in 1..=8 {
+            let both = [
+                e.submit(testing::frame("a", seq)?),
+                e.submit(testing::frame("b", seq)?),
+            ];
+            for rx in both {
+                rx.blocking_recv()??;
+            }
+        }
+        assert!(
+            e.metrics().frames_alone() > 0,
+            "two robots at once on two workers: no frame ran alone"
+        );
+        Ok(())
+    }
+
+    /// PNG decoding is timed as its own stage, outside the pipeline's total.
+    #[test]
+    fn png_decoding_is_its_own_stage() -> TestResult {
+        use stereonav_pipeline::image::{PngPixels, encode_png};
+        let e = engine(4, Duration::from_secs(3600));
+        let mut frame = testing::frame("a", 1)?;
+        let (camera, left, right) = testing::textured_pair();
+        let png = |px: &[u8]| encode_png(camera.width, camera.height, PngPixels::Gray8(px));
+        frame.images = stereonav_proto::EncodedPair::png(png(&left)?, png(&right)?);
+        let timing = e.submit(frame).blocking_recv()??.report.timing_ms;
+        assert!(timing.decode_ms > 0.0, "{timing:?}");
+        let raw = e
+            .submit(testing::frame("a", 2)?)
+            .blocking_recv()??
+            .report
+            .timing_ms;
+        assert!(
+            raw.decode_ms < timing.decode_ms,
+            "raw {raw:?} vs PNG {timing:?}"
+        );
+        Ok(())
+    }
+
     #[test]
     fn a_full_table_refuses_a_new_robot_while_every_session_is_recent() -> TestResult {
         let e = engine(2, Duration::from_secs(3600));
@@ -1054,7 +1151,7 @@ pub(crate) mod testing {
 
     /// A small rectified pair of random texture at a constant 8 px disparity (a wall
     /// ahead): any frame serves for the session table and the REST routes.
-    fn textured_pair() -> (CameraModel, Vec<u8>, Vec<u8>) {
+    pub(crate) fn textured_pair() -> (CameraModel, Vec<u8>, Vec<u8>) {
         let (w, h, shift) = (160usize, 120usize, 8usize);
         let mut state = 0x2545_f491_u32;
         let mut noise = || {

@@ -10,7 +10,7 @@
 
 use anyhow::Result;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use stereonav_agent::transport::{GrpcTransport, Transport};
+use stereonav_agent::transport::{GrpcTransport, Transport, UnaryGrpcTransport, ZenohTransport};
 use stereonav_pipeline::geometry::Pose2;
 use stereonav_pipeline::{Pipeline, PipelineConfig};
 use stereonav_proto::{EncodedPair, FrameRequest};
@@ -45,6 +45,13 @@ pub struct LoadOptions {
     /// operator's or admin's token does not stream; a robot token names one robot, so
     /// authenticated load runs with `--robots 1` and a token for `load-0`).
     pub token: Option<String>,
+    /// Stream over Zenoh to this endpoint (e.g. `tcp/127.0.0.1:7447`, the service's
+    /// `--zenoh-endpoint`) instead of gRPC to `server`.
+    pub zenoh: Option<String>,
+    /// The Zenoh key prefix (the service's, `stereonav` by default).
+    pub zenoh_prefix: String,
+    /// One unary `Process` call per frame instead of the gRPC stream.
+    pub unary: bool,
 }
 
 /// Resident memory of a process, MiB, from /proc.
@@ -150,13 +157,13 @@ impl RobotTally {
 
 /// Streams one robot's frames and tallies its answers.
 async fn drive_robot(
-    transport: GrpcTransport,
+    transport: Box<dyn Transport>,
     camera: stereonav_pipeline::camera::CameraModel,
     views: std::sync::Arc<Vec<View>>,
     robot: usize,
     (rate, seconds): (f64, f64),
 ) -> Result<RobotTally> {
-    let robot_id = format!("load-{robot}");
+    let robot_id = robot_id(robot);
     let link = transport.open().await?;
     let (tx, mut results) = (link.frames, link.results);
     let frames = (rate * seconds).round() as u64;
@@ -203,6 +210,36 @@ async fn drive_robot(
     Ok(tally)
 }
 
+/// Robot `robot`'s link to the service: Zenoh with `--zenoh`, else gRPC (unary calls with
+/// `--unary`, else the stream).
+fn transport_of(opts: &LoadOptions, robot: usize) -> Box<dyn Transport> {
+    match &opts.zenoh {
+        Some(endpoint) => Box::new(ZenohTransport {
+            endpoints: stereonav_common::zenoh_link::ZenohEndpoints::client_of(endpoint),
+            key_prefix: opts.zenoh_prefix.clone(),
+            robot_id: robot_id(robot),
+        }),
+        None => {
+            let grpc = GrpcTransport {
+                url: opts.server.clone(),
+                token: opts.token.clone(),
+                ca_pem: opts.ca_pem.clone(),
+                identity_pem: None,
+            };
+            if opts.unary {
+                Box::new(UnaryGrpcTransport(grpc))
+            } else {
+                Box::new(grpc)
+            }
+        }
+    }
+}
+
+/// The id of load robot `robot`.
+fn robot_id(robot: usize) -> String {
+    format!("load-{robot}")
+}
+
 pub fn run(opts: &LoadOptions) -> Result<()> {
     anyhow::ensure!(
         opts.robots >= 1 && opts.robots <= 64,
@@ -241,12 +278,7 @@ pub fn run(opts: &LoadOptions) -> Result<()> {
         }
         let tasks: Vec<_> = (0..opts.robots)
             .map(|robot| {
-                let transport = GrpcTransport {
-                    url: opts.server.clone(),
-                    token: opts.token.clone(),
-                    ca_pem: opts.ca_pem.clone(),
-                    identity_pem: None,
-                };
+                let transport = transport_of(opts, robot);
                 tokio::spawn(drive_robot(
                     transport,
                     camera.clone(),

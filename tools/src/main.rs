@@ -78,6 +78,17 @@ enum Command {
         /// Print one JSON object instead of the table.
         #[arg(long)]
         json: bool,
+        /// Stream over Zenoh to this endpoint (the service's `--zenoh-endpoint`, e.g.
+        /// tcp/127.0.0.1:7447) instead of gRPC to --server.
+        #[arg(long)]
+        zenoh: Option<String>,
+        /// Zenoh key prefix, as the service's.
+        #[arg(long, default_value = "stereonav")]
+        zenoh_prefix: String,
+        /// One unary Process call per frame (each waits for the last) instead of the
+        /// gRPC stream.
+        #[arg(long, conflicts_with = "zenoh")]
+        unary: bool,
     },
 }
 
@@ -105,9 +116,15 @@ fn run(cli: Cli) -> Result<()> {
             token_file,
             png,
             json,
+            zenoh,
+            zenoh_prefix,
+            unary,
         } => load::run(&load::LoadOptions {
             png,
             json,
+            zenoh,
+            zenoh_prefix,
+            unary,
             server,
             robots,
             rate_hz: rate,
