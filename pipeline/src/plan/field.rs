@@ -150,8 +150,11 @@ pub(super) struct Field<T> {
 
 /// A row index no ring slot holds.
 const NO_ROW: usize = usize::MAX;
-/// Rows are renormalised every this many iterations: a row's values change by less than
-/// e^3 an iteration, so 8 iterations stay far inside `f32`'s range (2^±126).
+/// Rows are renormalised every this many iterations. The update is a weighted mean of a
+/// cell and its neighbours (weights e^(±Δψ), Δψ < 1 between neighbours), and neighbouring
+/// rows differ by a bounded factor (a cell gets at least a ninth of each neighbour), so a
+/// row changes by a bounded factor an iteration; 8 iterations stay well inside `f32`'s
+/// range (2^±126). A value that still overflowed is caught as lost precision (f64 again).
 const RENORM_EVERY: u32 = 8;
 /// A row whose largest value is off 1 by more than this power of two is brought back.
 const RENORM_MIN_EXP: i32 = 16;

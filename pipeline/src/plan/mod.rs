@@ -321,14 +321,16 @@ impl Planner {
     }
 
     /// Whether cell (x, y) of the last window lost its value to the precision: the front
-    /// has reached it (it is within the iterations' distance of the goal) but it holds 0.
+    /// has reached it (it is within the iterations' distance of the goal) but it holds 0
+    /// (flushed), or it overflowed.
     fn precision_lost(&self, last: &LastField, x: usize, y: usize) -> bool {
         let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
-        let zero = match last.precision {
-            Precision::F32 => self.field32.v[k] <= 0.0,
-            Precision::F64 => self.field64.v[k] <= 0.0,
+        let v = match last.precision {
+            Precision::F32 => f64::from(self.field32.v[k]),
+            Precision::F64 => self.field64.v[k],
         };
-        zero && self.active[k] && self.dist[k] <= last.iterations
+        let held = v > 0.0 && v.is_finite();
+        !held && self.active[k] && self.dist[k] <= last.iterations
     }
 
     /// ln u at cell (x, y) of the last window (−∞ where u = 0).
