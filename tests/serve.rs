@@ -307,7 +307,7 @@ async fn a_small_unary_call_does_not_wait_for_a_delayed_ack() -> TestResult {
     let (cam, r) = room()?;
     let mut c = client(svc.grpc).await?;
     three_frames(&mut c, &cam, &r).await?;
-    let mut fastest = Duration::MAX;
+    let mut times = Vec::new();
     for _ in 0..10 {
         let asked = Instant::now();
         let state = c
@@ -316,10 +316,17 @@ async fn a_small_unary_call_does_not_wait_for_a_delayed_ack() -> TestResult {
             })
             .await?
             .into_inner();
-        fastest = fastest.min(asked.elapsed());
+        times.push(asked.elapsed());
         // Three history events and the current report: far more than 250 bytes.
         assert_eq!(state.history.len(), 3);
     }
+    times.sort();
+    let fastest = times[0];
+    println!(
+        "GetCalibration over loopback: fastest {fastest:?}, median {:?}, slowest {:?}",
+        times[times.len() / 2],
+        times[times.len() - 1]
+    );
     // The fastest of ten: a busy machine may slow some calls, never all by 30 ms.
     assert!(
         fastest < Duration::from_millis(30),
