@@ -4,36 +4,17 @@
 //! `cargo bench -p stereonav-pipeline --bench planner`
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use stereonav_pipeline::map::{FREE, OCCUPIED, OccupancyGrid};
+use stereonav_pipeline::map::OccupancyGrid;
 use stereonav_pipeline::plan::{PlanStatus, Planner, PlannerConfig};
 
-const RES: f64 = 0.05;
+#[path = "support/random_boxes.rs"]
+mod random_boxes;
 
 fn grid(n: u32, seed: u64) -> OccupancyGrid {
-    let mut s = seed;
-    let mut rnd = |m: u32| {
-        s ^= s << 13;
-        s ^= s >> 7;
-        s ^= s << 17;
-        (s % u64::from(m)) as u32
-    };
-    let mut g = match OccupancyGrid::filled(RES, [0.0, 0.0], n, n, FREE) {
+    match random_boxes::random_boxes(n, &mut random_boxes::Rng(seed)) {
         Ok(g) => g,
         Err(e) => panic!("grid: {e}"),
-    };
-    for _ in 0..n / 4 {
-        let (c0, r0, bw, bh) = (rnd(n), rnd(n), 1 + rnd(n / 10), 1 + rnd(n / 10));
-        for r in r0..(r0 + bh).min(n) {
-            for c in c0..(c0 + bw).min(n) {
-                // Keep the corners free for start and goal.
-                if (c < 12 && r < 12) || (c + 12 > n && r + 12 > n) {
-                    continue;
-                }
-                g.set(c, r, OCCUPIED);
-            }
-        }
     }
-    g
 }
 
 /// A* over the planner's inflated mask, 8-connected, no corner cutting, costs 10 and 14.

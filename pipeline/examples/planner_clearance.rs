@@ -6,41 +6,15 @@
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
-use stereonav_pipeline::map::{FREE, OCCUPIED, OccupancyGrid};
+use stereonav_pipeline::map::OccupancyGrid;
 use stereonav_pipeline::plan::{NEIGHBOURS, PlanStatus, Planner, PlannerConfig};
 
-const RES: f64 = 0.05;
+#[path = "../benches/support/random_boxes.rs"]
+mod random_boxes;
+use random_boxes::{RES, Rng, random_boxes as random_map};
+
 /// Clearance is sampled this often along a path, metres (a tenth of a cell).
 const SAMPLE_M: f64 = RES / 10.0;
-
-struct Rng(u64);
-
-impl Rng {
-    fn below(&mut self, n: u32) -> u32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 % u64::from(n)) as u32
-    }
-}
-
-/// The bench's maps: n/4 boxes up to n/10 cells a side, the two far corners kept free.
-fn random_map(n: u32, rng: &mut Rng) -> Result<OccupancyGrid, Box<dyn std::error::Error>> {
-    let mut g = OccupancyGrid::filled(RES, [0.0, 0.0], n, n, FREE)?;
-    for _ in 0..n / 4 {
-        let (c0, r0) = (rng.below(n), rng.below(n));
-        let (bw, bh) = (1 + rng.below(n / 10), 1 + rng.below(n / 10));
-        for r in r0..(r0 + bh).min(n) {
-            for c in c0..(c0 + bw).min(n) {
-                if (c < 12 && r < 12) || (c + 12 > n && r + 12 > n) {
-                    continue;
-                }
-                g.set(c, r, OCCUPIED);
-            }
-        }
-    }
-    Ok(g)
-}
 
 /// Shortest 8-connected path length over free cells, no corner cutting, cells.
 fn shortest(blocked: &[bool], n: usize, s: usize, t: usize) -> Option<f64> {

@@ -148,6 +148,11 @@ pub(super) struct Field<T> {
     row_min_dist: Vec<u32>,
 }
 
+/// The weight of neighbour j in k's scale: `e^(ψk − ψj)`.
+fn weight<T: Real>(psi: &[f64], k: usize, j: usize) -> T {
+    T::of((psi[k] - psi[j]).exp())
+}
+
 /// A row index no ring slot holds.
 const NO_ROW: usize = usize::MAX;
 /// Rows are renormalised every this many iterations. The update is a weighted mean of a
@@ -232,14 +237,13 @@ impl<T: Real> Field<T> {
 
     /// The row weights `a·e^(ψr(y) − ψr(y∓1))` from `psi_row`.
     fn row_weights(&mut self, ph: usize) {
-        let step = |psi: &[f64], k: usize, j: usize| T::of((psi[k] - psi[j]).exp());
         self.wu.clear();
         self.wd.clear();
         self.wu.push(T::ZERO);
         self.wd.push(T::ZERO);
         for y in 1..ph - 1 {
-            self.wu.push(self.a * step(&self.psi_row, y, y - 1));
-            self.wd.push(self.a * step(&self.psi_row, y, y + 1));
+            self.wu.push(self.a * weight(&self.psi_row, y, y - 1));
+            self.wd.push(self.a * weight(&self.psi_row, y, y + 1));
         }
         self.wu.push(T::ZERO);
         self.wd.push(T::ZERO);
@@ -264,15 +268,14 @@ impl<T: Real> Field<T> {
             h.clear();
             h.resize(lay.pw, T::ZERO);
         }
-        let step = |psi: &[f64], k: usize, j: usize| T::of((psi[k] - psi[j]).exp());
         let (pw, ph) = (lay.pw, lay.ph);
         self.wl.clear();
         self.wr.clear();
         self.wl.push(T::ZERO);
         self.wr.push(T::ZERO);
         for x in 1..pw - 1 {
-            self.wl.push(step(lay.psi_col, x, x - 1));
-            self.wr.push(step(lay.psi_col, x, x + 1));
+            self.wl.push(weight(lay.psi_col, x, x - 1));
+            self.wr.push(weight(lay.psi_col, x, x + 1));
         }
         self.wl.push(T::ZERO);
         self.wr.push(T::ZERO);

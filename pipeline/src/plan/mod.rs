@@ -320,26 +320,27 @@ impl Planner {
         Some((last.window, field))
     }
 
+    /// Cell (x, y) of the last window: its padded index, its v and the field's ψr.
+    fn local_value(&self, last: &LastField, x: usize, y: usize) -> (usize, f64, &[f64]) {
+        let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
+        match last.precision {
+            Precision::F32 => (k, self.field32.v[k].into(), &self.field32.psi_row),
+            Precision::F64 => (k, self.field64.v[k], &self.field64.psi_row),
+        }
+    }
+
     /// Whether cell (x, y) of the last window lost its value to the precision: the front
     /// has reached it (it is within the iterations' distance of the goal) but it holds 0
     /// (flushed), or it overflowed.
     fn precision_lost(&self, last: &LastField, x: usize, y: usize) -> bool {
-        let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
-        let v = match last.precision {
-            Precision::F32 => f64::from(self.field32.v[k]),
-            Precision::F64 => self.field64.v[k],
-        };
+        let (k, v, _) = self.local_value(last, x, y);
         let held = v > 0.0 && v.is_finite();
         !held && self.active[k] && self.dist[k] <= last.iterations
     }
 
     /// ln u at cell (x, y) of the last window (−∞ where u = 0).
     fn ln_u_local(&self, last: &LastField, x: usize, y: usize) -> f64 {
-        let k = (y + 1) * field::padded_width(last.window.width()) + x + 1;
-        let (v, psi_row) = match last.precision {
-            Precision::F32 => (self.field32.v[k].into(), &self.field32.psi_row),
-            Precision::F64 => (self.field64.v[k], &self.field64.psi_row),
-        };
+        let (k, v, psi_row) = self.local_value(last, x, y);
         if v > 0.0 && (self.active[k] || k == last.goal) {
             v.ln() - self.psi_col[x + 1] - psi_row[y + 1]
         } else {
