@@ -812,3 +812,36 @@ async fn malformed_protobuf_is_invalid_argument() -> TestResult {
     assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
     Ok(())
 }
+
+/// `--grpc-health-addr`: a plaintext port with `grpc.health.v1` alone (Kubernetes' native
+/// gRPC probe speaks no TLS), serving while the service is, not the perception API.
+#[tokio::test]
+async fn the_plaintext_health_port_answers_the_health_check_only() -> TestResult {
+    let port = free_port()?;
+    let addr = format!("127.0.0.1:{port}");
+    let _svc = start_with(&["--no-zenoh", "--grpc-health-addr", &addr])?;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{addr}"))?
+        .connect()
+        .await?;
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    let answer = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "stereonav.v1.Perception".into(),
+        })
+        .await?
+        .into_inner();
+    assert_eq!(
+        answer.status(),
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    // The perception API is not on this port.
+    let mut perception = PerceptionClient::new(channel);
+    let refused = perception
+        .get_calibration(pb::CalibrationRequest {
+            robot_id: "scout".into(),
+        })
+        .await
+        .expect_err("the health port serves the perception API");
+    assert_eq!(refused.code(), tonic::Code::Unimplemented, "{refused}");
+    Ok(())
+}

@@ -68,6 +68,36 @@ impl Service {
     pub fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
         self.child.try_wait()
     }
+
+    /// `kill -9`: the process ends at once, saving nothing.
+    pub fn kill(&mut self) -> std::io::Result<()> {
+        self.child.kill()?;
+        self.child.wait().map(|_| ())
+    }
+
+    /// SIGTERM (the `kill` command: the standard library sends only SIGKILL); does not wait.
+    pub fn terminate(&self) -> std::io::Result<()> {
+        self.signal("TERM")
+    }
+
+    /// Sends `signal` (a name `kill` knows: STOP, CONT, TERM, ...); does not wait.
+    pub fn signal(&self, signal: &str) -> std::io::Result<()> {
+        let status = Command::new("kill")
+            .args([&format!("-{signal}"), &self.child.id().to_string()])
+            .status()?;
+        if status.success() {
+            Ok(())
+        } else {
+            Err(std::io::Error::other(format!(
+                "kill -{signal} exited with {status}"
+            )))
+        }
+    }
+
+    /// Waits for the process to end.
+    pub fn wait(&mut self) -> std::io::Result<std::process::ExitStatus> {
+        self.child.wait()
+    }
 }
 
 impl Drop for Service {

@@ -91,6 +91,8 @@ pub struct ResultLog {
     pub mount: Option<[f64; 3]>,
     /// Whether the service trusted the frame's path.
     pub trusted: bool,
+    /// The fleet replica that computed the result (empty from a single service).
+    pub replica_id: String,
 }
 
 /// The run's record (TRAJ.json).
@@ -436,7 +438,7 @@ impl<'a> RunState<'a> {
     }
 
     /// Takes every result that has arrived; a closed results channel drops the link.
-    fn take_results(&mut self, now: Instant) {
+    fn take_results(&mut self, now: Instant, base: &mut dyn Base) {
         let Some(link) = self.link.link.as_mut() else {
             return;
         };
@@ -451,7 +453,7 @@ impl<'a> RunState<'a> {
             }
         };
         for answer in answers {
-            self.take_answer(answer);
+            self.take_answer(answer, base);
         }
         for reason in rejections {
             tracing::warn!(robot = %self.opts.robot_id, %reason, "the service rejected a frame");
@@ -465,11 +467,14 @@ impl<'a> RunState<'a> {
 
     /// One result: logged, its map kept, its path placed with its frame's pose and taken
     /// when the service trusts it.
-    fn take_answer(&mut self, mut r: FrameAnswer) {
+    fn take_answer(&mut self, mut r: FrameAnswer, base: &mut dyn Base) {
         let arrived = Instant::now();
         let Some(&(_, pose, captured)) = self.captures.iter().find(|c| c.0 == r.sequence) else {
             return;
         };
+        if let Some(pose) = pose {
+            base.result_received(&r, pose);
+        }
         let path = r.report.path.as_ref();
         self.traj.results.push(ResultLog {
             t: self.t(arrived),
@@ -478,6 +483,7 @@ impl<'a> RunState<'a> {
             path_status: path.map_or("none".into(), |p| format!("{:?}", p.status)),
             mount: mount_of(&r.report.calibration),
             trusted: path.is_some_and(|p| p.trusted),
+            replica_id: r.replica_id.clone(),
         });
         self.last_result = Some(arrived);
         // A path planned on a frame whose perception the service does not trust (weak
@@ -795,7 +801,7 @@ pub async fn run(
             break Outcome::Timeout;
         }
         state.link.keep_up(transport, &opts.robot_id, now).await;
-        state.take_results(now);
+        state.take_results(now, base);
         if let Err(outcome) = state.capture(base, source, now) {
             break outcome;
         }
@@ -852,6 +858,7 @@ mod tests {
             sequence,
             capture_time_ns: 0,
             dropped_frames: 0,
+            replica_id: String::new(),
             report: FrameReport {
                 calibration: CalibrationReport::default(),
                 map,

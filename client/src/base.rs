@@ -32,6 +32,9 @@ pub trait Base: Send {
     fn ground_truth(&self) -> Option<GroundTruth> {
         None
     }
+    /// Each result the service sent, with the odometry pose its frame was captured at: a
+    /// ROS 2 base republishes it (`--ros2-publish`); the others ignore it.
+    fn result_received(&mut self, _answer: &stereonav_proto::FrameAnswer, _pose: Pose2) {}
 }
 
 /// The truth a simulated base knows.

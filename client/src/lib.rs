@@ -8,4 +8,5 @@ pub mod follow;
 pub mod frames;
 pub mod replay;
 pub mod ros2;
+pub mod ros2_out;
 pub mod transport;

@@ -20,9 +20,15 @@ use stereonav_common::zenoh_link::ZenohEndpoints;
     about = "The robot-side agent of stereonav: streams stereo pairs to the service and drives the base along the planned path"
 )]
 struct Cli {
-    /// The service's gRPC address, e.g. http://127.0.0.1:50051.
-    #[arg(long, conflicts_with = "zenoh", required_unless_present = "zenoh")]
-    server: Option<String>,
+    /// The service's gRPC address, e.g. http://127.0.0.1:50051; several, comma-separated,
+    /// for a fleet of replicas: the agent fails over to the next when one cannot be reached.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        conflicts_with = "zenoh",
+        required_unless_present = "zenoh"
+    )]
+    server: Vec<String>,
     /// Reach the service over Zenoh through this endpoint, e.g. tcp/127.0.0.1:7447.
     #[arg(long)]
     zenoh: Option<String>,
@@ -56,6 +62,10 @@ struct Cli {
     /// Zenoh key of the ROS 2 base's odometry.
     #[arg(long, default_value = "odom")]
     odom_key: String,
+    /// Republish each result on the ROS 2 bridge beside cmd_vel (its namespace): map
+    /// (OccupancyGrid), plan (Path), obstacles (MarkerArray), tf (TFMessage), in CDR.
+    #[arg(long, requires = "ros2_base")]
+    ros2_publish: bool,
     /// Goal X,Y in the odometry (simulation: the scene's world) frame, metres. Without one
     /// the agent streams frames and keeps the base stopped.
     #[arg(long, value_parser = parse_xy, allow_hyphen_values = true)]
@@ -163,27 +173,20 @@ fn read_token(path: Option<&std::path::Path>) -> Result<Option<String>> {
 }
 
 fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
-    Ok(match (&cli.server, &cli.zenoh) {
-        (Some(url), _) => Box::new(GrpcTransport {
-            url: url.clone(),
-            token: read_token(cli.token_file.as_deref())?,
-            ca_pem: cli
-                .ca
-                .as_ref()
-                .map(|p| {
-                    std::fs::read(p).with_context(|| format!("cannot read the CA {}", p.display()))
-                })
-                .transpose()?,
-            identity_pem: match (&cli.cert, &cli.key) {
-                (Some(cert), Some(key)) => Some((
-                    std::fs::read(cert)
-                        .with_context(|| format!("cannot read {}", cert.display()))?,
-                    std::fs::read(key).with_context(|| format!("cannot read {}", key.display()))?,
-                )),
-                _ => None,
-            },
-        }),
-        (None, Some(endpoint)) => Box::new(ZenohTransport {
+    Ok(match (cli.server.as_slice(), &cli.zenoh) {
+        ([url], _) => Box::new(grpc_transport(cli, url)?),
+        ([_, ..], _) => {
+            let each = cli
+                .server
+                .iter()
+                .map(|url| Ok(Box::new(grpc_transport(cli, url)?) as Box<dyn Transport>))
+                .collect::<Result<Vec<_>>>()?;
+            Box::new(
+                stereonav_agent::transport::FailoverTransport::new(each)
+                    .context("give at least one --server URL")?,
+            )
+        }
+        ([], Some(endpoint)) => Box::new(ZenohTransport {
             endpoints: ZenohEndpoints {
                 // A tls/ endpoint: the service's CA, and under mTLS the robot's certificate.
                 tls: cli
@@ -200,7 +203,29 @@ fn transport_of(cli: &Cli) -> Result<Box<dyn Transport>> {
             key_prefix: cli.zenoh_prefix.clone(),
             robot_id: cli.robot_id.clone(),
         }),
-        (None, None) => bail!("give --server URL or --zenoh ENDPOINT"),
+        ([], None) => bail!("give --server URL or --zenoh ENDPOINT"),
+    })
+}
+
+/// The gRPC transport to `url`, with the robot's credentials.
+fn grpc_transport(cli: &Cli, url: &str) -> Result<GrpcTransport> {
+    Ok(GrpcTransport {
+        url: url.to_owned(),
+        token: read_token(cli.token_file.as_deref())?,
+        ca_pem: cli
+            .ca
+            .as_ref()
+            .map(|p| {
+                std::fs::read(p).with_context(|| format!("cannot read the CA {}", p.display()))
+            })
+            .transpose()?,
+        identity_pem: match (&cli.cert, &cli.key) {
+            (Some(cert), Some(key)) => Some((
+                std::fs::read(cert).with_context(|| format!("cannot read {}", cert.display()))?,
+                std::fs::read(key).with_context(|| format!("cannot read {}", key.display()))?,
+            )),
+            _ => None,
+        },
     })
 }
 
@@ -259,6 +284,7 @@ fn real_main() -> Result<()> {
                 let config = Ros2BaseConfig {
                     cmd_vel_key: cli.cmd_vel_key.clone(),
                     odom_key: cli.odom_key.clone(),
+                    publish_results: cli.ros2_publish,
                     ..Default::default()
                 };
                 Box::new(Ros2Base::connect(session, config).await?)

@@ -1,7 +1,9 @@
 //! A ROS 2 base reached over Zenoh, as zenoh-bridge-ros2dds maps ROS 2 topics to key
 //! expressions: `geometry_msgs/Twist` in CDR published on `cmd_vel`, `nav_msgs/Odometry`
 //! in CDR read from `odom` (key names configurable for namespaced robots). A real Scout,
-//! or any ROS 2 base, is driven without extra glue.
+//! or any ROS 2 base, is driven without extra glue. With `publish_results` each result is
+//! republished beside them as ROS 2 messages ([`crate::ros2_out`]): `map`, `plan`,
+//! `obstacles`, `tf`.
 
 use crate::base::{Base, Pose2};
 use crate::cdr::{decode_odometry, encode_twist};
@@ -24,6 +26,8 @@ pub struct Ros2BaseConfig {
     /// For the stopping distance, m/s².
     pub max_linear_accel: f64,
     pub radius_m: f64,
+    /// Republish each result as ROS 2 messages under the namespace of `cmd_vel_key`.
+    pub publish_results: bool,
 }
 
 impl Default for Ros2BaseConfig {
@@ -36,6 +40,7 @@ impl Default for Ros2BaseConfig {
             max_angular: 1.2,
             max_linear_accel: 0.8,
             radius_m: 0.205,
+            publish_results: false,
         }
     }
 }
@@ -56,6 +61,24 @@ pub struct Ros2Base {
     publisher: zenoh::pubsub::Publisher<'static>,
     _subscriber: zenoh::pubsub::Subscriber<()>,
     state: Arc<Mutex<OdomState>>,
+    outputs: Option<Outputs>,
+}
+
+/// The publishers of the ROS 2 outputs.
+struct Outputs {
+    map: zenoh::pubsub::Publisher<'static>,
+    plan: zenoh::pubsub::Publisher<'static>,
+    obstacles: zenoh::pubsub::Publisher<'static>,
+    tf: zenoh::pubsub::Publisher<'static>,
+}
+
+/// The key of output `topic` beside `cmd_vel_key` (its namespace: `robot1/cmd_vel` →
+/// `robot1/map`).
+pub fn output_key(cmd_vel_key: &str, topic: &str) -> String {
+    match cmd_vel_key.rsplit_once('/') {
+        Some((namespace, _)) => format!("{namespace}/{topic}"),
+        None => topic.to_owned(),
+    }
 }
 
 impl std::fmt::Debug for Ros2Base {
@@ -100,12 +123,35 @@ impl Ros2Base {
             })
             .await
             .map_err(|e| anyhow!("cannot subscribe to {:?}: {e}", config.odom_key))?;
+        let outputs = if config.publish_results {
+            let publisher = |topic: &str| {
+                let key = output_key(&config.cmd_vel_key, topic);
+                let session = session.clone();
+                async move {
+                    session
+                        .declare_publisher(key.clone())
+                        // A result not sent now is replaced by the next one.
+                        .congestion_control(zenoh::qos::CongestionControl::Drop)
+                        .await
+                        .map_err(|e| anyhow!("cannot publish on {key:?}: {e}"))
+                }
+            };
+            Some(Outputs {
+                map: publisher("map").await?,
+                plan: publisher("plan").await?,
+                obstacles: publisher("obstacles").await?,
+                tf: publisher("tf").await?,
+            })
+        } else {
+            None
+        };
         Ok(Self {
             config,
             _session: session,
             publisher,
             _subscriber: subscriber,
             state,
+            outputs,
         })
     }
 
@@ -156,6 +202,22 @@ impl Base for Ros2Base {
             .arrived
             .is_some_and(|t| t.elapsed() < ODOMETRY_TIMEOUT)
     }
+
+    fn result_received(&mut self, answer: &stereonav_proto::FrameAnswer, pose: Pose2) {
+        let Some(out) = &self.outputs else {
+            return;
+        };
+        let m = crate::ros2_out::messages(answer, pose);
+        // A lost message is replaced by the next result's.
+        if let Some(map) = m.map {
+            let _ = out.map.put(map).wait();
+        }
+        if let Some(plan) = m.plan {
+            let _ = out.plan.put(plan).wait();
+        }
+        let _ = out.obstacles.put(m.obstacles).wait();
+        let _ = out.tf.put(m.tf).wait();
+    }
 }
 
 impl Drop for Ros2Base {
@@ -175,10 +237,9 @@ mod tests {
             .port())
     }
 
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn reads_odom_and_publishes_cmd_vel() -> Result<()> {
+    /// The robot's side: a peer listening on a free loopback endpoint, and the endpoint.
+    async fn robot_peer() -> Result<(zenoh::Session, String)> {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
-        // The robot's side: a peer listening on loopback.
         let robot = ZenohEndpoints {
             mode: "peer".into(),
             listen: vec![endpoint.clone()],
@@ -186,6 +247,12 @@ mod tests {
         }
         .open()
         .await?;
+        Ok((robot, endpoint))
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn reads_odom_and_publishes_cmd_vel() -> Result<()> {
+        let (robot, endpoint) = robot_peer().await?;
         let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
         let _cmd = robot
             .declare_subscriber("cmd_vel")
@@ -222,6 +289,96 @@ mod tests {
             .await?
             .ok_or_else(|| anyhow!("no stop"))?;
         assert_eq!(bytes, encode_twist(0.0, 0.0));
+        Ok(())
+    }
+
+    #[test]
+    fn outputs_sit_beside_cmd_vel() {
+        assert_eq!(output_key("cmd_vel", "map"), "map");
+        assert_eq!(output_key("robot1/cmd_vel", "tf"), "robot1/tf");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn results_are_republished_as_ros2_messages() -> Result<()> {
+        let (robot, endpoint) = robot_peer().await?;
+        let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel();
+        let _all = robot
+            .declare_subscriber("robot1/*")
+            .callback(move |s| {
+                let _ = tx.send((
+                    s.key_expr().as_str().to_owned(),
+                    s.payload().to_bytes().to_vec(),
+                ));
+            })
+            .await
+            .map_err(|e| anyhow!("{e}"))?;
+        let session = ZenohEndpoints::client_of(&endpoint).open().await?;
+        let config = Ros2BaseConfig {
+            cmd_vel_key: "robot1/cmd_vel".into(),
+            odom_key: "robot1/odom".into(),
+            publish_results: true,
+            ..Default::default()
+        };
+        let mut base = Ros2Base::connect(session, config).await?;
+        let mut grid = stereonav_pipeline::map::OccupancyGrid::filled(
+            0.05,
+            [0.0, -1.0],
+            4,
+            3,
+            stereonav_pipeline::map::FREE,
+        )?;
+        grid.data[5] = 100;
+        let answer = stereonav_proto::FrameAnswer {
+            robot_id: "robot1".into(),
+            sequence: 3,
+            capture_time_ns: 12_500_000_000,
+            dropped_frames: 0,
+            replica_id: String::new(),
+            report: stereonav_pipeline::pipeline::FrameReport {
+                calibration: stereonav_pipeline::pipeline::CalibrationReport {
+                    pitch_deg: Some(20.0),
+                    height_m: Some(0.45),
+                    roll_deg: Some(0.0),
+                    ..Default::default()
+                },
+                map: Some(grid),
+                path: Some(stereonav_pipeline::plan::Plan {
+                    status: stereonav_pipeline::plan::PlanStatus::Found,
+                    waypoints_m: vec![[0.0, 0.0], [1.0, 0.0]],
+                    length_m: 1.0,
+                    lee_length_cells: Some(20),
+                    iterations: 1,
+                    trusted: true,
+                    timing_ms: stereonav_pipeline::plan::PlanTiming::default(),
+                }),
+                clusters: Vec::new(),
+                warnings: Vec::new(),
+                floor_residual_fraction: 0.0,
+                timing_ms: stereonav_pipeline::pipeline::StageTiming::default(),
+            },
+        };
+        let pose = Pose2 {
+            x: 1.0,
+            y: 2.0,
+            theta: 0.5,
+        };
+        let expected = crate::ros2_out::messages(&answer, pose);
+        let mut seen = std::collections::BTreeMap::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        // The subscriber may not be matched at once: publish until all four came.
+        while seen.len() < 4 {
+            anyhow::ensure!(Instant::now() < deadline, "only {:?} arrived", seen.keys());
+            base.result_received(&answer, pose);
+            while let Ok(Some((key, bytes))) =
+                tokio::time::timeout(Duration::from_millis(200), rx.recv()).await
+            {
+                seen.insert(key, bytes);
+            }
+        }
+        assert_eq!(seen.get("robot1/map"), expected.map.as_ref());
+        assert_eq!(seen.get("robot1/plan"), expected.plan.as_ref());
+        assert_eq!(seen.get("robot1/obstacles"), Some(&expected.obstacles));
+        assert_eq!(seen.get("robot1/tf"), Some(&expected.tf));
         Ok(())
     }
 }

@@ -201,6 +201,15 @@ impl Transport for ZenohTransport {
                 .with(zenoh::handlers::FifoChannel::new(RESULT_BUFFER))
                 .await
                 .map_err(|e| anyhow::anyhow!("zenoh subscriber {}: {e}", keys.errors()))?;
+            // Announces the robot to a fleet of replicas (see the service's `fleet`): the
+            // replica that owns it then subscribes to its frames.
+            let token_key =
+                stereonav_common::zenoh_link::robot_token(&self.key_prefix, &self.robot_id);
+            let token = session
+                .liveliness()
+                .declare_token(&token_key)
+                .await
+                .map_err(|e| anyhow::anyhow!("zenoh liveliness token {token_key}: {e}"))?;
             let (ftx, mut frx) = mpsc::channel::<FrameRequest>(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             tokio::spawn(async move {
@@ -230,12 +239,66 @@ impl Transport for ZenohTransport {
                         }
                     }
                 }
+                drop(token);
                 let _ = session.close().await;
             });
             Ok(Link {
                 frames: ftx,
                 results: rrx,
             })
+        })
+    }
+}
+
+/// Several services, tried in turn (`--server URL,URL,...`): a link opens to the service
+/// that answered last, and when that one cannot be reached, to the next that can. A fleet
+/// of replicas behind several addresses: a robot whose replica dies goes on with another.
+pub struct FailoverTransport {
+    transports: Vec<Box<dyn Transport>>,
+    /// The transport that opened the last link.
+    current: std::sync::atomic::AtomicUsize,
+}
+
+impl std::fmt::Debug for FailoverTransport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FailoverTransport")
+            .field("transports", &self.transports.len())
+            .field("current", &self.current)
+            .finish()
+    }
+}
+
+impl FailoverTransport {
+    /// Tries `transports` in their order first; `None` when there is none.
+    pub fn new(transports: Vec<Box<dyn Transport>>) -> Option<Self> {
+        (!transports.is_empty()).then(|| Self {
+            transports,
+            current: std::sync::atomic::AtomicUsize::new(0),
+        })
+    }
+}
+
+impl Transport for FailoverTransport {
+    fn open(&self) -> Pin<Box<dyn Future<Output = anyhow::Result<Link>> + Send + '_>> {
+        use std::sync::atomic::Ordering;
+        Box::pin(async move {
+            let n = self.transports.len();
+            let first = self.current.load(Ordering::Relaxed);
+            let mut failures = Vec::new();
+            for k in 0..n {
+                let i = (first + k) % n;
+                match self.transports[i].open().await {
+                    Ok(link) => {
+                        if i != first {
+                            tracing::info!(from = first, to = i, "failed over to another service");
+                        }
+                        self.current.store(i, Ordering::Relaxed);
+                        return Ok(link);
+                    }
+                    Err(e) => failures.push(format!("#{i}: {e:#}")),
+                }
+            }
+            anyhow::bail!("no service could be reached: {}", failures.join("; "))
         })
     }
 }

@@ -6,7 +6,14 @@
 //! - `<prefix>/<robot>/frames`: `StereoFrame`s from the robot;
 //! - `<prefix>/<robot>/results`: `FrameResult`s to the robot;
 //! - `<prefix>/<robot>/errors`: why a frame got no result (UTF-8 text);
-//! - `<prefix>/<robot>/calibration`: a queryable answering `CalibrationState`.
+//! - `<prefix>/<robot>/calibration`: a queryable answering `CalibrationState`;
+//! - `<prefix>/<robot>/state`: the robot's state as the fleet's replicas hand it over
+//!   (`RobotStateSnapshot`), published and queryable;
+//! - `<prefix>/@robot/<robot>`: a liveliness token, alive while the robot streams;
+//! - `<prefix>/@replica/<replica>`: a liveliness token, alive while a service replica runs;
+//! - `<prefix>/@fleet/load/<replica>`: a replica's load (JSON), published every second;
+//! - `<prefix>/@fleet/reset/<robot>`: a queryable of the robot's owner that resets its
+//!   calibration and answers `CalibrationState` (REST and gRPC on any replica ask it).
 
 use std::path::{Path, PathBuf};
 
@@ -19,6 +26,12 @@ pub enum ZenohLinkError {
     Endpoint(String),
     #[error("zenoh key prefix {0:?} is not a plain key (no *, $, ?, #; not empty)")]
     KeyPrefix(String),
+    #[error(
+        "{what} {id:?} is not a plain key chunk (1 to 128 characters, no /, *, $, ?, #, @ first)"
+    )]
+    KeyChunk { what: &'static str, id: String },
+    #[error("the zenoh link lease must be at least 1 ms")]
+    Lease,
     /// Zenoh's own errors are boxed trait objects: kept as their message.
     #[error("zenoh {what}: {message}")]
     Zenoh { what: String, message: String },
@@ -38,6 +51,10 @@ pub struct ZenohEndpoints {
     /// Zenoh's access control: the JSON5 object of its `access_control` setting (rules,
     /// subjects such as certificate common names, policies); `None`: none.
     pub access_control: Option<String>,
+    /// Zenoh's link lease (`transport/link/tx/lease`), milliseconds: a peer that goes
+    /// silent this long is taken for gone and its liveliness tokens with it. `None`:
+    /// Zenoh's default, 10 000 ms.
+    pub lease_ms: Option<u64>,
 }
 
 impl Default for ZenohEndpoints {
@@ -49,6 +66,7 @@ impl Default for ZenohEndpoints {
             multicast_scouting: false,
             tls: None,
             access_control: None,
+            lease_ms: None,
         }
     }
 }
@@ -143,6 +161,17 @@ impl ZenohEndpoints {
                 )?;
             }
         }
+        if let Some(lease) = self.lease_ms {
+            if lease == 0 {
+                return Err(ZenohLinkError::Lease);
+            }
+            set(
+                &mut c,
+                "transport/link/tx/lease",
+                lease.to_string(),
+                format!("link lease {lease} ms"),
+            )?;
+        }
         if let Some(acl) = &self.access_control {
             set(
                 &mut c,
@@ -200,6 +229,36 @@ impl RobotKeys {
     pub fn calibration(&self) -> String {
         format!("{}/calibration", self.base)
     }
+
+    pub fn state(&self) -> String {
+        format!("{}/state", self.base)
+    }
+}
+
+/// The liveliness token of a streaming robot, `<prefix>/@robot/<robot>`.
+pub fn robot_token(prefix: &str, robot: &str) -> String {
+    format!("{prefix}/@robot/{robot}")
+}
+
+/// The liveliness token of a service replica, `<prefix>/@replica/<replica>`.
+pub fn replica_token(prefix: &str, replica: &str) -> String {
+    format!("{prefix}/@replica/{replica}")
+}
+
+/// A robot or replica id usable as one key chunk: 1 to 128 characters, none of `/*$?#`,
+/// not starting with `@` (Zenoh's verbatim chunks).
+pub fn check_chunk(what: &'static str, id: &str) -> Result<(), ZenohLinkError> {
+    if id.is_empty()
+        || id.len() > 128
+        || id.contains(['/', '*', '$', '?', '#'])
+        || id.starts_with('@')
+    {
+        return Err(ZenohLinkError::KeyChunk {
+            what,
+            id: id.to_owned(),
+        });
+    }
+    Ok(())
 }
 
 /// A prefix is a plain key: not empty, no wildcards or verbatim chunks.

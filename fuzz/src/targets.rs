@@ -88,6 +88,13 @@ pub fn all() -> Vec<Target> {
             make: || Box::new(|b| stereonav_agent::cdr::decode_odometry(b).is_ok()),
         },
         Target {
+            name: "state_snapshot",
+            what: "RobotStateSnapshot bytes (a fleet's handover) → a robot state → taken up by an engine, which runs a frame on it",
+            seeds: snapshot_seeds,
+            dictionary: JSON,
+            make: snapshot_target,
+        },
+        Target {
             name: "tokens_toml",
             what: "TOKENS.toml → the access rule",
             seeds: tokens_seeds,
@@ -270,14 +277,7 @@ fn frame_seeds() -> Vec<Vec<u8>> {
 /// A service engine with one worker; a frame the service answers is accepted, and a panic
 /// it caught (`FrameError::Panicked`) is a finding.
 fn frame_target() -> Run {
-    let (engine, _workers) = Engine::start(EngineConfig {
-        workers: 1,
-        max_sessions: 8,
-        session_idle: Duration::ZERO,
-        max_image_pixels: 64 * 64,
-        pipeline: PipelineConfig::default(),
-        state_dir: None,
-    });
+    let engine = small_engine();
     Box::new(move |bytes| {
         let Ok(frame) = stereonav_proto::decode_frame(bytes) else {
             return false;
@@ -408,6 +408,72 @@ fn grid_target() -> Run {
         let start = [grid.origin_m[0] + 0.1 * w, grid.origin_m[1] + 0.5 * h];
         let goal = [grid.origin_m[0] + 0.9 * w, grid.origin_m[1] + 0.5 * h];
         planner.plan(&grid, start, goal).is_ok()
+    })
+}
+
+/// A service engine for the targets: one worker, images up to 64×64.
+fn small_engine() -> Engine {
+    Engine::start(EngineConfig {
+        workers: 1,
+        max_sessions: 8,
+        session_idle: Duration::ZERO,
+        max_image_pixels: 64 * 64,
+        pipeline: PipelineConfig::default(),
+        state_dir: None,
+        replica_id: String::new(),
+        publish_state: None,
+    })
+    .0
+}
+
+/// Snapshots of a robot after a frame with odometry (memory and calibration filled in).
+fn snapshot_seeds() -> Vec<Vec<u8>> {
+    let engine = small_engine();
+    let mut seeds = Vec::new();
+    for bytes in frame_seeds() {
+        let Ok(frame) = stereonav_proto::decode_frame(&bytes) else {
+            continue;
+        };
+        let robot = frame.robot_id.clone();
+        if !matches!(engine.submit(frame).blocking_recv(), Ok(Ok(_))) {
+            continue;
+        }
+        if let Some((_, snapshot)) = engine
+            .state_of(&robot)
+            .and_then(|s| stereonav_server::fleet::encode_state(&s, "seed"))
+        {
+            seeds.push(snapshot);
+        }
+    }
+    engine.shutdown();
+    seeds
+}
+
+/// A snapshot that decodes as a robot's state is taken up by a fresh engine, and a frame
+/// of that robot (with odometry) runs on it; a panic in either is a finding.
+fn snapshot_target() -> Run {
+    let frame = frame_seeds().into_iter().find_map(|b| {
+        stereonav_proto::decode_frame(&b)
+            .ok()
+            .filter(|f| f.odom.is_some())
+    });
+    Box::new(move |bytes| {
+        let Some(state) = stereonav_server::fleet::decode_any_state(bytes) else {
+            return false;
+        };
+        let robot = state.robot_id.clone();
+        let engine = small_engine();
+        let taken = engine.adopt(state);
+        if let (true, Some(mut frame)) = (taken, frame.clone()) {
+            frame.robot_id = robot;
+            let answer = engine.submit(frame).blocking_recv();
+            assert!(
+                !matches!(answer, Ok(Err(FrameError::Panicked { .. }))),
+                "the engine panicked on a frame after taking up a snapshot"
+            );
+        }
+        engine.shutdown();
+        taken
     })
 }
 

@@ -7,7 +7,7 @@
 use std::time::Duration;
 use stereonav_fuzz::{Budget, fuzz, targets};
 
-/// Seconds per target in CI: 8 targets × this stays well under two minutes.
+/// Seconds per target in CI: 9 targets × this stays well under two minutes.
 const SECONDS_PER_TARGET: f64 = 6.0;
 
 #[test]

@@ -19,6 +19,8 @@ pub struct FrameAnswer {
     pub capture_time_ns: i64,
     /// The robot's frames dropped so far by the service.
     pub dropped_frames: u64,
+    /// The fleet replica that computed it (empty outside a fleet).
+    pub replica_id: String,
     pub report: FrameReport,
 }
 
@@ -65,6 +67,7 @@ impl From<&FrameAnswer> for pb::FrameResult {
             sequence: a.sequence,
             capture_time_ns: a.capture_time_ns,
             dropped_frames: a.dropped_frames,
+            replica_id: a.replica_id.clone(),
             ..pb::FrameResult::from(&a.report)
         }
     }
@@ -79,6 +82,7 @@ impl TryFrom<&pb::FrameResult> for FrameAnswer {
             sequence: r.sequence,
             capture_time_ns: r.capture_time_ns,
             dropped_frames: r.dropped_frames,
+            replica_id: r.replica_id.clone(),
             report: FrameReport {
                 calibration: r
                     .calibration
@@ -105,7 +109,8 @@ impl TryFrom<&pb::FrameResult> for FrameAnswer {
     }
 }
 
-fn calibration_report(c: &pb::Calibration) -> Result<CalibrationReport, ProtoError> {
+/// A wire calibration as the pipeline reports it.
+pub fn calibration_report(c: &pb::Calibration) -> Result<CalibrationReport, ProtoError> {
     let mount = c.has_mount;
     let floor = c.floor_pixels > 0;
     Ok(CalibrationReport {
@@ -314,6 +319,7 @@ mod tests {
             sequence: 7,
             capture_time_ns: 1_000,
             dropped_frames: 2,
+            replica_id: "replica-b".into(),
             report,
         };
         let back = FrameAnswer::try_from(&pb::FrameResult::from(&answer))?;

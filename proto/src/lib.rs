@@ -9,7 +9,7 @@ use stereonav_pipeline::plan::{Plan, PlanStatus};
 use stereonav_pipeline::segment::ClusterKind;
 
 mod answer;
-pub use answer::{FrameAnswer, FrameRejection};
+pub use answer::{FrameAnswer, FrameRejection, calibration_report};
 
 /// The generated messages and services.
 #[allow(clippy::all, missing_debug_implementations)]
@@ -469,6 +469,7 @@ impl From<&FrameReport> for pb::FrameResult {
             sequence: 0,
             capture_time_ns: 0,
             error: None,
+            replica_id: String::new(),
             calibration: Some(calibration(&r.calibration)),
             clusters: r.clusters.iter().map(cluster).collect(),
             warnings: r

@@ -134,7 +134,7 @@ const ACL_MESSAGES: [&str; 9] = [
 /// Zenoh access control (its `access_control` object, as JSON, which is JSON5) for a
 /// service that robots reach with client certificates: by default everything is denied;
 /// what a robot sends (ingress: frames, subscriptions, queries) is allowed only under its
-/// own `<prefix>/<robot>/**`, its certificate's common name being the robot id; what the
+/// own `<prefix>/<robot>/**` and its token `<prefix>/@robot/<robot>`, its certificate's common name being the robot id; what the
 /// service sends a robot (egress) is allowed under `<prefix>/**`, which reaches the robot
 /// only where it could subscribe or query, so under its own keys.
 pub fn zenoh_acl(robots: &[String], prefix: &str) -> String {
@@ -152,7 +152,8 @@ pub fn zenoh_acl(robots: &[String], prefix: &str) -> String {
             "messages": ACL_MESSAGES,
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [format!("{prefix}/{robot}/**")],
+            // Its keys, and its liveliness token for a fleet of replicas.
+            "key_exprs": [format!("{prefix}/{robot}/**"), format!("{prefix}/@robot/{robot}")],
         }));
         subjects.push(serde_json::json!({
             "id": robot,
@@ -200,7 +201,10 @@ mod tests {
                 .cloned()
         };
         let own = rule("b-own-keys").ok_or("no rule for b")?;
-        assert_eq!(own["key_exprs"], serde_json::json!(["p/b/**"]));
+        assert_eq!(
+            own["key_exprs"],
+            serde_json::json!(["p/b/**", "p/@robot/b"])
+        );
         assert_eq!(own["flows"], serde_json::json!(["ingress"]));
         assert_eq!(
             acl["subjects"][1],

@@ -1,6 +1,7 @@
 //! The gRPC adapter: `stereonav.v1.Perception` over the session engine.
 
 use crate::auth::{Action, Auth, Denied, Identity};
+use crate::fleet::{FleetHandle, ForwardError, ForwardLink};
 use crate::sessions::{Engine, FrameAnswer, FrameError, SessionInfo};
 use std::pin::Pin;
 use std::sync::Arc;
@@ -18,11 +19,82 @@ const STREAM_RESULT_BUFFER: usize = 4;
 pub struct PerceptionService {
     engine: Engine,
     auth: Arc<Auth>,
+    /// In a fleet: frames go to each robot's owner over Zenoh, and calibration calls too.
+    fleet: Option<FleetHandle>,
 }
 
 impl PerceptionService {
-    pub fn new(engine: Engine, auth: Arc<Auth>) -> Self {
-        Self { engine, auth }
+    pub fn new(engine: Engine, auth: Arc<Auth>, fleet: Option<FleetHandle>) -> Self {
+        Self {
+            engine,
+            auth,
+            fleet,
+        }
+    }
+}
+
+/// A forwarding failure as a gRPC status.
+fn forward_status(e: ForwardError) -> Status {
+    let message = crate::error_chain(&e);
+    match e {
+        ForwardError::Refused { .. } => Status::not_found(message),
+        ForwardError::NoAnswer { .. } => Status::unavailable(message),
+        ForwardError::RobotId(_) => Status::invalid_argument(message),
+        _ => Status::internal(message),
+    }
+}
+
+/// Relays a robot's results from its owner into a stream, until the stream closes.
+fn relay(
+    mut results: tokio::sync::broadcast::Receiver<pb::FrameResult>,
+    tx: tokio::sync::mpsc::Sender<Result<pb::FrameResult, Status>>,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        loop {
+            match results.recv().await {
+                Ok(r) => {
+                    if tx.send(Ok(r)).await.is_err() {
+                        break;
+                    }
+                }
+                // A slow stream skips results, as the engine skips frames.
+                Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => break,
+            }
+        }
+    })
+}
+
+/// A stream's frames in a fleet: each robot's link to its owner, with its relay.
+#[derive(Default)]
+struct Forwarding {
+    links: std::collections::HashMap<String, (Arc<ForwardLink>, tokio::task::JoinHandle<()>)>,
+}
+
+impl Forwarding {
+    async fn send(
+        &mut self,
+        fleet: &FleetHandle,
+        frame: &pb::StereoFrame,
+        tx: &tokio::sync::mpsc::Sender<Result<pb::FrameResult, Status>>,
+    ) -> Result<(), ForwardError> {
+        if !self.links.contains_key(&frame.robot_id) {
+            let link = fleet.ingress.link(&frame.robot_id).await?;
+            let task = relay(link.subscribe(), tx.clone());
+            self.links.insert(frame.robot_id.clone(), (link, task));
+        }
+        match self.links.get(&frame.robot_id) {
+            Some((link, _)) => link.send(frame).await,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Forwarding {
+    fn drop(&mut self) {
+        for (_, task) in self.links.values() {
+            task.abort();
+        }
     }
 }
 
@@ -128,6 +200,11 @@ impl Perception for PerceptionService {
         let mut frames = request.into_inner();
         let (tx, rx) = tokio::sync::mpsc::channel(STREAM_RESULT_BUFFER);
         let engine = self.engine.clone();
+        if let Some(fleet) = self.fleet.clone() {
+            tokio::spawn(forward_stream(fleet, identity, auth, frames, tx));
+            let out = tokio_stream::wrappers::ReceiverStream::new(rx);
+            return Ok(Response::new(Box::pin(out)));
+        }
         tokio::spawn(async move {
             // Results of one session come back in order: its frames run one after another.
             // Bounded: a client that sends but never reads is slowed down, not buffered.
@@ -199,6 +276,11 @@ impl Perception for PerceptionService {
     ) -> Result<Response<pb::FrameResult>, Status> {
         let frame = request.get_ref();
         allow(&self.auth, &request, Action::Stream(&frame.robot_id))?;
+        if let Some(fleet) = &self.fleet {
+            return forward_unary(fleet, request.into_inner())
+                .await
+                .map(Response::new);
+        }
         let rx = submit(&self.engine, request.into_inner());
         match rx.await {
             Ok(Ok(answer)) => Ok(Response::new(pb::FrameResult::from(&answer))),
@@ -217,6 +299,14 @@ impl Perception for PerceptionService {
             Action::ReadRobot(&request.get_ref().robot_id),
         )?;
         let id = request.into_inner().robot_id;
+        if let Some(fleet) = FleetHandle::elsewhere(self.fleet.as_ref(), &id) {
+            return fleet
+                .ingress
+                .calibration(&id)
+                .await
+                .map(Response::new)
+                .map_err(forward_status);
+        }
         self.engine
             .session(&id)
             .map(|s| Response::new(calibration_state(&s)))
@@ -229,9 +319,95 @@ impl Perception for PerceptionService {
     ) -> Result<Response<pb::CalibrationState>, Status> {
         allow(&self.auth, &request, Action::Reset)?;
         let id = request.into_inner().robot_id;
+        if let Some(fleet) = FleetHandle::elsewhere(self.fleet.as_ref(), &id) {
+            return fleet
+                .ingress
+                .reset(&id)
+                .await
+                .map(Response::new)
+                .map_err(forward_status);
+        }
         self.engine
             .reset_calibration(&id)
             .map(|s| Response::new(calibration_state(&s)))
             .ok_or_else(|| Status::not_found(format!("no session for robot {id:?}")))
     }
+}
+
+/// A stream in a fleet: each frame (its robot checked as in a single service) goes to its
+/// robot's owner over Zenoh; the owner's results come back on the stream.
+async fn forward_stream(
+    fleet: FleetHandle,
+    identity: Option<Identity>,
+    auth: Arc<Auth>,
+    mut frames: Streaming<pb::StereoFrame>,
+    tx: tokio::sync::mpsc::Sender<Result<pb::FrameResult, Status>>,
+) {
+    let mut forwarding = Forwarding::default();
+    while let Some(frame) = frames.next().await {
+        let frame = match frame {
+            Ok(f) => f,
+            Err(e) => {
+                let _ = tx.send(Err(e)).await;
+                break;
+            }
+        };
+        if let Some(who) = &identity
+            && let Err(d) = auth.check_identity(who, Action::Stream(&frame.robot_id))
+        {
+            tracing::warn!(robot = %frame.robot_id, caller = %who.name, "frames refused: not this caller's robot");
+            let _ = tx.send(Err(denied(d))).await;
+            break;
+        }
+        if let Err(e) = forwarding.send(&fleet, &frame, &tx).await {
+            let rejection = pb::FrameResult::from(&FrameRejection {
+                robot_id: frame.robot_id.clone(),
+                sequence: frame.sequence,
+                code: "unavailable".into(),
+                message: crate::error_chain(&e),
+            });
+            if tx.send(Ok(rejection)).await.is_err() {
+                break;
+            }
+        }
+    }
+}
+
+/// A unary call in a fleet: the frame to its owner, and the owner's result for it (or an
+/// error the owner reported meanwhile).
+async fn forward_unary(
+    fleet: &FleetHandle,
+    frame: pb::StereoFrame,
+) -> Result<pb::FrameResult, Status> {
+    let link = fleet
+        .ingress
+        .link(&frame.robot_id)
+        .await
+        .map_err(forward_status)?;
+    let mut results = link.subscribe();
+    link.send(&frame).await.map_err(forward_status)?;
+    let answer = async {
+        loop {
+            match results.recv().await {
+                Ok(r) if r.sequence == frame.sequence && r.error.is_none() => return Ok(r),
+                Ok(r) if r.error.is_some() && (r.sequence == frame.sequence || r.sequence == 0) => {
+                    let message = r.error.map(|e| e.message).unwrap_or_default();
+                    return Err(Status::internal(message));
+                }
+                Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                Err(tokio::sync::broadcast::error::RecvError::Closed) => {
+                    return Err(Status::unavailable("the link to the robot's owner closed"));
+                }
+            }
+        }
+    };
+    tokio::time::timeout(crate::fleet::FORWARD_TIMEOUT, answer)
+        .await
+        .map_err(|_| {
+            Status::deadline_exceeded(format!(
+                "no result from the owner of robot {:?} within {} s",
+                frame.robot_id,
+                crate::fleet::FORWARD_TIMEOUT.as_secs()
+            ))
+        })?
 }

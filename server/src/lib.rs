@@ -10,6 +10,7 @@ pub mod auth;
 pub mod certs;
 pub mod draw;
 pub mod files;
+pub mod fleet;
 pub mod grpc;
 pub mod metrics;
 pub mod picture;

@@ -108,6 +108,10 @@ enum Command {
         /// REST listen address (default 0.0.0.0:8080 with tokens, else 127.0.0.1:8080).
         #[arg(long)]
         http_addr: Option<std::net::SocketAddr>,
+        /// A plaintext gRPC port with only the health service (grpc.health.v1), for
+        /// Kubernetes' native gRPC probe when gRPC itself is TLS, e.g. 0.0.0.0:50052.
+        #[arg(long)]
+        grpc_health_addr: Option<std::net::SocketAddr>,
         /// Pipeline worker threads (default: one per core).
         #[arg(long)]
         workers: Option<usize>,
@@ -141,6 +145,16 @@ enum Command {
         /// endpoints and --client-ca, confines each robot's certificate to its own keys.
         #[arg(long)]
         zenoh_acl: Option<PathBuf>,
+        /// Run as one replica of a fleet, with this id: robots are shared out among the
+        /// replicas over Zenoh and handed over with their state (needs Zenoh).
+        #[arg(long)]
+        replica_id: Option<String>,
+        /// Zenoh mode: "peer" or "client" (a fleet replica is a client of its routers).
+        #[arg(long)]
+        zenoh_mode: Option<String>,
+        /// A Zenoh router (or peer) to connect to, e.g. tcp/10.0.0.5:7447; repeatable.
+        #[arg(long)]
+        zenoh_connect: Vec<String>,
     },
     /// Make development certificates: a CA, a server certificate for the hosts, and one
     /// client certificate per robot (common name = robot id).
@@ -228,6 +242,7 @@ fn run(cli: Cli) -> Result<()> {
             config,
             grpc_addr,
             http_addr,
+            grpc_health_addr,
             workers,
             zenoh_endpoint,
             no_zenoh,
@@ -238,11 +253,15 @@ fn run(cli: Cli) -> Result<()> {
             client_ca,
             state_dir,
             zenoh_acl,
+            replica_id,
+            zenoh_mode,
+            zenoh_connect,
         } => {
             stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
                 grpc_addr,
                 http_addr,
+                grpc_health_addr,
                 workers,
                 zenoh_endpoint,
                 no_zenoh,
@@ -253,6 +272,9 @@ fn run(cli: Cli) -> Result<()> {
                 client_ca,
                 state_dir,
                 zenoh_acl,
+                replica_id,
+                zenoh_mode,
+                zenoh_connect,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)

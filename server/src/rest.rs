@@ -1,7 +1,12 @@
 //! The REST adapter (axum): health, sessions, calibration, Prometheus metrics. JSON field
 //! names follow the CLI contract; angles in degrees.
+//!
+//! In a fleet (`serve --replica-id`) any replica answers for the whole fleet: `/v1/robots`
+//! lists every robot with its `owner`, `/v1/replicas` the membership with each replica's
+//! load, and a robot's calibration and reset are asked of its owner over Zenoh.
 
 use crate::auth::{Action, Auth, Denied};
+use crate::fleet::{FleetHandle, ForwardError};
 use crate::sessions::{Engine, SessionInfo};
 use axum::Json;
 use axum::Router;
@@ -18,19 +23,25 @@ use stereonav_pipeline::pipeline::CalibrationReport;
 struct Rest {
     engine: Engine,
     auth: Arc<Auth>,
+    fleet: Option<FleetHandle>,
 }
 
 /// The REST routes over `engine`; every route but `/healthz` and `/readyz` (open for
 /// probes) asks `auth`.
-pub fn router(engine: Engine, auth: Arc<Auth>) -> Router {
+pub fn router(engine: Engine, auth: Arc<Auth>, fleet: Option<FleetHandle>) -> Router {
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
         .route("/v1/robots", get(robots))
+        .route("/v1/replicas", get(replicas))
         .route("/v1/robots/{id}/calibration", get(calibration))
         .route("/v1/robots/{id}/calibration/reset", post(reset))
         .route("/metrics", get(metrics))
-        .with_state(Rest { engine, auth })
+        .with_state(Rest {
+            engine,
+            auth,
+            fleet,
+        })
 }
 
 /// `Err` with the 401 or 403 answer when the caller may not do `action`.
@@ -94,8 +105,93 @@ async fn robots(State(rest): State<Rest>, headers: HeaderMap) -> Response {
     if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
         return refused;
     }
-    let robots: Vec<Value> = rest.engine.sessions().iter().map(robot_json).collect();
-    Json(json!({ "robots": robots })).into_response()
+    let sessions = rest.engine.sessions();
+    let Some(fleet) = &rest.fleet else {
+        let robots: Vec<Value> = sessions.iter().map(robot_json).collect();
+        return Json(json!({ "robots": robots })).into_response();
+    };
+    // Every robot of the fleet (a token alive) or held here, with its owner; the figures
+    // of those held here.
+    let membership = fleet.view.membership();
+    let mut ids: std::collections::BTreeSet<&str> =
+        membership.robots.iter().map(String::as_str).collect();
+    ids.extend(sessions.iter().map(|s| s.robot_id.as_str()));
+    let robots: Vec<Value> = ids
+        .into_iter()
+        .map(|id| {
+            let mut v = sessions
+                .iter()
+                .find(|s| s.robot_id == id)
+                .map_or_else(|| json!({ "robot_id": id }), robot_json);
+            v["owner"] = json!(membership.owner(id));
+            v["streaming"] = json!(membership.robots.contains(id));
+            v
+        })
+        .collect();
+    Json(json!({ "replica_id": fleet.view.replica_id, "robots": robots })).into_response()
+}
+
+/// The fleet's replicas with their load (404 outside a fleet).
+async fn replicas(State(rest): State<Rest>, headers: HeaderMap) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
+        return refused;
+    }
+    let Some(fleet) = &rest.fleet else {
+        return (
+            StatusCode::NOT_FOUND,
+            Json(json!({ "error": "this service is not part of a fleet (no --replica-id)" })),
+        )
+            .into_response();
+    };
+    let membership = fleet.view.membership();
+    let replicas: Vec<Value> = membership
+        .replicas
+        .iter()
+        .map(|(id, load)| {
+            let owned = membership
+                .robots
+                .iter()
+                .filter(|r| membership.owner(r) == Some(id.as_str()))
+                .count();
+            json!({ "replica_id": id, "robots_owned": owned, "load": load })
+        })
+        .collect();
+    Json(json!({ "replica_id": fleet.view.replica_id, "replicas": replicas })).into_response()
+}
+
+/// A robot's calibration state as its owner answered it, in the JSON of
+/// [`calibration_state_json`].
+fn wire_calibration_json(s: &stereonav_proto::pb::CalibrationState) -> Value {
+    let report = |c: &Option<stereonav_proto::pb::Calibration>| {
+        c.as_ref()
+            .and_then(|c| stereonav_proto::calibration_report(c).ok())
+            .map(|r| calibration_json(&r))
+    };
+    json!({
+        "robot_id": s.robot_id,
+        "source": s.source,
+        "current": report(&s.current),
+        "history": s.history.iter().map(|e| json!({
+            "time_ns": e.time_ns,
+            "calibration": report(&e.calibration),
+        })).collect::<Vec<_>>(),
+    })
+}
+
+/// The owner's answer, or why there is none.
+fn forwarded(
+    answer: Result<stereonav_proto::pb::CalibrationState, ForwardError>,
+    id: &str,
+) -> Response {
+    match answer {
+        Ok(s) => Json(wire_calibration_json(&s)).into_response(),
+        Err(ForwardError::Refused { .. }) => not_found(id),
+        Err(e) => (
+            StatusCode::BAD_GATEWAY,
+            Json(json!({ "error": crate::error_chain(&e) })),
+        )
+            .into_response(),
+    }
 }
 
 fn not_found(id: &str) -> Response {
@@ -114,6 +210,9 @@ async fn calibration(
     if let Err(refused) = allow(&rest, &headers, Action::ReadRobot(&id)) {
         return refused;
     }
+    if let Some(fleet) = FleetHandle::elsewhere(rest.fleet.as_ref(), &id) {
+        return forwarded(fleet.ingress.calibration(&id).await, &id);
+    }
     match rest.engine.session(&id) {
         Some(s) => Json(calibration_state_json(&s)).into_response(),
         None => not_found(&id),
@@ -123,6 +222,9 @@ async fn calibration(
 async fn reset(State(rest): State<Rest>, headers: HeaderMap, Path(id): Path<String>) -> Response {
     if let Err(refused) = allow(&rest, &headers, Action::Reset) {
         return refused;
+    }
+    if let Some(fleet) = FleetHandle::elsewhere(rest.fleet.as_ref(), &id) {
+        return forwarded(fleet.ingress.reset(&id).await, &id);
     }
     match rest.engine.reset_calibration(&id) {
         Some(s) => Json(calibration_state_json(&s)).into_response(),
@@ -160,6 +262,8 @@ mod tests {
             max_image_pixels: 1 << 22,
             pipeline: PipelineConfig::default(),
             state_dir: None,
+            replica_id: String::new(),
+            publish_state: None,
         })
         .0
     }
@@ -174,7 +278,7 @@ mod tests {
             .method(method)
             .uri(uri)
             .body(Body::empty())?;
-        let response = router(engine.clone(), Arc::new(Auth::open()))
+        let response = router(engine.clone(), Arc::new(Auth::open()), None)
             .oneshot(request)
             .await?;
         let status = response.status();

@@ -28,6 +28,10 @@ const DEFAULT_SESSION_IDLE_S: f64 = 60.0;
 pub struct ServeConfig {
     pub grpc_addr: SocketAddr,
     pub http_addr: SocketAddr,
+    /// A plaintext gRPC port serving only `grpc.health.v1.Health` (for Kubernetes' native
+    /// gRPC probe, which speaks no TLS); `None`: none. It tells whether the service is
+    /// serving, nothing else, so it may listen beyond loopback without authentication.
+    pub grpc_health_addr: Option<SocketAddr>,
     /// Pipeline worker threads; 0 = one per core.
     pub workers: usize,
     pub max_sessions: usize,
@@ -53,6 +57,8 @@ pub struct ServeConfig {
     /// Each robot's camera, calibration and obstacle memory are kept here across restarts
     /// (see [`crate::state_dir`]); `None`: nowhere.
     pub state_dir: Option<std::path::PathBuf>,
+    /// The fleet: this service as one replica of several (see [`crate::fleet`]).
+    pub fleet: crate::fleet::FleetConfig,
     /// The access rule read from `tokens_file`.
     #[serde(skip)]
     pub auth: crate::auth::Auth,
@@ -64,6 +70,7 @@ impl Default for ServeConfig {
             // A laptop on the robot's network: listen on every interface.
             grpc_addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
             http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
+            grpc_health_addr: None,
             workers: 0,
             max_sessions: 32,
             session_idle_s: DEFAULT_SESSION_IDLE_S,
@@ -77,6 +84,7 @@ impl Default for ServeConfig {
             tls_key: None,
             client_ca: None,
             state_dir: None,
+            fleet: crate::fleet::FleetConfig::default(),
             auth: crate::auth::Auth::open(),
         }
     }
@@ -111,6 +119,12 @@ pub enum ServeError {
     SessionIdle(f64),
     #[error("max_frame_bytes must be at least 1024, not {0}")]
     MaxFrameBytes(usize),
+    #[error("cannot listen for gRPC health checks on {addr}")]
+    HealthListen {
+        addr: SocketAddr,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("cannot read the address a listener is bound to")]
     LocalAddr(#[source] std::io::Error),
     #[error("cannot read the tokens")]
@@ -135,6 +149,8 @@ pub enum ServeError {
     Workers(#[source] tokio::task::JoinError),
     #[error("Zenoh cannot start")]
     Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
+    #[error("--replica-id needs Zenoh (the fleet runs over it): drop --no-zenoh")]
+    FleetWithoutZenoh,
 }
 
 /// Reads environment variable `var`, when set and not empty, as a `T`.
@@ -162,6 +178,7 @@ where
 pub struct Overrides {
     pub grpc_addr: Option<SocketAddr>,
     pub http_addr: Option<SocketAddr>,
+    pub grpc_health_addr: Option<SocketAddr>,
     pub workers: Option<usize>,
     /// Listen for Zenoh peers on this endpoint (enables Zenoh).
     pub zenoh_endpoint: Option<String>,
@@ -175,6 +192,12 @@ pub struct Overrides {
     pub state_dir: Option<std::path::PathBuf>,
     /// Zenoh's access control file (JSON5).
     pub zenoh_acl: Option<std::path::PathBuf>,
+    /// This service's id as a fleet replica.
+    pub replica_id: Option<String>,
+    /// Zenoh's mode, "peer" or "client" (a replica is a client of its routers).
+    pub zenoh_mode: Option<String>,
+    /// Zenoh routers or peers to connect to.
+    pub zenoh_connect: Vec<String>,
 }
 
 impl ServeConfig {
@@ -205,12 +228,32 @@ impl ServeConfig {
         c.grpc_addr = flags.grpc_addr.unwrap_or(c.grpc_addr);
         c.http_addr = flags.http_addr.unwrap_or(c.http_addr);
         c.workers = flags.workers.unwrap_or(c.workers);
+        c.grpc_health_addr = flags.grpc_health_addr.or(c.grpc_health_addr);
         if let Some(e) = &flags.zenoh_endpoint {
             c.zenoh.enabled = true;
             c.zenoh.listen = vec![e.clone()];
         }
+        if let Some(mode) = &flags.zenoh_mode {
+            c.zenoh.enabled = true;
+            c.zenoh.mode = mode.clone();
+            // A client reaches its routers; it listens only where told to.
+            if mode == "client" && flags.zenoh_endpoint.is_none() {
+                c.zenoh.listen.clear();
+            }
+        }
+        if !flags.zenoh_connect.is_empty() {
+            c.zenoh.enabled = true;
+            c.zenoh.connect = flags.zenoh_connect.clone();
+        }
         if flags.no_zenoh {
             c.zenoh.enabled = false;
+        }
+        c.fleet.replica_id = flags.replica_id.clone().or(c.fleet.replica_id);
+        if let Some(id) = &c.fleet.replica_id {
+            stereonav_common::zenoh_link::check_chunk("replica id", id)?;
+            if !c.zenoh.enabled {
+                return Err(ServeError::FleetWithoutZenoh);
+            }
         }
         if let Some(t) = &flags.tokens {
             c.tokens_file = Some(t.clone());
@@ -384,6 +427,18 @@ pub async fn run(
         .as_deref()
         .map(crate::state_dir::StateDir::open)
         .transpose()?;
+    let (publish_state, fleet) = match &config.fleet.replica_id {
+        Some(id) => {
+            let (publish, states) = crate::fleet::state_queue();
+            let setup = crate::zenoh_transport::FleetSetup {
+                replica_id: id.clone(),
+                config: config.fleet.clone(),
+                states,
+            };
+            (Some(publish), Some(setup))
+        }
+        None => (None, None),
+    };
     let engine_config = EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
@@ -391,6 +446,8 @@ pub async fn run(
         max_image_pixels: config.max_image_pixels,
         pipeline: config.pipeline.clone(),
         state_dir,
+        replica_id: config.fleet.replica_id.clone().unwrap_or_default(),
+        publish_state,
     };
     // Reading the saved robot states is file work: off the async runtime.
     let (engine, workers) = tokio::task::spawn_blocking(move || Engine::start(engine_config))
@@ -402,17 +459,27 @@ pub async fn run(
         .set_serving::<PerceptionServer<PerceptionService>>()
         .await;
     let auth = std::sync::Arc::new(config.auth.clone());
-    let perception = PerceptionServer::new(PerceptionService::new(engine.clone(), auth.clone()))
-        .max_decoding_message_size(config.max_frame_bytes)
-        .max_encoding_message_size(config.max_frame_bytes);
     let grpc_addr = grpc.local_addr().map_err(ServeError::LocalAddr)?;
     let http_addr = http.local_addr().map_err(ServeError::LocalAddr)?;
     // Zenoh first: it is the transport that can fail to start (a listen port in use).
     let zenoh = if config.zenoh.enabled {
-        Some(crate::zenoh_transport::ZenohService::start(engine.clone(), &config.zenoh).await?)
+        Some(
+            crate::zenoh_transport::ZenohService::start(engine.clone(), &config.zenoh, fleet)
+                .await?,
+        )
     } else {
         None
     };
+    let fleet = zenoh
+        .as_ref()
+        .and_then(crate::zenoh_transport::ZenohService::fleet);
+    let perception = PerceptionServer::new(PerceptionService::new(
+        engine.clone(),
+        auth.clone(),
+        fleet.clone(),
+    ))
+    .max_decoding_message_size(config.max_frame_bytes)
+    .max_encoding_message_size(config.max_frame_bytes);
     let tls = config.tls();
     let mut grpc_builder = tonic::transport::Server::builder();
     if let Some(files) = &tls {
@@ -428,7 +495,7 @@ pub async fn run(
         grpc_builder
             .http2_keepalive_interval(Some(KEEPALIVE))
             .http2_keepalive_timeout(Some(KEEPALIVE))
-            .add_service(health_service)
+            .add_service(health_service.clone())
             .add_service(perception)
             .serve_with_incoming_shutdown(
                 no_delay(tokio_stream::wrappers::TcpListenerStream::new(grpc)),
@@ -437,11 +504,34 @@ pub async fn run(
                 },
             ),
     ));
+    // The plaintext health port: `grpc.health.v1.Health` alone.
+    let health_task = match config.grpc_health_addr {
+        Some(addr) => {
+            let listener = tokio::net::TcpListener::bind(addr)
+                .await
+                .map_err(|source| ServeError::HealthListen { addr, source })?;
+            let mut health_stop = stop_rx.clone();
+            Some(tokio::spawn(supervised(
+                engine.clone(),
+                "gRPC health",
+                stop_rx.clone(),
+                tonic::transport::Server::builder()
+                    .add_service(health_service.clone())
+                    .serve_with_incoming_shutdown(
+                        tokio_stream::wrappers::TcpListenerStream::new(listener),
+                        async move {
+                            let _ = health_stop.wait_for(|s| *s).await;
+                        },
+                    ),
+            )))
+        }
+        None => None,
+    };
     let mut http_stop = stop_rx.clone();
     let http_shutdown = async move {
         let _ = http_stop.wait_for(|s| *s).await;
     };
-    let router = crate::rest::router(engine.clone(), auth.clone());
+    let router = crate::rest::router(engine.clone(), auth.clone(), fleet);
     let http_task = match &tls {
         Some(files) => {
             let listener = crate::tls::TlsListener::new(http, crate::tls::rest_config(files)?)
@@ -495,6 +585,9 @@ pub async fn run(
         let _ = grpc_task.await;
         let _ = http_task.await;
         if let Some(t) = zenoh_task {
+            let _ = t.await;
+        }
+        if let Some(t) = health_task {
             let _ = t.await;
         }
     };

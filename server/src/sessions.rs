@@ -91,7 +91,7 @@ impl FrameError {
 }
 
 /// Limits and pipeline configuration of the engine.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct EngineConfig {
     pub workers: usize,
     pub max_sessions: usize,
@@ -102,6 +102,28 @@ pub struct EngineConfig {
     pub pipeline: PipelineConfig,
     /// Where each robot's state is kept across restarts (`--state-dir`); `None`: nowhere.
     pub state_dir: Option<StateDir>,
+    /// The fleet replica this engine is (`--replica-id`; empty outside a fleet): put in
+    /// every answer.
+    pub replica_id: String,
+    /// Called with each robot's state when it is saved (as often as a state directory
+    /// is written): the fleet publishes it. `None`: nobody.
+    pub publish_state: Option<StatePublisher>,
+}
+
+/// Takes a robot's state as it is saved (see [`EngineConfig::publish_state`]); it must
+/// not block: it runs on the engine's saver thread.
+pub type StatePublisher = Arc<dyn Fn(RobotState) + Send + Sync>;
+
+impl std::fmt::Debug for EngineConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EngineConfig")
+            .field("workers", &self.workers)
+            .field("max_sessions", &self.max_sessions)
+            .field("state_dir", &self.state_dir)
+            .field("replica_id", &self.replica_id)
+            .field("publish_state", &self.publish_state.is_some())
+            .finish_non_exhaustive()
+    }
 }
 
 /// A calibration event of a session (also as the state directory saves it).
@@ -176,6 +198,44 @@ struct Session {
     stats: Mutex<Stats>,
 }
 
+impl Session {
+    /// An empty session; `last_frame` as if a frame had come then (evictable once idle).
+    fn new(id: &str, last_frame: Option<Instant>) -> Self {
+        Session {
+            id: id.to_owned(),
+            waiting: Mutex::new(Waiting {
+                last_frame,
+                ..Default::default()
+            }),
+            work: Mutex::new(Work::default()),
+            stats: Mutex::new(Stats::default()),
+        }
+    }
+}
+
+/// A session's state now, as a state file keeps it (`None` before its first frame).
+fn snapshot(session: &Session) -> Option<RobotState> {
+    let (camera, pipeline) = {
+        let work = lock(&session.work);
+        let (Some(camera), Some(pipeline)) = (work.camera.as_ref(), work.pipeline.as_ref()) else {
+            return None;
+        };
+        (camera.into(), pipeline.state())
+    };
+    let st = lock(&session.stats);
+    Some(RobotState {
+        format: crate::state_dir::FORMAT.to_owned(),
+        version: crate::state_dir::VERSION,
+        robot_id: session.id.clone(),
+        saved_unix_ns: now_ns(),
+        camera,
+        estimated: st.estimated,
+        current: st.current.clone(),
+        history: st.history.iter().cloned().collect(),
+        pipeline,
+    })
+}
+
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     // A poisoned lock means a worker panicked mid-frame; its data is still consistent
     // enough to report and to carry on with.
@@ -248,7 +308,7 @@ impl Engine {
                     .unwrap_or_else(|e| panic!("cannot start a worker thread: {e}"))
             })
             .collect();
-        if engine.inner.config.state_dir.is_some() {
+        if engine.keeps_state() {
             let saver = engine.clone();
             handles.push(
                 std::thread::Builder::new()
@@ -277,9 +337,14 @@ impl Engine {
         }
     }
 
+    /// Whether robot states are kept anywhere: a state directory or the fleet.
+    fn keeps_state(&self) -> bool {
+        self.inner.config.state_dir.is_some() || self.inner.config.publish_state.is_some()
+    }
+
     /// Whether a session that just processed a frame should be saved.
     fn save_due(&self, session: &Session) -> bool {
-        self.inner.config.state_dir.is_some()
+        self.keeps_state()
             && lock(&session.stats)
                 .save_requested
                 .is_none_or(|t| t.elapsed() >= SAVE_INTERVAL)
@@ -287,7 +352,7 @@ impl Engine {
 
     /// Hands a session to the saver thread.
     fn request_save(&self, session: &Arc<Session>) {
-        if self.inner.config.state_dir.is_none() {
+        if !self.keeps_state() {
             return;
         }
         lock(&session.stats).save_requested = Some(Instant::now());
@@ -321,36 +386,67 @@ impl Engine {
         }
     }
 
-    /// Writes one session's state (a session without a pipeline yet has nothing to save).
+    /// Writes one session's state to the state directory and hands it to the fleet (a
+    /// session without a pipeline yet has nothing to save).
     fn save(&self, session: &Session) {
-        let Some(dir) = &self.inner.config.state_dir else {
+        let Some(state) = snapshot(session) else {
             return;
         };
-        let (camera, pipeline) = {
-            let work = lock(&session.work);
-            let (Some(camera), Some(pipeline)) = (work.camera.as_ref(), work.pipeline.as_ref())
-            else {
-                return;
-            };
-            ((camera).into(), pipeline.state())
-        };
-        let state = {
-            let st = lock(&session.stats);
-            RobotState {
-                format: crate::state_dir::FORMAT.to_owned(),
-                version: crate::state_dir::VERSION,
-                robot_id: session.id.clone(),
-                saved_unix_ns: now_ns(),
-                camera,
-                estimated: st.estimated,
-                current: st.current.clone(),
-                history: st.history.iter().cloned().collect(),
-                pipeline,
-            }
-        };
-        if let Err(e) = dir.save(&state) {
+        if let Some(dir) = &self.inner.config.state_dir
+            && let Err(e) = dir.save(&state)
+        {
             tracing::warn!(robot = %session.id, error = %crate::error_chain(&e), "robot state not saved");
         }
+        if let Some(publish) = &self.inner.config.publish_state {
+            publish(state);
+        }
+    }
+
+    /// A robot's state now (`None`: no such session, or no frame processed yet).
+    pub fn state_of(&self, robot_id: &str) -> Option<RobotState> {
+        let s = lock(&self.inner.sessions).get(robot_id).cloned()?;
+        snapshot(&s)
+    }
+
+    /// Takes a robot over from another replica: its session is made (or made anew) from
+    /// `state` before its first frame here. Whether it was taken up (a full table, or a
+    /// state that does not fit this service's pipeline, is logged and refused).
+    pub fn adopt(&self, state: RobotState) -> bool {
+        let camera = match state.camera.to_camera() {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!(robot = %state.robot_id, error = %crate::error_chain(&e), "robot state not taken over: its camera is not valid");
+                return false;
+            }
+        };
+        let session = Arc::new(Session::new(&state.robot_id, Some(Instant::now())));
+        if !self.take_up(&session, &camera, state) {
+            return false;
+        }
+        let mut sessions = lock(&self.inner.sessions);
+        if !sessions.contains_key(&session.id)
+            && sessions.len() >= self.inner.config.max_sessions
+            && !self.evict_idle(&mut sessions)
+        {
+            tracing::warn!(robot = %session.id, "robot state not taken over: the session table is full");
+            return false;
+        }
+        sessions.insert(session.id.clone(), session);
+        true
+    }
+
+    /// Gives a robot away (another replica owns it now): its session goes, and its last
+    /// state is returned for the new owner. A frame in work finishes; one waiting is
+    /// answered "dropped".
+    pub fn release(&self, robot_id: &str) -> Option<RobotState> {
+        let s = lock(&self.inner.sessions).remove(robot_id)?;
+        if let Some(job) = lock(&s.waiting).job.take() {
+            let sequence = job.frame.sequence;
+            let _ = job.reply.send(Err(FrameError::Dropped { sequence }));
+        }
+        let state = snapshot(&s);
+        tracing::info!(robot = %robot_id, "robot handed over to another replica");
+        state
     }
 
     /// A new session's saved state, taken up when it was saved for the camera the robot
@@ -394,16 +490,8 @@ impl Engine {
                 tracing::info!(robot = %state.robot_id, "robot state left in the state directory: the session table is full");
                 continue;
             }
-            let session = Arc::new(Session {
-                id: state.robot_id.clone(),
-                waiting: Mutex::new(Waiting {
-                    // Evictable once idle as long as a session that streamed.
-                    last_frame: Some(Instant::now()),
-                    ..Default::default()
-                }),
-                work: Mutex::new(Work::default()),
-                stats: Mutex::new(Stats::default()),
-            });
+            // Evictable once idle as long as a session that streamed.
+            let session = Arc::new(Session::new(&state.robot_id, Some(Instant::now())));
             let camera = match state.camera.to_camera() {
                 Ok(c) => c,
                 Err(e) => {
@@ -451,6 +539,11 @@ impl Engine {
 
     pub fn metrics(&self) -> &Metrics {
         &self.inner.metrics
+    }
+
+    /// Pipeline worker threads.
+    pub fn workers(&self) -> usize {
+        self.inner.config.workers.max(1)
     }
 
     pub fn session_count(&self) -> usize {
@@ -518,12 +611,7 @@ impl Engine {
                         idle_s: self.inner.config.session_idle.as_secs_f64(),
                     });
                 }
-                let s = Arc::new(Session {
-                    id: frame.robot_id.clone(),
-                    waiting: Mutex::new(Waiting::default()),
-                    work: Mutex::new(Work::default()),
-                    stats: Mutex::new(Stats::default()),
-                });
+                let s = Arc::new(Session::new(&frame.robot_id, None));
                 sessions.insert(frame.robot_id.clone(), s.clone());
                 tracing::info!(robot = %frame.robot_id, sessions = sessions.len(), "new robot session");
                 s
@@ -765,6 +853,7 @@ impl Engine {
             sequence: frame.sequence,
             capture_time_ns: frame.capture_time_ns,
             dropped_frames: st.dropped,
+            replica_id: self.inner.config.replica_id.clone(),
             report,
         })
     }
@@ -902,6 +991,8 @@ mod tests {
             max_image_pixels: 1 << 22,
             pipeline: PipelineConfig::default(),
             state_dir: None,
+            replica_id: String::new(),
+            publish_state: None,
         }
     }
 
@@ -975,6 +1066,52 @@ mod tests {
                 .is_some_and(|m| m.evidence_runs.iter().any(|&(v, _)| v > 0))
         );
         let _ = std::fs::remove_dir_all(&dir);
+        Ok(())
+    }
+
+    #[test]
+    fn a_released_robot_is_taken_up_by_another_engine_with_its_memory() -> TestResult {
+        let (published, received) = mpsc::channel();
+        let published = Mutex::new(published);
+        let first = Engine::start(EngineConfig {
+            replica_id: "replica-a".into(),
+            publish_state: Some(Arc::new(move |state| {
+                let _ = lock(&published).send(state);
+            })),
+            ..config(4, Duration::from_secs(3600))
+        })
+        .0;
+        let mut frame = testing::frame("scout-1", 1)?;
+        frame.odom = Some(stereonav_pipeline::geometry::Pose2 {
+            x: 0.5,
+            y: -0.25,
+            theta: 0.3,
+        });
+        let answer = first.submit(frame).blocking_recv()??;
+        assert_eq!(answer.replica_id, "replica-a");
+        // The first frame's state goes to the fleet's publisher.
+        let published = received.recv_timeout(Duration::from_secs(10))?;
+        assert_eq!(published.robot_id, "scout-1");
+        let before = saved_pipeline_state(&first, "scout-1").ok_or("no pipeline")?;
+        let state = first.release("scout-1").ok_or("nothing released")?;
+        assert!(first.session("scout-1").is_none(), "the session stayed");
+        assert_eq!(first.release("scout-1").map(|s| s.robot_id), None);
+        let second = Engine::start(EngineConfig {
+            replica_id: "replica-b".into(),
+            ..config(4, Duration::from_secs(3600))
+        })
+        .0;
+        assert!(second.adopt(state));
+        assert_eq!(saved_pipeline_state(&second, "scout-1"), Some(before));
+        let memory = second
+            .state_of("scout-1")
+            .and_then(|s| s.pipeline.memory)
+            .ok_or("no memory taken up")?;
+        assert!(memory.evidence_runs.iter().any(|&(v, _)| v > 0));
+        let next = second
+            .submit(testing::frame("scout-1", 2)?)
+            .blocking_recv()??;
+        assert_eq!(next.replica_id, "replica-b");
         Ok(())
     }
 

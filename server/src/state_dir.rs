@@ -70,6 +70,8 @@ pub enum StateFileError {
     Foreign { format: String, version: u32 },
     #[error("it holds robot {robot_id:?}, whose state belongs in {expected}")]
     WrongRobot { robot_id: String, expected: String },
+    #[error("it holds robot {robot_id:?}, not {expected:?}")]
+    OtherRobot { robot_id: String, expected: String },
 }
 
 /// One robot's saved state (the file's JSON).
@@ -198,20 +200,7 @@ fn read_state(path: &Path) -> Result<RobotState, StateFileError> {
         });
     }
     let text = std::fs::read(path).map_err(StateFileError::Read)?;
-    /// The two fields every version has, read first so that another version is told as such.
-    #[derive(Deserialize)]
-    struct Header {
-        format: String,
-        version: u32,
-    }
-    let header: Header = serde_json::from_slice(&text).map_err(StateFileError::Parse)?;
-    if header.format != FORMAT || header.version != VERSION {
-        return Err(StateFileError::Foreign {
-            format: header.format,
-            version: header.version,
-        });
-    }
-    let state: RobotState = serde_json::from_slice(&text).map_err(StateFileError::Parse)?;
+    let state = parse_any(&text)?;
     let expected = file_name(&state.robot_id);
     if path.file_name().and_then(|n| n.to_str()) != Some(expected.as_str()) {
         return Err(StateFileError::WrongRobot {
@@ -220,6 +209,37 @@ fn read_state(path: &Path) -> Result<RobotState, StateFileError> {
         });
     }
     Ok(state)
+}
+
+/// A state's JSON (a state file's text, or a fleet snapshot's) when it is this format and
+/// version and holds `robot_id`.
+pub fn parse_state(text: &[u8], robot_id: &str) -> Result<RobotState, StateFileError> {
+    let state = parse_any(text)?;
+    if state.robot_id != robot_id {
+        return Err(StateFileError::OtherRobot {
+            robot_id: state.robot_id,
+            expected: robot_id.to_owned(),
+        });
+    }
+    Ok(state)
+}
+
+/// A state's JSON of this format and version, any robot's.
+fn parse_any(text: &[u8]) -> Result<RobotState, StateFileError> {
+    /// The two fields every version has, read first so that another version is told as such.
+    #[derive(Deserialize)]
+    struct Header {
+        format: String,
+        version: u32,
+    }
+    let header: Header = serde_json::from_slice(text).map_err(StateFileError::Parse)?;
+    if header.format != FORMAT || header.version != VERSION {
+        return Err(StateFileError::Foreign {
+            format: header.format,
+            version: header.version,
+        });
+    }
+    serde_json::from_slice(text).map_err(StateFileError::Parse)
 }
 
 /// Writes `bytes` to a temporary file beside `path`, syncs it, renames it over `path` and

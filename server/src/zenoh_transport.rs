@@ -38,6 +38,9 @@ pub struct ZenohConfig {
     /// The text of `access_control_file`, read at load.
     #[serde(skip)]
     pub access_control: Option<String>,
+    /// Zenoh's link lease, milliseconds (`None`: Zenoh's 10 000): a replica that crashes is
+    /// noticed by its router after this long, and its robots move then.
+    pub lease_ms: Option<u64>,
 }
 
 impl Default for ZenohConfig {
@@ -52,6 +55,7 @@ impl Default for ZenohConfig {
             access_control_file: None,
             tls: None,
             access_control: None,
+            lease_ms: None,
         }
     }
 }
@@ -67,9 +71,19 @@ impl ZenohConfig {
             multicast_scouting: self.multicast_scouting,
             tls: self.tls.clone(),
             access_control: self.access_control.clone(),
+            lease_ms: self.lease_ms,
         }
         .session_config()
     }
+}
+
+/// The fleet part of a replica's Zenoh transport: its id and configuration, and the
+/// queue of robot states its engine saves.
+#[derive(Debug)]
+pub struct FleetSetup {
+    pub replica_id: String,
+    pub config: crate::fleet::FleetConfig,
+    pub states: tokio::sync::mpsc::Receiver<crate::state_dir::RobotState>,
 }
 
 /// The Zenoh transport, started: its session open, its subscriber and queryable declared.
@@ -78,27 +92,78 @@ pub struct ZenohService {
     engine: Engine,
     prefix: String,
     session: zenoh::Session,
-    frames: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    queries: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    /// Frames from the subscriber (every robot's), or from the fleet's subscribers (the
+    /// owned robots').
+    frames: tokio::sync::mpsc::Receiver<zenoh::sample::Sample>,
+    /// Outside a fleet: the subscriber of every robot's frames.
+    _all_frames: Option<zenoh::pubsub::Subscriber<()>>,
+    fleet: Option<crate::fleet::Fleet>,
+    fleet_view: Option<crate::fleet::FleetView>,
+    ingress: Option<crate::fleet::Ingress>,
+    queries: Queries,
+    /// In a fleet: calibration resets asked of this replica as a robot's owner.
+    resets: Option<Queries>,
 }
+
+type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
 
 impl ZenohService {
     /// Opens the session and declares the keys; fails when Zenoh cannot start (a listen
-    /// endpoint in use, say), so that the service fails its start.
-    pub async fn start(engine: Engine, config: &ZenohConfig) -> Result<Self, ZenohLinkError> {
+    /// endpoint in use, say), so that the service fails its start. With `fleet`, frames
+    /// are subscribed robot by robot as the fleet gives them to this replica.
+    pub async fn start(
+        engine: Engine,
+        config: &ZenohConfig,
+        fleet: Option<FleetSetup>,
+    ) -> Result<Self, ZenohLinkError> {
         let session = zenoh::open(config.session_config()?)
             .await
             .map_err(|e| zenoh_error("session", e))?;
         let prefix = config.key_prefix.clone();
-        let frames = session
-            .declare_subscriber(format!("{prefix}/*/frames"))
-            .with(zenoh::handlers::FifoChannel::new(SUBSCRIBER_BUFFER))
-            .await
-            .map_err(|e| zenoh_error("subscriber for the frames", e))?;
+        let (frames_tx, frames) = tokio::sync::mpsc::channel(SUBSCRIBER_BUFFER);
+        let (all_frames, fleet) = match fleet {
+            None => {
+                let sub = session
+                    .declare_subscriber(format!("{prefix}/*/frames"))
+                    .callback(move |sample| {
+                        if frames_tx.try_send(sample).is_err() {
+                            tracing::debug!("a frame was dropped: the frame queue is full");
+                        }
+                    })
+                    .await
+                    .map_err(|e| zenoh_error("subscriber for the frames", e))?;
+                (Some(sub), None)
+            }
+            Some(f) => (
+                None,
+                Some(crate::fleet::Fleet::new(
+                    &f.replica_id,
+                    f.config,
+                    &prefix,
+                    engine.clone(),
+                    session.clone(),
+                    frames_tx,
+                    f.states,
+                )),
+            ),
+        };
+        let fleet_view = fleet.as_ref().map(crate::fleet::Fleet::view);
         let queries = session
             .declare_queryable(format!("{prefix}/*/calibration"))
             .await
             .map_err(|e| zenoh_error("queryable for calibration", e))?;
+        let resets = match &fleet {
+            Some(_) => Some(
+                session
+                    .declare_queryable(crate::fleet::reset_key(&prefix, "*"))
+                    .await
+                    .map_err(|e| zenoh_error("queryable for calibration resets", e))?,
+            ),
+            None => None,
+        };
+        let ingress = fleet
+            .as_ref()
+            .map(|_| crate::fleet::Ingress::new(session.clone(), &prefix));
         tracing::info!(
             mode = %config.mode,
             listen = ?config.listen,
@@ -110,7 +175,20 @@ impl ZenohService {
             prefix,
             session,
             frames,
+            _all_frames: all_frames,
+            fleet,
+            fleet_view,
+            ingress,
             queries,
+            resets,
+        })
+    }
+
+    /// The fleet's membership and ingress, when this service is a replica.
+    pub fn fleet(&self) -> Option<crate::fleet::FleetHandle> {
+        Some(crate::fleet::FleetHandle {
+            view: self.fleet_view.clone()?,
+            ingress: self.ingress.clone()?,
         })
     }
 
@@ -123,14 +201,20 @@ impl ZenohService {
             engine,
             prefix,
             session,
-            frames,
+            mut frames,
+            _all_frames,
+            fleet,
+            fleet_view,
+            ingress: _,
             queries,
+            resets,
         } = self;
+        let fleet_task = fleet.map(|f| tokio::spawn(f.run(stop.clone())));
         let mut outboxes = Outboxes::default();
         loop {
             tokio::select! {
-                sample = frames.recv_async() => {
-                    let Ok(sample) = sample else { break };
+                sample = frames.recv() => {
+                    let Some(sample) = sample else { break };
                     let key = sample.key_expr().as_str().to_owned();
                     let Some(robot) = robot_of(&key, &prefix) else { continue };
                     let bytes = sample.payload().to_bytes();
@@ -174,10 +258,30 @@ impl ZenohService {
                 query = queries.recv_async() => {
                     let Ok(query) = query else { break };
                     let key = query.key_expr().as_str().to_owned();
-                    let reply = robot_of(&key, &prefix).and_then(|r| engine.session(&r));
+                    let robot = robot_of(&key, &prefix);
+                    // In a fleet only the owner answers (the others would say "no session").
+                    if let (Some(view), Some(r)) = (&fleet_view, &robot)
+                        && !view.owns(r)
+                    {
+                        continue;
+                    }
+                    let reply = robot.and_then(|r| engine.session(&r));
                     let _ = match reply {
                         Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
                         None => query.reply_err(format!("no session for {key}")).await,
+                    };
+                }
+                query = next_query(resets.as_ref()) => {
+                    let Some(query) = query else { break };
+                    let key = query.key_expr().as_str().to_owned();
+                    let robot = key.rsplit('/').next().unwrap_or_default().to_owned();
+                    if !fleet_view.as_ref().is_some_and(|v| v.owns(&robot)) {
+                        continue;
+                    }
+                    let reply = engine.reset_calibration(&robot);
+                    let _ = match reply {
+                        Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
+                        None => query.reply_err(format!("no session for robot {robot:?}")).await,
                     };
                 }
                 changed = stop.changed() => {
@@ -185,6 +289,13 @@ impl ZenohService {
                         break;
                     }
                 }
+            }
+        }
+        if let Some(task) = fleet_task {
+            match task.await {
+                Ok(Err(e)) => tracing::warn!(error = %e, "the fleet ended with an error"),
+                Err(e) => tracing::warn!(error = %e, "the fleet task failed"),
+                Ok(Ok(())) => {}
             }
         }
         tracing::info!("zenoh down");
@@ -253,6 +364,14 @@ impl Outboxes {
         let outbox = Outbox::start(engine, session, keys.results());
         self.by_robot.insert(robot.to_owned(), outbox.clone());
         outbox
+    }
+}
+
+/// The next query of `queries`; never, without one.
+async fn next_query(queries: Option<&Queries>) -> Option<zenoh::query::Query> {
+    match queries {
+        Some(q) => q.recv_async().await.ok(),
+        None => std::future::pending().await,
     }
 }
 
