@@ -1,7 +1,8 @@
 //! Where stereo pairs come from, behind [`FrameSource`]: [`SimCamera`] renders the `sim`
 //! scene from the simulated robot's true pose; [`DirFrames`] reads numbered pairs
 //! (`left_000123.png` / `right_000123.png`) and the `camera.json` beside them. Pairs go on
-//! the wire as the files' PNG bytes: the robot decodes nothing.
+//! the wire as the files' PNG bytes: the robot decodes nothing. [`McapFrames`] sends the
+//! frames of a recording (`stereonav serve --record`) as they were recorded.
 
 use crate::base::Pose2;
 use anyhow::{Context, Result, bail};
@@ -151,6 +152,97 @@ impl FrameSource for DirFrames {
         let read =
             |p: &PathBuf| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
         Ok(Some(EncodedPair::png(read(left)?, read(right)?)))
+    }
+}
+
+/// The frames of a recording (`serve --record`'s MCAP): every `stereonav.v1.StereoFrame`
+/// on a `/<robot>/frame` channel, in the order they were written, sent as they were
+/// recorded (raw or PNG). The camera is the first frame's that carries one, unless given.
+/// The file is read whole at start.
+#[derive(Debug)]
+pub struct McapFrames {
+    camera: CameraModel,
+    frames: std::vec::IntoIter<EncodedPair>,
+    len: usize,
+}
+
+impl McapFrames {
+    pub fn open(path: &Path, camera: Option<&Path>) -> Result<Self> {
+        let bytes =
+            std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        let stream = mcap::MessageStream::new(&bytes)
+            .with_context(|| format!("{} is not an MCAP file", path.display()))?;
+        let mut recorded_camera = None;
+        let mut frames = Vec::new();
+        for message in stream {
+            let message = match message {
+                Ok(m) => m,
+                Err(e) if !frames.is_empty() => {
+                    tracing::warn!(path = %path.display(), error = %e, "the recording ends early: sending the frames before");
+                    break;
+                }
+                Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+            };
+            let channel = &message.channel;
+            let is_frame = channel.topic.ends_with("/frame")
+                && channel
+                    .schema
+                    .as_ref()
+                    .is_some_and(|s| s.name == "stereonav.v1.StereoFrame");
+            if !is_frame {
+                continue;
+            }
+            let frame = stereonav_proto::decode_frame(message.data.as_ref())
+                .with_context(|| format!("a frame in {} cannot be read", path.display()))?;
+            if recorded_camera.is_none() {
+                recorded_camera = frame.camera.clone();
+            }
+            frames.push(frame.images);
+        }
+        let camera = match camera {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("cannot read camera {}", p.display()))?;
+                CameraModel::from_json(&text, &p.display().to_string())?
+            }
+            None => recorded_camera.with_context(|| {
+                format!(
+                    "no frame in {} carries the camera: give --camera camera.json",
+                    path.display()
+                )
+            })?,
+        };
+        if frames.is_empty() {
+            bail!(
+                "{} holds no stereonav.v1.StereoFrame messages",
+                path.display()
+            );
+        }
+        let len = frames.len();
+        Ok(Self {
+            camera,
+            frames: frames.into_iter(),
+            len,
+        })
+    }
+
+    /// Frames in the recording.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+impl FrameSource for McapFrames {
+    fn camera(&self) -> &CameraModel {
+        &self.camera
+    }
+
+    fn capture(&mut self, _truth: Option<Pose2>) -> Result<Option<EncodedPair>> {
+        Ok(self.frames.next())
     }
 }
 

@@ -1,4 +1,4 @@
-//! `stereonav-agent --server URL|--zenoh ENDPOINT --robot-id ID (--frames DIR | --sim-scene SCENE)
+//! `stereonav-agent --server URL|--zenoh ENDPOINT --robot-id ID (--frames DIR|REC.mcap | --sim-scene SCENE)
 //! [--goal X,Y] [--trajectory-out TRAJ.json]`
 
 use anyhow::{Context, Result, bail};
@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 use stereonav_agent::agent::{AgentOptions, run};
 use stereonav_agent::base::{Base, NoBase, ScoutLimits, SimScout};
-use stereonav_agent::frames::{DirFrames, FrameSource, SimCamera};
+use stereonav_agent::frames::{DirFrames, FrameSource, McapFrames, SimCamera};
 use stereonav_agent::ros2::{Ros2Base, Ros2BaseConfig};
 use stereonav_agent::transport::{GrpcTransport, Transport, ZenohTransport};
 use stereonav_common::cli::parse_xy;
@@ -38,14 +38,15 @@ struct Cli {
     /// This robot's id: its session on the service (one per robot).
     #[arg(long, default_value = "scout")]
     robot_id: String,
-    /// A directory of numbered pairs left_NNNNNN.png / right_NNNNNN.png with camera.json.
+    /// A directory of numbered pairs left_NNNNNN.png / right_NNNNNN.png with camera.json,
+    /// or a recording of `stereonav serve --record` (REC.mcap: its frames as recorded).
     #[arg(
         long,
         conflicts_with = "sim_scene",
         required_unless_present = "sim_scene"
     )]
     frames: Option<PathBuf>,
-    /// camera.json of the --frames pairs (default: DIR/camera.json).
+    /// camera.json of the --frames pairs (default: DIR/camera.json, or the recording's).
     #[arg(long, requires = "frames")]
     camera: Option<PathBuf>,
     /// Simulate the robot and its camera in this scene (TOML, see the README).
@@ -258,12 +259,17 @@ fn real_main() -> Result<()> {
                     Some(SimScout::new(&scene, ScoutLimits::default())),
                 )
             }
+            (None, Some(file)) if file.extension().is_some_and(|x| x == "mcap") => {
+                let frames = McapFrames::open(file, cli.camera.as_deref())?;
+                eprintln!("{} frames in {}", frames.len(), file.display());
+                (Box::new(frames), None)
+            }
             (None, Some(dir)) => {
                 let frames = DirFrames::open(dir, cli.camera.as_deref())?;
                 eprintln!("{} pairs in {}", frames.len(), dir.display());
                 (Box::new(frames), None)
             }
-            (None, None) => bail!("give --frames DIR or --sim-scene SCENE"),
+            (None, None) => bail!("give --frames DIR|REC.mcap or --sim-scene SCENE"),
         };
     let opts = AgentOptions {
         robot_id: cli.robot_id.clone(),

@@ -422,6 +422,8 @@ fn small_engine() -> Engine {
         state_dir: None,
         replica_id: String::new(),
         publish_state: None,
+        recorder: None,
+        live: None,
     })
     .0
 }

@@ -55,12 +55,12 @@ pub struct FloorConfig {
     /// Robot height, metres: anything higher is region I and ignored.
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub robot_height_m: f64,
     /// Robot diameter, metres (default: the Nomad Scout).
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub robot_diameter_m: f64,
     /// Farthest obstacle considered, metres along the floor.
     pub max_range_m: f64,

@@ -287,11 +287,17 @@ impl Pipeline {
         &mut self.ground
     }
 
-    /// What a restart keeps: the re-calibration's state and the obstacle memory.
+    /// What a restart keeps: the re-calibration's state, the obstacle memory and the
+    /// route the robot is on. A pipeline restored from it answers the next frame as this
+    /// one would (a replayed recording depends on it).
     pub fn state(&self) -> crate::state::PipelineState {
         crate::state::PipelineState {
             calibration: self.ground.state(),
             memory: self.local_map.as_ref().map(|m| m.snapshot()),
+            route: self.route_goal.map(|goal_m| crate::state::RouteState {
+                waypoints_m: self.route.clone(),
+                goal_m,
+            }),
         }
     }
 
@@ -322,6 +328,12 @@ impl Pipeline {
         if let Err(e) = self.ground.restore(&state.calibration) {
             self.clear_obstacle_memory();
             return Err(e);
+        }
+        self.route.clear();
+        self.route_goal = None;
+        if let Some(route) = &state.route {
+            self.route.extend_from_slice(&route.waypoints_m);
+            self.route_goal = Some(route.goal_m);
         }
         Ok(())
     }
@@ -1010,5 +1022,25 @@ impl CalibrationReport {
         self.floor_noise_px = self.floor_noise_px.map(|v| round_to(v, 3));
         self.below_floor_fraction = self.below_floor_fraction.map(|v| round_to(v, 4));
         self
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A configuration written as TOML (as `serve --record` keeps it) reads back as the
+    /// same configuration: the derived fields are left out, not rejected.
+    #[test]
+    fn a_written_configuration_reads_back() -> Result<(), Box<dyn std::error::Error>> {
+        let mut config = PipelineConfig::default();
+        config.robot.clearance_m = 0.2;
+        config.max_disparity = Some(96);
+        config.stereo.uniqueness_percent = 7;
+        config.stereo.lr_max_diff_px = 1.5;
+        let text = toml::to_string(&config)?;
+        assert!(!text.contains("robot_radius_m"), "{text}");
+        assert_eq!(PipelineConfig::from_toml(&text, "written")?, config);
+        Ok(())
     }
 }

@@ -49,7 +49,7 @@ pub struct SegmentConfig {
     /// Robot diameter, metres: ε_d is half of it.
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub robot_diameter_m: f64,
     /// Clusters with fewer pixels are dropped (label 2).
     pub min_pixels: u32,

@@ -159,6 +159,30 @@ pub struct CalibrationState {
     pub anchor: Option<MountState>,
     /// Learned floor disparity per image row, pixels (−1: unknown).
     pub learned: Vec<f32>,
+    /// A run of strong estimates disagreeing with the reference (the sanity check's count
+    /// towards replacing it); `None`: none, and in states saved before it was kept.
+    #[serde(default)]
+    pub disagreeing: Option<DisagreementState>,
+    /// Where the RANSAC samplers' random sequences stand (floor search, row histograms),
+    /// so that a restored calibrator draws what this one would have drawn next; `None` in
+    /// states saved before they were kept (the samplers then start from their seeds).
+    #[serde(default)]
+    pub sampler_rng: Option<[u64; 2]>,
+}
+
+/// A run of strong estimates that disagree with the reference.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DisagreementState {
+    /// The first estimate of the run.
+    pub first: MountState,
+    /// Estimates in the run.
+    pub seen: u32,
+    /// The odometry pose of the first.
+    pub first_pose: Option<Pose2>,
+    /// Largest heading change (radians) and distance (metres) from the first view.
+    pub turned_rad: f64,
+    pub travelled_m: f64,
 }
 
 /// The obstacle memory: evidence per cell, run-length coded in row-major order.
@@ -222,6 +246,21 @@ pub struct PipelineState {
     pub calibration: CalibrationState,
     /// `None` when the pipeline keeps no memory (`local_map.enabled = false`).
     pub memory: Option<MemoryState>,
+    /// The route the robot was last given, kept while no clearly better one appears (the
+    /// route commitment); `None` before the first path, and in states saved before it was
+    /// kept (a restored robot then takes the next frame's plan, as a new one does).
+    #[serde(default)]
+    pub route: Option<RouteState>,
+}
+
+/// The route commitment of a pipeline with the obstacle memory, in the odometry frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouteState {
+    /// The route's waypoints, metres.
+    pub waypoints_m: Vec<[f64; 2]>,
+    /// The goal it leads to, metres.
+    pub goal_m: [f64; 2],
 }
 
 #[cfg(test)]

@@ -19,6 +19,10 @@ pub mod pb {
 
 /// The gRPC codec: prost encoding; decoding errors are `INVALID_ARGUMENT` with the reason
 /// (tonic's own codec reports them as `INTERNAL`).
+/// `stereonav.proto` as a serialized `google.protobuf.FileDescriptorSet`: the schema of
+/// the protobuf channels of a recording (MCAP's `protobuf` schema encoding).
+pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/stereonav.fds"));
+
 pub mod codec {
     use prost::Message;
     use std::marker::PhantomData;

@@ -147,7 +147,7 @@ fn status(e: FrameError) -> Status {
 }
 
 /// A frame's error as a stream answers it: inside the stream, which goes on.
-fn rejection(robot_id: String, sequence: u64, e: &FrameError) -> pb::FrameResult {
+pub(crate) fn rejection(robot_id: String, sequence: u64, e: &FrameError) -> pb::FrameResult {
     pb::FrameResult::from(&FrameRejection {
         robot_id,
         sequence,

@@ -42,6 +42,76 @@ struct PairArgs {
     right: PathBuf,
 }
 
+/// `stereonav serve`'s flags.
+#[derive(Debug, Args)]
+struct ServeArgs {
+    /// Service configuration, TOML.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// gRPC listen address (default 0.0.0.0:50051 with tokens, else 127.0.0.1:50051).
+    #[arg(long)]
+    grpc_addr: Option<std::net::SocketAddr>,
+    /// REST listen address (default 0.0.0.0:8080 with tokens, else 127.0.0.1:8080).
+    #[arg(long)]
+    http_addr: Option<std::net::SocketAddr>,
+    /// A plaintext gRPC port with only the health service (grpc.health.v1), for
+    /// Kubernetes' native gRPC probe when gRPC itself is TLS, e.g. 0.0.0.0:50052.
+    #[arg(long)]
+    grpc_health_addr: Option<std::net::SocketAddr>,
+    /// Pipeline worker threads (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Listen for Zenoh peers on this endpoint, e.g. tcp/0.0.0.0:7447.
+    #[arg(long)]
+    zenoh_endpoint: Option<String>,
+    /// Run without Zenoh.
+    #[arg(long)]
+    no_zenoh: bool,
+    /// TOKENS.toml: callers authenticate with `authorization: Bearer <token>`.
+    #[arg(long)]
+    tokens: Option<PathBuf>,
+    /// Listen on addresses other than loopback without authentication.
+    #[arg(long)]
+    allow_unauthenticated: bool,
+    /// TLS for gRPC and REST: the service's certificate chain, PEM.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// TLS: the service's private key, PEM.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// mTLS: robots may authenticate with a client certificate signed by this CA, its
+    /// common name their robot id.
+    #[arg(long, requires = "tls_cert")]
+    client_ca: Option<PathBuf>,
+    /// Keep each robot's camera, calibration and obstacle memory in this folder across
+    /// restarts (one JSON file per robot).
+    #[arg(long)]
+    state_dir: Option<PathBuf>,
+    /// Zenoh access control (JSON5, zenoh's `access_control` object): with tls/
+    /// endpoints and --client-ca, confines each robot's certificate to its own keys.
+    #[arg(long)]
+    zenoh_acl: Option<PathBuf>,
+    /// Run as one replica of a fleet, with this id: robots are shared out among the
+    /// replicas over Zenoh and handed over with their state (needs Zenoh).
+    #[arg(long)]
+    replica_id: Option<String>,
+    /// Zenoh mode: "peer" or "client" (a fleet replica is a client of its routers).
+    #[arg(long)]
+    zenoh_mode: Option<String>,
+    /// A Zenoh router (or peer) to connect to, e.g. tcp/10.0.0.5:7447; repeatable.
+    #[arg(long)]
+    zenoh_connect: Vec<String>,
+    /// Record every robot's frames and results here: one MCAP file per robot and run
+    /// (`stereonav replay` runs them again; Foxglove and the mcap tools read them).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Serve a live view of every robot to Foxglove (its WebSocket protocol) on this
+    /// address, e.g. 127.0.0.1:8765. No authentication: loopback only unless
+    /// --allow-unauthenticated.
+    #[arg(long)]
+    foxglove: Option<std::net::SocketAddr>,
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the whole pipeline on one pair: print a summary (or RESULT.json with --json).
@@ -98,63 +168,19 @@ enum Command {
         goal: Option<[f64; 2]>,
     },
     /// Serve the pipeline to robots: gRPC streams and REST health/calibration.
-    Serve {
-        /// Service configuration, TOML.
+    Serve(Box<ServeArgs>),
+    /// Run the pipeline again on a recording of `serve --record` and print what changed,
+    /// frame by frame (calibration, clusters, path); the recorded configuration unless
+    /// --config gives another.
+    Replay {
+        /// The recording, REC.mcap.
+        recording: PathBuf,
+        /// Pipeline configuration, TOML (default: the one recorded).
         #[arg(long)]
         config: Option<PathBuf>,
-        /// gRPC listen address (default 0.0.0.0:50051 with tokens, else 127.0.0.1:50051).
+        /// Write each replayed frame's picture here (frame-NNNNNN.png).
         #[arg(long)]
-        grpc_addr: Option<std::net::SocketAddr>,
-        /// REST listen address (default 0.0.0.0:8080 with tokens, else 127.0.0.1:8080).
-        #[arg(long)]
-        http_addr: Option<std::net::SocketAddr>,
-        /// A plaintext gRPC port with only the health service (grpc.health.v1), for
-        /// Kubernetes' native gRPC probe when gRPC itself is TLS, e.g. 0.0.0.0:50052.
-        #[arg(long)]
-        grpc_health_addr: Option<std::net::SocketAddr>,
-        /// Pipeline worker threads (default: one per core).
-        #[arg(long)]
-        workers: Option<usize>,
-        /// Listen for Zenoh peers on this endpoint, e.g. tcp/0.0.0.0:7447.
-        #[arg(long)]
-        zenoh_endpoint: Option<String>,
-        /// Run without Zenoh.
-        #[arg(long)]
-        no_zenoh: bool,
-        /// TOKENS.toml: callers authenticate with `authorization: Bearer <token>`.
-        #[arg(long)]
-        tokens: Option<PathBuf>,
-        /// Listen on addresses other than loopback without authentication.
-        #[arg(long)]
-        allow_unauthenticated: bool,
-        /// TLS for gRPC and REST: the service's certificate chain, PEM.
-        #[arg(long, requires = "tls_key")]
-        tls_cert: Option<PathBuf>,
-        /// TLS: the service's private key, PEM.
-        #[arg(long, requires = "tls_cert")]
-        tls_key: Option<PathBuf>,
-        /// mTLS: robots may authenticate with a client certificate signed by this CA, its
-        /// common name their robot id.
-        #[arg(long, requires = "tls_cert")]
-        client_ca: Option<PathBuf>,
-        /// Keep each robot's camera, calibration and obstacle memory in this folder across
-        /// restarts (one JSON file per robot).
-        #[arg(long)]
-        state_dir: Option<PathBuf>,
-        /// Zenoh access control (JSON5, zenoh's `access_control` object): with tls/
-        /// endpoints and --client-ca, confines each robot's certificate to its own keys.
-        #[arg(long)]
-        zenoh_acl: Option<PathBuf>,
-        /// Run as one replica of a fleet, with this id: robots are shared out among the
-        /// replicas over Zenoh and handed over with their state (needs Zenoh).
-        #[arg(long)]
-        replica_id: Option<String>,
-        /// Zenoh mode: "peer" or "client" (a fleet replica is a client of its routers).
-        #[arg(long)]
-        zenoh_mode: Option<String>,
-        /// A Zenoh router (or peer) to connect to, e.g. tcp/10.0.0.5:7447; repeatable.
-        #[arg(long)]
-        zenoh_connect: Vec<String>,
+        out_dir: Option<PathBuf>,
     },
     /// Make development certificates: a CA, a server certificate for the hosts, and one
     /// client certificate per robot (common name = robot id).
@@ -238,25 +264,28 @@ fn run(cli: Cli) -> Result<()> {
             config,
             goal,
         } => bench(&pair, n, config.as_deref(), goal),
-        Command::Serve {
-            config,
-            grpc_addr,
-            http_addr,
-            grpc_health_addr,
-            workers,
-            zenoh_endpoint,
-            no_zenoh,
-            tokens,
-            allow_unauthenticated,
-            tls_cert,
-            tls_key,
-            client_ca,
-            state_dir,
-            zenoh_acl,
-            replica_id,
-            zenoh_mode,
-            zenoh_connect,
-        } => {
+        Command::Serve(args) => {
+            let ServeArgs {
+                config,
+                grpc_addr,
+                http_addr,
+                grpc_health_addr,
+                workers,
+                zenoh_endpoint,
+                no_zenoh,
+                tokens,
+                allow_unauthenticated,
+                tls_cert,
+                tls_key,
+                client_ca,
+                state_dir,
+                zenoh_acl,
+                replica_id,
+                zenoh_mode,
+                zenoh_connect,
+                record,
+                foxglove,
+            } = *args;
             stereonav_server::tls::install_crypto_provider();
             let flags = serve::Overrides {
                 grpc_addr,
@@ -275,6 +304,8 @@ fn run(cli: Cli) -> Result<()> {
                 replica_id,
                 zenoh_mode,
                 zenoh_connect,
+                record,
+                foxglove,
             };
             let config = serve::ServeConfig::load(config.as_deref(), &flags)?;
             serve_blocking(config)
@@ -304,6 +335,11 @@ fn run(cli: Cli) -> Result<()> {
             config.as_deref(),
             out.as_deref(),
         ),
+        Command::Replay {
+            recording,
+            config,
+            out_dir,
+        } => replay(&recording, config.as_deref(), out_dir),
         Command::External(args) => run_tool(&args),
     }
 }
@@ -324,6 +360,33 @@ fn serve_blocking(config: serve::ServeConfig) -> Result<()> {
             .with_context(|| format!("cannot listen for REST on {}", config.http_addr))?;
         Ok(serve::run(grpc, http, config, serve::shutdown_signal()).await?)
     })
+}
+
+/// `stereonav replay`: the changed frames, then the count.
+fn replay(recording: &Path, config: Option<&Path>, out_dir: Option<PathBuf>) -> Result<()> {
+    let options = stereonav_server::replay::ReplayOptions {
+        config: config.map(|c| load_config(Some(c))).transpose()?,
+        out_dir,
+    };
+    let mut changed = Vec::new();
+    let summary = stereonav_server::replay::replay(recording, &options, &mut |line| {
+        changed.push(line);
+    })?;
+    for line in &changed {
+        outln!("{line}");
+    }
+    if let Some(why) = &summary.truncated {
+        outln!("the recording ends early ({why}): replayed what came before");
+    }
+    outln!(
+        "replayed {} frames: {} identical, {} changed ({} replaced frames skipped, {} recorded states)",
+        summary.frames,
+        summary.identical,
+        summary.changed,
+        summary.skipped,
+        summary.states
+    );
+    Ok(())
 }
 
 fn load_config(path: Option<&Path>) -> Result<PipelineConfig> {

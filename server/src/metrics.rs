@@ -68,6 +68,7 @@ pub struct Metrics {
     results_dropped: Counter,
     evicted: Counter,
     alone: Counter,
+    not_recorded: Counter,
     sessions: Gauge,
     stage_latency: Family<StageLabel, Histogram, fn() -> Histogram>,
     robots: RobotGauges,
@@ -89,6 +90,7 @@ impl Metrics {
             results_dropped: Counter::default(),
             evicted: Counter::default(),
             alone: Counter::default(),
+            not_recorded: Counter::default(),
             sessions: Gauge::default(),
             stage_latency: Family::new_with_constructor(latency_histogram),
             robots: RobotGauges::default(),
@@ -124,6 +126,11 @@ impl Metrics {
             "stereonav_frames_alone",
             "Frames run on their worker's own thread because another worker was busy (the others spread over every core).",
             m.alone.clone(),
+        );
+        registry.register(
+            "stereonav_record_dropped",
+            "Frames not recorded (serve --record) because the recorder was behind.",
+            m.not_recorded.clone(),
         );
         registry.register("stereonav_sessions", "Robot sessions.", m.sessions.clone());
         registry.register_with_unit(
@@ -213,6 +220,11 @@ impl Metrics {
     /// A frame run on its worker's own thread (see `Engine::run_turn`).
     pub fn frame_alone(&self) {
         self.alone.inc();
+    }
+
+    /// A frame the recorder could not take (its queue was full).
+    pub fn turn_not_recorded(&self) {
+        self.not_recorded.inc();
     }
 
     pub fn frame_failed(&self) {

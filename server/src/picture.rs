@@ -117,7 +117,7 @@ fn left_panel(canvas: &mut Canvas, at: [u32; 2], [w, h]: [u32; 2], grey: &[u8]) 
     );
 }
 
-fn disparity_colour(d: f32, dmax: f64) -> Rgb {
+pub(crate) fn disparity_colour(d: f32, dmax: f64) -> Rgb {
     if d < 0.0 {
         NO_DATA
     } else {

@@ -264,6 +264,8 @@ mod tests {
             state_dir: None,
             replica_id: String::new(),
             publish_state: None,
+            recorder: None,
+            live: None,
         })
         .0
     }

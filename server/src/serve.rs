@@ -59,6 +59,11 @@ pub struct ServeConfig {
     pub state_dir: Option<std::path::PathBuf>,
     /// The fleet: this service as one replica of several (see [`crate::fleet`]).
     pub fleet: crate::fleet::FleetConfig,
+    /// Recording every robot's frames and results to MCAP (see [`crate::record`]).
+    pub record: crate::record::RecordConfig,
+    /// The live Foxglove view's WebSocket address (see [`crate::foxglove_live`]); `None`:
+    /// none. It has no authentication: loopback unless `allow_unauthenticated`.
+    pub foxglove_addr: Option<SocketAddr>,
     /// The access rule read from `tokens_file`.
     #[serde(skip)]
     pub auth: crate::auth::Auth,
@@ -85,6 +90,8 @@ impl Default for ServeConfig {
             client_ca: None,
             state_dir: None,
             fleet: crate::fleet::FleetConfig::default(),
+            record: crate::record::RecordConfig::default(),
+            foxglove_addr: None,
             auth: crate::auth::Auth::open(),
         }
     }
@@ -151,6 +158,16 @@ pub enum ServeError {
     Zenoh(#[from] stereonav_common::zenoh_link::ZenohLinkError),
     #[error("--replica-id needs Zenoh (the fleet runs over it): drop --no-zenoh")]
     FleetWithoutZenoh,
+    #[error("recording cannot start")]
+    Record(#[from] crate::record::RecordError),
+    #[error("the pipeline configuration cannot be written into the recordings")]
+    RecordConfig(#[source] toml::ser::Error),
+    #[error(
+        "the Foxglove view has no authentication: give it a loopback address (127.0.0.1:8765), not {addr}, or pass --allow-unauthenticated"
+    )]
+    FoxgloveUnauthenticated { addr: SocketAddr },
+    #[error("the Foxglove live view cannot start")]
+    Foxglove(#[from] crate::foxglove_live::LiveError),
 }
 
 /// Reads environment variable `var`, when set and not empty, as a `T`.
@@ -198,6 +215,10 @@ pub struct Overrides {
     pub zenoh_mode: Option<String>,
     /// Zenoh routers or peers to connect to.
     pub zenoh_connect: Vec<String>,
+    /// Record every robot's frames and results into this folder (MCAP).
+    pub record: Option<std::path::PathBuf>,
+    /// Serve the live Foxglove view on this address.
+    pub foxglove: Option<SocketAddr>,
 }
 
 impl ServeConfig {
@@ -263,6 +284,8 @@ impl ServeConfig {
         c.tls_key = flags.tls_key.clone().or(c.tls_key);
         c.client_ca = flags.client_ca.clone().or(c.client_ca);
         c.state_dir = flags.state_dir.clone().or(c.state_dir);
+        c.record.dir = flags.record.clone().or(c.record.dir);
+        c.foxglove_addr = flags.foxglove.or(c.foxglove_addr);
         c.zenoh.access_control_file = flags.zenoh_acl.clone().or(c.zenoh.access_control_file);
         c.zenoh_security()?;
         if c.tls_cert.is_some() != c.tls_key.is_some()
@@ -356,6 +379,12 @@ impl ServeConfig {
                 "REST",
             )?;
         }
+        if let Some(addr) = self.foxglove_addr
+            && !addr.ip().is_loopback()
+        {
+            // Foxglove's protocol has no authentication of its own, tokens or not.
+            return Err(ServeError::FoxgloveUnauthenticated { addr });
+        }
         if self.zenoh.enabled && !self.zenoh_authenticated() {
             for endpoint in &mut self.zenoh.listen {
                 if defaults.zenoh.listen.contains(endpoint) && flags.zenoh_endpoint.is_none() {
@@ -439,6 +468,18 @@ pub async fn run(
         }
         None => (None, None),
     };
+    let info = crate::record::RecordingInfo {
+        replica_id: config.fleet.replica_id.clone().unwrap_or_default(),
+        pipeline_toml: toml::to_string(&config.pipeline).map_err(ServeError::RecordConfig)?,
+    };
+    let (recorder, recorder_thread) = match crate::record::Recorder::start(&config.record, info)? {
+        Some((recorder, thread)) => (Some(recorder), Some(thread)),
+        None => (None, None),
+    };
+    let live = match config.foxglove_addr {
+        Some(addr) => Some(crate::foxglove_live::LiveView::start(addr).await?),
+        None => None,
+    };
     let engine_config = EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
@@ -448,6 +489,8 @@ pub async fn run(
         state_dir,
         replica_id: config.fleet.replica_id.clone().unwrap_or_default(),
         publish_state,
+        recorder: recorder.clone(),
+        live: live.clone(),
     };
     // Reading the saved robot states is file work: off the async runtime.
     let (engine, workers) = tokio::task::spawn_blocking(move || Engine::start(engine_config))
@@ -574,8 +617,14 @@ pub async fn run(
         "stereonav serve: gRPC on {grpc_addr}{tls_note}, REST on {scheme}://{http_addr}, {} workers",
         config.workers
     );
+    if let Some(live) = &live {
+        eprintln!("stereonav serve: Foxglove view on ws://{}", live.addr());
+    }
     shutdown.await;
     tracing::info!("shutting down: finishing the frames in flight");
+    if let Some(live) = &live {
+        live.stop();
+    }
     engine.shutdown();
     health_reporter
         .set_not_serving::<PerceptionServer<PerceptionService>>()
@@ -601,6 +650,11 @@ pub async fn run(
             let _ = w.join();
         }
         engine.save_all();
+        // Every turn is in by now: the recordings get their summaries.
+        if let (Some(recorder), Some(thread)) = (recorder, recorder_thread) {
+            recorder.stop();
+            let _ = thread.join();
+        }
     });
     let _ = tokio::time::timeout(SHUTDOWN_GRACE, joined).await;
     Ok(())

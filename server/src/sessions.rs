@@ -17,9 +17,10 @@
 //! while frames come, at once after a reset, and for every session at shutdown), and taken
 //! up again at start or when the robot's first frame comes with the camera it had.
 
+use crate::record::{Outcome, Recorder, Start, Turn};
 use crate::state_dir::{RobotState, StateDir};
 use std::collections::{HashMap, VecDeque};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, mpsc};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use stereonav_pipeline::camera::CameraModel;
@@ -108,6 +109,11 @@ pub struct EngineConfig {
     /// Called with each robot's state when it is saved (as often as a state directory
     /// is written): the fleet publishes it. `None`: nobody.
     pub publish_state: Option<StatePublisher>,
+    /// Where each turn (frame, result, and the state when due) is recorded (`--record`);
+    /// `None`: nowhere.
+    pub recorder: Option<Recorder>,
+    /// The live Foxglove view (`--foxglove`); `None`: none.
+    pub live: Option<Arc<crate::foxglove_live::LiveView>>,
 }
 
 /// Takes a robot's state as it is saved (see [`EngineConfig::publish_state`]); it must
@@ -122,6 +128,7 @@ impl std::fmt::Debug for EngineConfig {
             .field("state_dir", &self.state_dir)
             .field("replica_id", &self.replica_id)
             .field("publish_state", &self.publish_state.is_some())
+            .field("recorder", &self.recorder)
             .finish_non_exhaustive()
     }
 }
@@ -155,6 +162,8 @@ type Reply = oneshot::Sender<Result<FrameAnswer, FrameError>>;
 struct Job {
     frame: FrameRequest,
     reply: Reply,
+    /// When the frame arrived, nanoseconds since the Unix epoch.
+    received_ns: i64,
 }
 
 #[derive(Default)]
@@ -196,6 +205,10 @@ struct Session {
     waiting: Mutex<Waiting>,
     work: Mutex<Work>,
     stats: Mutex<Stats>,
+    /// Whether the recorder needs the session's state with its next turn: the state does
+    /// not follow from the turns recorded before (a new session, one restored or taken
+    /// over, a reset, a turn the recorder dropped).
+    record_state: AtomicBool,
 }
 
 impl Session {
@@ -209,19 +222,22 @@ impl Session {
             }),
             work: Mutex::new(Work::default()),
             stats: Mutex::new(Stats::default()),
+            record_state: AtomicBool::new(true),
         }
     }
 }
 
 /// A session's state now, as a state file keeps it (`None` before its first frame).
 fn snapshot(session: &Session) -> Option<RobotState> {
-    let (camera, pipeline) = {
-        let work = lock(&session.work);
-        let (Some(camera), Some(pipeline)) = (work.camera.as_ref(), work.pipeline.as_ref()) else {
-            return None;
-        };
-        (camera.into(), pipeline.state())
+    snapshot_of(session, &lock(&session.work))
+}
+
+/// [`snapshot`] with the session's work already locked.
+fn snapshot_of(session: &Session, work: &Work) -> Option<RobotState> {
+    let (Some(camera), Some(pipeline)) = (work.camera.as_ref(), work.pipeline.as_ref()) else {
+        return None;
     };
+    let (camera, pipeline) = (camera.into(), pipeline.state());
     let st = lock(&session.stats);
     Some(RobotState {
         format: crate::state_dir::FORMAT.to_owned(),
@@ -622,11 +638,29 @@ impl Engine {
             .ok_or(FrameError::ShuttingDown)?;
         let mut w = lock(&session.waiting);
         w.last_frame = Some(Instant::now());
-        if let Some(old) = w.job.replace(Job { frame, reply }) {
+        let job = Job {
+            frame,
+            reply,
+            received_ns: now_ns(),
+        };
+        if let Some(old) = w.job.replace(job) {
             self.inner.metrics.frame_dropped();
             lock(&session.stats).dropped += 1;
             let sequence = old.frame.sequence;
             let _ = old.reply.send(Err(FrameError::Dropped { sequence }));
+            if let Some(recorder) = &self.inner.config.recorder {
+                // Replaced before it ran: the state did not change, a lost record costs
+                // nothing but the record.
+                let turn = Turn {
+                    frame: old.frame,
+                    received_ns: old.received_ns,
+                    outcome: Outcome::Replaced,
+                    start: None,
+                };
+                if !recorder.record(turn) {
+                    self.inner.metrics.turn_not_recorded();
+                }
+            }
         }
         if !w.queued {
             w.queued = true;
@@ -682,7 +716,8 @@ impl Engine {
             let Ok(session) = next else { return };
             let job = lock(&session.waiting).job.take();
             if let Some(job) = job {
-                let result = self.run_turn(alone.as_ref(), &session, &job.frame);
+                let mut start = None;
+                let result = self.run_turn(alone.as_ref(), &session, &job.frame, &mut start);
                 if result.is_ok() && self.save_due(&session) {
                     self.request_save(&session);
                 }
@@ -691,7 +726,27 @@ impl Engine {
                     lock(&session.stats).errors += 1;
                     tracing::warn!(robot = %session.id, sequence = job.frame.sequence, error = %crate::error_chain(e), "frame rejected");
                 }
+                let outcome = self.inner.config.recorder.as_ref().map(|_| match &result {
+                    Ok(answer) => Outcome::Answered(Box::new(answer.clone())),
+                    Err(e) => Outcome::Rejected(Box::new(crate::grpc::rejection(
+                        session.id.clone(),
+                        job.frame.sequence,
+                        e,
+                    ))),
+                });
                 let _ = job.reply.send(result);
+                if let (Some(recorder), Some(outcome)) = (&self.inner.config.recorder, outcome) {
+                    let turn = Turn {
+                        frame: job.frame,
+                        received_ns: job.received_ns,
+                        outcome,
+                        start,
+                    };
+                    if !recorder.record(turn) {
+                        self.inner.metrics.turn_not_recorded();
+                        session.record_state.store(true, Ordering::SeqCst);
+                    }
+                }
             }
             // One frame per turn: a session whose next frame arrived meanwhile goes to the
             // back of the queue, behind every robot that waited. (Running it again at once
@@ -720,14 +775,15 @@ impl Engine {
         alone: Option<&rayon::ThreadPool>,
         session: &Session,
         frame: &FrameRequest,
+        start: &mut Option<Start>,
     ) -> Result<FrameAnswer, FrameError> {
         let others = self.inner.busy.fetch_add(1, Ordering::SeqCst);
         let result = match alone {
             Some(pool) if others > 0 => {
                 self.inner.metrics.frame_alone();
-                pool.install(|| self.run_contained(session, frame))
+                pool.install(|| self.run_contained(session, frame, start))
             }
-            _ => self.run_contained(session, frame),
+            _ => self.run_contained(session, frame, start),
         };
         self.inner.busy.fetch_sub(1, Ordering::SeqCst);
         result
@@ -740,8 +796,9 @@ impl Engine {
         &self,
         session: &Session,
         frame: &FrameRequest,
+        start: &mut Option<Start>,
     ) -> Result<FrameAnswer, FrameError> {
-        let run = std::panic::AssertUnwindSafe(|| self.run_frame(session, frame));
+        let run = std::panic::AssertUnwindSafe(|| self.run_frame(session, frame, start));
         std::panic::catch_unwind(run).unwrap_or_else(|panic| {
             let message = panic
                 .downcast_ref::<&str>()
@@ -751,6 +808,7 @@ impl Engine {
             let mut work = lock(&session.work);
             work.pipeline = None;
             work.camera = None;
+            session.record_state.store(true, Ordering::SeqCst);
             Err(FrameError::Panicked { message })
         })
     }
@@ -759,6 +817,7 @@ impl Engine {
         &self,
         session: &Session,
         frame: &FrameRequest,
+        start: &mut Option<Start>,
     ) -> Result<FrameAnswer, FrameError> {
         #[cfg(test)]
         if tests::panics_on(&frame.robot_id) {
@@ -802,6 +861,15 @@ impl Engine {
             work.pipeline = Some(pipeline);
             work.camera = Some(cam.clone());
         }
+        if let Some(recorder) = &self.inner.config.recorder
+            && (session.record_state.swap(false, Ordering::SeqCst)
+                || recorder.wants_state(&session.id))
+        {
+            *start = Some(match snapshot_of(session, &work) {
+                Some(state) => Start::From(Box::new(state)),
+                None => Start::Fresh,
+            });
+        }
         let Work {
             camera, pipeline, ..
         } = &mut *work;
@@ -820,6 +888,17 @@ impl Engine {
             .map_err(FrameError::Pipeline)?;
         let mut report = out.values();
         report.timing_ms.decode_ms = decode_ms;
+        if let Some(live) = &self.inner.config.live
+            && live.due(&session.id)
+        {
+            let range = self
+                .inner
+                .config
+                .pipeline
+                .max_disparity
+                .unwrap_or_else(|| camera.disparity_range());
+            live.publish(frame, &left, out.disparity, range, &report);
+        }
         let nominal = camera.mount.is_some();
         drop(work);
         self.inner.metrics.frame_processed(&report.timing_ms);
@@ -900,6 +979,7 @@ impl Engine {
         if let Some(p) = lock(&s.work).pipeline.as_mut() {
             p.calibrator().reset();
         }
+        s.record_state.store(true, Ordering::SeqCst);
         {
             let mut st = lock(&s.stats);
             st.estimated = false;
@@ -993,6 +1073,8 @@ mod tests {
             state_dir: None,
             replica_id: String::new(),
             publish_state: None,
+            recorder: None,
+            live: None,
         }
     }
 

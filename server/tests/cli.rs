@@ -398,3 +398,19 @@ fn process_prints_a_summary_or_json_and_plan_reads_its_map() -> TestResult {
     assert!(plan["status"].is_string(), "{plan}");
     Ok(())
 }
+
+/// Foxglove's WebSocket protocol has no authentication: beyond loopback the service refuses
+/// to start unless told to, tokens or not.
+#[test]
+fn a_foxglove_view_beyond_loopback_is_refused() -> TestResult {
+    let out = bin()
+        .args(["serve", "--no-zenoh", "--foxglove", "0.0.0.0:8765"])
+        .output()?;
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("Foxglove view has no authentication") && err.contains("0.0.0.0:8765"),
+        "{err}"
+    );
+    Ok(())
+}

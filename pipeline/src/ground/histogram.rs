@@ -23,6 +23,10 @@ struct FloorSample {
 /// Least pixels a histogram peak (±1 bin) must hold.
 const MIN_PEAK_PIXELS: u32 = 8;
 
+/// The sampler's first state: any fixed non-zero value (xorshift), so that a run is
+/// repeatable.
+const RNG_SEED: u64 = 0x9e37_79b9_7f4a_7c15;
+
 /// The row-histogram sampler and its RANSAC, with buffers allocated once.
 #[derive(Debug)]
 pub(super) struct HistogramFloor {
@@ -43,6 +47,16 @@ pub(super) struct HistogramFit {
 }
 
 impl HistogramFloor {
+    /// Where the sampler's random sequence stands (a calibrator's saved state).
+    pub(super) fn rng_state(&self) -> u64 {
+        self.rng
+    }
+
+    /// Goes on from a saved sequence; 0 (which xorshift never reaches) keeps the seed.
+    pub(super) fn set_rng_state(&mut self, state: u64) {
+        self.rng = if state == 0 { RNG_SEED } else { state };
+    }
+
     pub fn new(config: &GroundConfig, camera: &CameraModel) -> Self {
         let h = camera.height;
         let top = (f64::from(h) * (1.0 - config.bottom_fraction)) as u32;
@@ -60,7 +74,7 @@ impl HistogramFloor {
             samples: Vec::with_capacity(max_samples),
             inlier_mask: vec![false; max_samples],
             best_mask: vec![false; max_samples],
-            rng: 0x9e37_79b9_7f4a_7c15,
+            rng: RNG_SEED,
         }
     }
 

@@ -692,11 +692,20 @@ impl GroundCalibrator {
             last_accepted: self.last_accepted.map(Into::into),
             anchor: self.anchor.map(Into::into),
             learned: self.learned.clone(),
+            disagreeing: self.disagreeing.map(|d| crate::state::DisagreementState {
+                first: d.first.into(),
+                seen: d.seen,
+                first_pose: d.first_pose,
+                turned_rad: d.turned_rad,
+                travelled_m: d.travelled_m,
+            }),
+            sampler_rng: Some([self.search.rng_state(), self.histogram.rng_state()]),
         }
     }
 
     /// Takes up a state saved by [`Self::state`] for the same camera; on an error nothing
-    /// changes. A run of disagreeing estimates starts afresh.
+    /// changes. The calibrator then goes on as the saved one would have, to the bit: the
+    /// same run of disagreeing estimates, the same random samples.
     pub fn restore(
         &mut self,
         state: &crate::state::CalibrationState,
@@ -722,10 +731,26 @@ impl GroundCalibrator {
             .map(|m| m.to_mount("last accepted"))
             .transpose()?;
         let anchor = state.anchor.map(|m| m.to_mount("anchor")).transpose()?;
+        let disagreeing = state
+            .disagreeing
+            .map(|d| -> Result<Disagreement, StateError> {
+                Ok(Disagreement {
+                    first: d.first.to_mount("disagreeing")?,
+                    seen: d.seen,
+                    first_pose: d.first_pose,
+                    turned_rad: d.turned_rad,
+                    travelled_m: d.travelled_m,
+                })
+            })
+            .transpose()?;
         self.last_accepted = last_accepted;
         self.anchor = anchor;
-        self.disagreeing = None;
+        self.disagreeing = disagreeing;
         self.learned.copy_from_slice(&state.learned);
+        if let Some([search, histogram]) = state.sampler_rng {
+            self.search.set_rng_state(search);
+            self.histogram.set_rng_state(histogram);
+        }
         Ok(())
     }
 

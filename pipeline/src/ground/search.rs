@@ -86,6 +86,10 @@ impl PlaneScore {
     }
 }
 
+/// The sampler's first state: any fixed non-zero value (xorshift), so that a run is
+/// repeatable.
+const RNG_SEED: u64 = 0x2545_f491_4f6c_dd1d;
+
 /// The dense floor search with its buffers.
 #[derive(Debug)]
 pub(super) struct FloorSearch {
@@ -114,6 +118,16 @@ pub(super) struct FloorFound {
 }
 
 impl FloorSearch {
+    /// Where the sampler's random sequence stands (a calibrator's saved state).
+    pub(super) fn rng_state(&self) -> u64 {
+        self.rng
+    }
+
+    /// Goes on from a saved sequence; 0 (which xorshift never reaches) keeps the seed.
+    pub(super) fn set_rng_state(&mut self, state: u64) {
+        self.rng = if state == 0 { RNG_SEED } else { state };
+    }
+
     pub fn new(config: &GroundConfig, camera: &CameraModel) -> Self {
         let (w, h) = (camera.width, camera.height);
         // About 160 samples across: ~14 000 on a 640×480 image's lower 3/4.
@@ -135,7 +149,7 @@ impl FloorSearch {
             row_support: vec![0; h as usize],
             col_support: vec![0; w as usize],
             max_disparity: f64::from(camera.disparity_range()),
-            rng: 0x2545_f491_4f6c_dd1d,
+            rng: RNG_SEED,
         }
     }
 

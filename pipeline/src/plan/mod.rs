@@ -48,7 +48,7 @@ pub struct PlannerConfig {
     /// Robot radius, metres (default: the Nomad Scout, 0.41 m diameter).
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub robot_radius_m: f64,
     /// Diffusion iterations per cell of the Lee path length (the paper: about 3).
     pub iteration_factor: f64,
@@ -72,7 +72,7 @@ pub struct PlannerConfig {
     /// the robot is then passed with less clearance. `None`: never.
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub tight_radius_m: Option<f64>,
     /// The route the robot is on (see [`Planner::committed_route`]) is kept while it clears
     /// the obstacles by this radius, metres, less than `robot_radius_m`: hysteresis, so that
@@ -80,7 +80,7 @@ pub struct PlannerConfig {
     /// at every frame's noise. `None`: by the radius of the last plan. A route planned with
     /// the tight radius is always checked with it.
     /// In a pipeline config file this is derived (`[robot]`): setting it there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub keep_radius_m: Option<f64>,
 }
 

@@ -138,7 +138,7 @@ pub struct StereoConfig {
     /// Disparity search range, pixels (0..max_disparity); a multiple of 16.
     /// In a pipeline config file this is derived (`[robot]`, `max_disparity`): setting it
     /// there is an error.
-    #[serde(deserialize_with = "crate::pipeline::derived_field")]
+    #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub max_disparity: u32,
     /// SGM penalty for a disparity step of one pixel, in census cost units (bits).
     pub p1: u16,
