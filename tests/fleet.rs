@@ -216,7 +216,9 @@ async fn a_fleet_shares_robots_and_hands_them_over() -> TestResult {
                 robot_id: robot.clone(),
             })
         };
-        let (s, mut opts) = (s.clone(), options(robot, [3.5, 0.0]));
+        // Far enough that every robot still drives when the last phase (SIGTERM at 14 s)
+        // begins: at 3.5 m they arrived at 13.2–13.6 s once a takeover kept their route.
+        let (s, mut opts) = (s.clone(), options(robot, [4.5, 0.0]));
         opts.capture_hz = 2.0;
         drives.push(tokio::spawn(async move {
             drive_with(&s, &opts, transport.as_ref()).await

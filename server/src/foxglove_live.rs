@@ -13,7 +13,7 @@
 //! Foxglove's protocol has no authentication: the server listens on loopback unless
 //! `--allow-unauthenticated` (see [`crate::serve`]).
 
-use crate::foxglove_view::{TurnView, frame_id, turn_view};
+use crate::foxglove_view::{TurnView, frame_id, stamp, turn_view};
 use foxglove::messages::{FrameTransform, Grid, Log, RawImage, SceneUpdate, Timestamp};
 use foxglove::{Channel, Context};
 use std::collections::HashMap;
@@ -202,14 +202,6 @@ impl LiveView {
             channels.log.log(l);
         }
     }
-}
-
-fn stamp(ns: i64) -> Timestamp {
-    let ns = ns.max(0);
-    Timestamp::new(
-        u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX),
-        (ns % 1_000_000_000) as u32,
-    )
 }
 
 /// The disparity in the pictures' colours (no data: grey), rgb8.

@@ -52,7 +52,7 @@ pub fn frame_id(robot: &str, name: &str) -> String {
 }
 
 /// A capture time (nanoseconds since the epoch; before it: the epoch) as a timestamp.
-fn stamp(ns: i64) -> Timestamp {
+pub fn stamp(ns: i64) -> Timestamp {
     let ns = ns.max(0);
     Timestamp::new(
         u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX),

@@ -176,6 +176,7 @@ impl Recorder {
             max_bytes: config.max_file_mb.saturating_mul(1 << 20),
             info,
             files: HashMap::new(),
+            parts: HashMap::new(),
             wants_state: recorder.wants_state.clone(),
         };
         let handle = std::thread::Builder::new()
@@ -254,7 +255,6 @@ struct RobotFile {
     mcap: mcap::Writer<BufWriter<File>>,
     path: PathBuf,
     channels: Channels,
-    part: u32,
     /// Message bytes written to this part.
     bytes: u64,
     sequence: u32,
@@ -267,6 +267,8 @@ struct Writer {
     max_bytes: u64,
     info: RecordingInfo,
     files: HashMap<String, RobotFile>,
+    /// The last part number each robot's files took in this run.
+    parts: HashMap<String, u32>,
     wants_state: Arc<Mutex<HashSet<String>>>,
 }
 
@@ -306,11 +308,16 @@ impl Writer {
             .get(&robot)
             .is_some_and(|f| f.bytes >= self.max_bytes);
         if turn.start.is_some() && (rotate || !self.files.contains_key(&robot)) {
-            let part = self.files.remove(&robot).map_or(0, |old| {
-                let next = old.part + 1;
+            if let Some(old) = self.files.remove(&robot) {
                 finish(&robot, old);
-                next
-            });
+            }
+            // Parts are numbered on for the run, past a file that failed too: a name is
+            // never reused (File::create would truncate it).
+            let part = *self
+                .parts
+                .entry(robot.clone())
+                .and_modify(|p| *p += 1)
+                .or_insert(0);
             let file = self.open(&robot, part)?;
             self.files.insert(robot.clone(), file);
             lock(&self.wants_state).remove(&robot);
@@ -381,7 +388,6 @@ impl Writer {
             mcap,
             path,
             channels,
-            part,
             bytes: 0,
             sequence: 0,
         })
