@@ -9,7 +9,9 @@
 //! and placement are [`crate::foxglove_view`]'s, as in a recording.
 //!
 //! It costs nothing while no viewer subscribes: a worker builds a robot's view only when
-//! one of its channels has a subscriber, and then at most every [`MIN_VIEW_INTERVAL`].
+//! one of its channels has a subscriber, and then at most every [`MIN_VIEW_INTERVAL`]; it
+//! copies what the view needs and sends it after the frame's answer, so a viewer does not
+//! delay the robot's results.
 //! Foxglove's protocol has no authentication: the server listens on loopback unless
 //! `--allow-unauthenticated` (see [`crate::serve`]).
 
@@ -38,6 +40,17 @@ pub enum LiveError {
         #[source]
         source: foxglove::FoxgloveError,
     },
+}
+
+/// What a frame's view needs of its worker's output, taken while the output is at hand
+/// (copies: the pipeline's buffers are reused by the next frame) and sent after the answer.
+#[derive(Debug)]
+pub struct PendingView {
+    pub left: GrayImage,
+    pub disparity: DisparityImage,
+    /// The colour scale's top, pixels.
+    pub max_disparity: u32,
+    pub report: FrameReport,
 }
 
 /// One robot's channels.
@@ -155,14 +168,14 @@ impl LiveView {
 
     /// Sends one frame's view: its left image, its disparity coloured (0 to
     /// `max_disparity` px), and the map, scene, transforms and logs of its report.
-    pub fn publish(
-        &self,
-        frame: &FrameRequest,
-        left: &GrayImage,
-        disparity: &DisparityImage,
-        max_disparity: u32,
-        report: &FrameReport,
-    ) {
+    pub fn publish(&self, frame: &FrameRequest, view: PendingView) {
+        let PendingView {
+            left,
+            disparity,
+            max_disparity,
+            report,
+        } = view;
+        let (left, disparity, report) = (&left, &disparity, &report);
         let robot = frame.robot_id.as_str();
         let channels = self.channels(robot);
         let stamp_frame = pb::StereoFrame {

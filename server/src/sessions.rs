@@ -156,6 +156,14 @@ pub struct SessionInfo {
     pub history: Vec<CalibrationEvent>,
 }
 
+/// What a worker's turn hands on besides its answer: the state the frame started from
+/// (for the recorder) and the live view it owes (sent once the answer is).
+#[derive(Default)]
+struct TurnExtras {
+    start: Option<Start>,
+    view: Option<crate::foxglove_live::PendingView>,
+}
+
 /// Where a frame's answer goes.
 type Reply = oneshot::Sender<Result<FrameAnswer, FrameError>>;
 
@@ -716,8 +724,8 @@ impl Engine {
             let Ok(session) = next else { return };
             let job = lock(&session.waiting).job.take();
             if let Some(job) = job {
-                let mut start = None;
-                let result = self.run_turn(alone.as_ref(), &session, &job.frame, &mut start);
+                let mut extras = TurnExtras::default();
+                let result = self.run_turn(alone.as_ref(), &session, &job.frame, &mut extras);
                 if result.is_ok() && self.save_due(&session) {
                     self.request_save(&session);
                 }
@@ -735,12 +743,16 @@ impl Engine {
                     ))),
                 });
                 let _ = job.reply.send(result);
+                // The live view after the answer: a viewer does not hold the robot up.
+                if let (Some(live), Some(view)) = (&self.inner.config.live, extras.view.take()) {
+                    live.publish(&job.frame, view);
+                }
                 if let (Some(recorder), Some(outcome)) = (&self.inner.config.recorder, outcome) {
                     let turn = Turn {
                         frame: job.frame,
                         received_ns: job.received_ns,
                         outcome,
-                        start,
+                        start: extras.start,
                     };
                     if !recorder.record(turn) {
                         self.inner.metrics.turn_not_recorded();
@@ -775,15 +787,15 @@ impl Engine {
         alone: Option<&rayon::ThreadPool>,
         session: &Session,
         frame: &FrameRequest,
-        start: &mut Option<Start>,
+        extras: &mut TurnExtras,
     ) -> Result<FrameAnswer, FrameError> {
         let others = self.inner.busy.fetch_add(1, Ordering::SeqCst);
         let result = match alone {
             Some(pool) if others > 0 => {
                 self.inner.metrics.frame_alone();
-                pool.install(|| self.run_contained(session, frame, start))
+                pool.install(|| self.run_contained(session, frame, extras))
             }
-            _ => self.run_contained(session, frame, start),
+            _ => self.run_contained(session, frame, extras),
         };
         self.inner.busy.fetch_sub(1, Ordering::SeqCst);
         result
@@ -796,9 +808,9 @@ impl Engine {
         &self,
         session: &Session,
         frame: &FrameRequest,
-        start: &mut Option<Start>,
+        extras: &mut TurnExtras,
     ) -> Result<FrameAnswer, FrameError> {
-        let run = std::panic::AssertUnwindSafe(|| self.run_frame(session, frame, start));
+        let run = std::panic::AssertUnwindSafe(|| self.run_frame(session, frame, extras));
         std::panic::catch_unwind(run).unwrap_or_else(|panic| {
             let message = panic
                 .downcast_ref::<&str>()
@@ -817,7 +829,7 @@ impl Engine {
         &self,
         session: &Session,
         frame: &FrameRequest,
-        start: &mut Option<Start>,
+        extras: &mut TurnExtras,
     ) -> Result<FrameAnswer, FrameError> {
         #[cfg(test)]
         if tests::panics_on(&frame.robot_id) {
@@ -865,7 +877,7 @@ impl Engine {
             && (session.record_state.swap(false, Ordering::SeqCst)
                 || recorder.wants_state(&session.id))
         {
-            *start = Some(match snapshot_of(session, &work) {
+            extras.start = Some(match snapshot_of(session, &work) {
                 Some(state) => Start::From(Box::new(state)),
                 None => Start::Fresh,
             });
@@ -897,7 +909,12 @@ impl Engine {
                 .pipeline
                 .max_disparity
                 .unwrap_or_else(|| camera.disparity_range());
-            live.publish(frame, &left, out.disparity, range, &report);
+            extras.view = Some(crate::foxglove_live::PendingView {
+                left: left.clone(),
+                disparity: out.disparity.clone(),
+                max_disparity: range,
+                report: report.clone(),
+            });
         }
         let nominal = camera.mount.is_some();
         drop(work);
