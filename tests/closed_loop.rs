@@ -345,7 +345,9 @@ async fn a_phantom_at_its_feet_does_not_hold_it() -> TestResult {
 /// middle of eight, the robot settles on one and arrives in time. The early paths change
 /// side while the robot first sees the room (3–6 times after the route commitment, 3–13
 /// before, in `scripts/closed_loop_variants.sh` runs); a robot that kept switching stood
-/// still and timed out.
+/// still and timed out. A route blocked by the noise of the moment went to either side
+/// at the next plan until the repair kept it on its side: 4–11 switches here (18 on a
+/// slow CI machine) before, 1–3 after (2–6 with both cores busy with other work).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn keeps_to_one_route_round_a_box() -> TestResult {
     let _turn = ONE_AT_A_TIME.lock().await;
@@ -360,6 +362,11 @@ async fn keeps_to_one_route_round_a_box() -> TestResult {
     );
     let sides = sides_at(&traj, 1.7);
     let flips = sides.windows(2).filter(|s| s[0] != s[1]).count();
+    let signs: String = sides
+        .iter()
+        .map(|s| if *s > 0.0 { '+' } else { '-' })
+        .collect();
+    println!("clutter: sides at x = 1.7 m, path by path: {signs}");
     println!(
         "clutter: {flips} switches of side over {} paths, clearance {clearance:.3} m",
         sides.len()

@@ -424,6 +424,7 @@ fn small_engine() -> Engine {
         publish_state: None,
         recorder: None,
         live: None,
+        console: None,
     })
     .0
 }

@@ -873,14 +873,14 @@ pub struct FrameReport {
 /// How far the planning horizon reaches past the goal, metres: room for a path round an
 /// obstacle at the goal's distance.
 const HORIZON_BEYOND_GOAL_M: f64 = 1.5;
-/// Keeps the robot on its route (`route`, odometry frame, for the goal `route_goal`) when
-/// `plan` is not clearly better (see [`crate::plan::ROUTE_SWITCH_GAIN`]), then remembers
-/// the route given. A frame at `pose` with the goal `goal` in its ground frame.
 /// Milliseconds from `a` to `b`.
 fn ms(a: Instant, b: Instant) -> f64 {
     (b - a).as_secs_f64() * 1e3
 }
 
+/// Keeps the robot on its route (`route`, odometry frame, for the goal `route_goal`) when
+/// `plan` is not clearly better (see [`crate::plan::ROUTE_SWITCH_GAIN`]), then remembers
+/// the route given. A frame at `pose` with the goal `goal` in its ground frame.
 fn commit_route(
     planner: &mut crate::plan::Planner,
     map: &crate::map::OccupancyGrid,

@@ -1,6 +1,6 @@
 //! The stereonav service: per-robot sessions over the perception pipeline
 //! ([`sessions`]), served on gRPC ([`grpc`]), Zenoh ([`zenoh_transport`]) and REST
-//! ([`rest`]) by [`serve::run`]; and the frame picture ([`picture`]) of `stereonav process
+//! ([`rest`], with the web [`console`]) by [`serve::run`]; and the frame picture ([`picture`]) of `stereonav process
 //! --picture` and the demo.
 //!
 //! The `stereonav` binary is this crate's command line. It links neither the robot agent
@@ -8,6 +8,7 @@
 
 pub mod auth;
 pub mod certs;
+pub mod console;
 pub mod draw;
 pub mod files;
 pub mod fleet;
@@ -27,3 +28,10 @@ pub mod tls;
 pub mod zenoh_transport;
 
 pub use stereonav_common::cli::error_chain;
+
+/// Now, nanoseconds since the Unix epoch (0 for a clock before it).
+pub fn now_ns() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}

@@ -34,6 +34,7 @@
 //! when it is rotated and when the service stops; one cut short by a crash keeps what was
 //! written before its last chunk.
 
+use crate::now_ns;
 use crate::state_dir::RobotState;
 use foxglove::messages as fox;
 use std::collections::{BTreeMap, HashMap, HashSet};
@@ -204,12 +205,6 @@ impl Recorder {
     pub fn stop(&self) {
         let _ = self.tx.send(Entry::Stop);
     }
-}
-
-fn now_ns() -> i64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as i64)
 }
 
 /// `YYYYmmddTHHMMSSZ` of a Unix time, seconds (the civil-from-days algorithm of

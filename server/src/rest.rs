@@ -1,4 +1,5 @@
-//! The REST adapter (axum): health, sessions, calibration, Prometheus metrics. JSON field
+//! The REST adapter (axum): health, sessions, calibration, Prometheus metrics, and the web
+//! console (`GET /`, its event stream and pictures: see [`crate::console`]). JSON field
 //! names follow the CLI contract; angles in degrees.
 //!
 //! In a fleet (`serve --replica-id`) any replica answers for the whole fleet: `/v1/robots`
@@ -30,6 +31,10 @@ struct Rest {
 /// probes) asks `auth`.
 pub fn router(engine: Engine, auth: Arc<Auth>, fleet: Option<FleetHandle>) -> Router {
     Router::new()
+        .route("/", get(console_page))
+        .route("/console.js", get(console_script))
+        .route("/v1/console/events", get(console_events))
+        .route("/v1/robots/{id}/view.png", get(robot_view))
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/readyz", get(readyz))
         .route("/v1/robots", get(robots))
@@ -105,10 +110,15 @@ async fn robots(State(rest): State<Rest>, headers: HeaderMap) -> Response {
     if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
         return refused;
     }
+    Json(robots_body(&rest)).into_response()
+}
+
+/// `/v1/robots`'s body: every robot held here, or in a fleet every robot of the fleet.
+fn robots_body(rest: &Rest) -> Value {
     let sessions = rest.engine.sessions();
     let Some(fleet) = &rest.fleet else {
         let robots: Vec<Value> = sessions.iter().map(robot_json).collect();
-        return Json(json!({ "robots": robots })).into_response();
+        return json!({ "robots": robots });
     };
     // Every robot of the fleet (a token alive) or held here, with its owner; the figures
     // of those held here.
@@ -128,7 +138,114 @@ async fn robots(State(rest): State<Rest>, headers: HeaderMap) -> Response {
             v
         })
         .collect();
-    Json(json!({ "replica_id": fleet.view.replica_id, "robots": robots })).into_response()
+    json!({ "replica_id": fleet.view.replica_id, "robots": robots })
+}
+
+/// What the console's page and script may load: only this origin (the pictures as blobs
+/// fetched from it); no inline script.
+const CONSOLE_POLICY: &str = "default-src 'none'; script-src 'self'; connect-src 'self'; \
+img-src 'self' blob:; style-src 'unsafe-inline'; base-uri 'none'; form-action 'none'; \
+frame-ancestors 'none'";
+
+/// The web console's page: open, as it holds no data (every request it makes asks).
+async fn console_page() -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (header::CONTENT_SECURITY_POLICY, CONSOLE_POLICY),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        crate::console::PAGE,
+    )
+        .into_response()
+}
+
+async fn console_script() -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "text/javascript; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        crate::console::SCRIPT,
+    )
+        .into_response()
+}
+
+fn not_here(what: String) -> Response {
+    (StatusCode::NOT_FOUND, Json(json!({ "error": what }))).into_response()
+}
+
+/// A robot's newest console picture (PNG), drawn while a console watches.
+async fn robot_view(
+    State(rest): State<Rest>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Response {
+    if let Err(refused) = allow(&rest, &headers, Action::ReadRobot(&id)) {
+        return refused;
+    }
+    match rest.engine.console().and_then(|c| c.view(&id)) {
+        Some(view) => (
+            [
+                (header::CONTENT_TYPE, "image/png".to_owned()),
+                (header::CACHE_CONTROL, "no-store".to_owned()),
+                (
+                    header::HeaderName::from_static("x-stereonav-sequence"),
+                    view.sequence.to_string(),
+                ),
+            ],
+            view.png.as_ref().clone(),
+        )
+            .into_response(),
+        None => not_here(format!(
+            "no picture of robot {id} here (none drawn yet, or it streams to another replica)"
+        )),
+    }
+}
+
+/// The console's server-sent events: `view` (a robot's new picture; first one per robot
+/// with a picture) and `robots` (the list, every [`crate::console::ROBOTS_INTERVAL`]).
+/// Pictures are drawn while at least one stream is open.
+async fn console_events(State(rest): State<Rest>, headers: HeaderMap) -> Response {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    if let Err(refused) = allow(&rest, &headers, Action::ReadAll) {
+        return refused;
+    }
+    let Some(console) = rest.engine.console().cloned() else {
+        return not_here("this service draws no console pictures".to_owned());
+    };
+    // Bounded: a page that reads slowly holds this task up, and the notices it missed
+    // meanwhile are skipped (`Lagged`): it fetches only the newest picture anyway.
+    let (tx, rx) = tokio::sync::mpsc::channel::<Result<Event, std::convert::Infallible>>(8);
+    let (watching, mut notices) = console.watch();
+    let view = |n: &Value| Event::default().event("view").data(n.to_string());
+    tokio::spawn(async move {
+        let _watching = watching;
+        for n in console.latest_notices() {
+            if tx.send(Ok(view(&n))).await.is_err() {
+                return;
+            }
+        }
+        let mut tick = tokio::time::interval(crate::console::ROBOTS_INTERVAL);
+        loop {
+            let event = tokio::select! {
+                _ = tick.tick() => Event::default().event("robots").data(robots_body(&rest).to_string()),
+                n = notices.recv() => match n {
+                    Ok(n) => view(&n),
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                },
+                () = tx.closed() => return,
+                () = console.stopped() => return,
+            };
+            if tx.send(Ok(event)).await.is_err() {
+                return;
+            }
+        }
+    });
+    Sse::new(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .keep_alive(KeepAlive::default())
+        .into_response()
 }
 
 /// The fleet's replicas with their load (404 outside a fleet).
@@ -266,6 +383,7 @@ mod tests {
             publish_state: None,
             recorder: None,
             live: None,
+            console: None,
         })
         .0
     }

@@ -480,6 +480,7 @@ pub async fn run(
         Some(addr) => Some(crate::foxglove_live::LiveView::start(addr).await?),
         None => None,
     };
+    let console = std::sync::Arc::new(crate::console::Console::default());
     let engine_config = EngineConfig {
         workers: config.workers,
         max_sessions: config.max_sessions,
@@ -491,6 +492,7 @@ pub async fn run(
         publish_state,
         recorder: recorder.clone(),
         live: live.clone(),
+        console: Some(console.clone()),
     };
     // Reading the saved robot states is file work: off the async runtime.
     let (engine, workers) = tokio::task::spawn_blocking(move || Engine::start(engine_config))
@@ -625,6 +627,7 @@ pub async fn run(
     if let Some(live) = &live {
         live.stop();
     }
+    console.stop();
     engine.shutdown();
     health_reporter
         .set_not_serving::<PerceptionServer<PerceptionService>>()

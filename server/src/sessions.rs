@@ -17,12 +17,13 @@
 //! while frames come, at once after a reset, and for every session at shutdown), and taken
 //! up again at start or when the robot's first frame comes with the camera it had.
 
+use crate::now_ns;
 use crate::record::{Outcome, Recorder, Start, Turn};
 use crate::state_dir::{RobotState, StateDir};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, mpsc};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
 use stereonav_pipeline::pipeline::{CalibrationReport, FrameReport};
@@ -114,6 +115,8 @@ pub struct EngineConfig {
     pub recorder: Option<Recorder>,
     /// The live Foxglove view (`--foxglove`); `None`: none.
     pub live: Option<Arc<crate::foxglove_live::LiveView>>,
+    /// The web console's pictures (drawn only while a console watches); `None`: none.
+    pub console: Option<Arc<crate::console::Console>>,
 }
 
 /// Takes a robot's state as it is saved (see [`EngineConfig::publish_state`]); it must
@@ -157,11 +160,13 @@ pub struct SessionInfo {
 }
 
 /// What a worker's turn hands on besides its answer: the state the frame started from
-/// (for the recorder) and the live view it owes (sent once the answer is).
+/// (for the recorder), and the live view and console picture it owes (sent once the
+/// answer is).
 #[derive(Default)]
 struct TurnExtras {
     start: Option<Start>,
     view: Option<crate::foxglove_live::PendingView>,
+    picture: Option<crate::console::PendingPicture>,
 }
 
 /// Where a frame's answer goes.
@@ -299,12 +304,6 @@ impl std::fmt::Debug for Engine {
     }
 }
 
-fn now_ns() -> i64 {
-    SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as i64)
-}
-
 impl Engine {
     /// Starts the worker threads.
     pub fn start(config: EngineConfig) -> (Self, Vec<std::thread::JoinHandle<()>>) {
@@ -342,6 +341,11 @@ impl Engine {
             );
         }
         (engine, handles)
+    }
+
+    /// The web console's pictures, when the engine draws them.
+    pub fn console(&self) -> Option<&Arc<crate::console::Console>> {
+        self.inner.config.console.as_ref()
     }
 
     /// Stops taking frames; workers finish what they have and exit, and so does the saver.
@@ -698,6 +702,9 @@ impl Engine {
             return false;
         };
         sessions.remove(&id);
+        if let Some(console) = &self.inner.config.console {
+            console.forget(&id);
+        }
         self.inner.metrics.session_evicted();
         tracing::info!(
             robot = %id,
@@ -746,6 +753,11 @@ impl Engine {
                 // The live view after the answer: a viewer does not hold the robot up.
                 if let (Some(live), Some(view)) = (&self.inner.config.live, extras.view.take()) {
                     live.publish(&job.frame, view);
+                }
+                if let (Some(console), Some(picture)) =
+                    (&self.inner.config.console, extras.picture.take())
+                {
+                    console.publish(&session.id, picture);
                 }
                 if let (Some(recorder), Some(outcome)) = (&self.inner.config.recorder, outcome) {
                     let turn = Turn {
@@ -900,21 +912,38 @@ impl Engine {
             .map_err(FrameError::Pipeline)?;
         let mut report = out.values();
         report.timing_ms.decode_ms = decode_ms;
+        // The colour scale's top of both views, pixels.
+        let range = self
+            .inner
+            .config
+            .pipeline
+            .max_disparity
+            .unwrap_or_else(|| camera.disparity_range());
         if let Some(live) = &self.inner.config.live
             && live.due(&session.id)
         {
-            let range = self
-                .inner
-                .config
-                .pipeline
-                .max_disparity
-                .unwrap_or_else(|| camera.disparity_range());
             extras.view = Some(crate::foxglove_live::PendingView {
                 left: left.clone(),
                 disparity: out.disparity.clone(),
                 max_disparity: range,
                 report: report.clone(),
             });
+        }
+        if let Some(console) = &self.inner.config.console
+            && console.due(&session.id)
+        {
+            match crate::picture::demo_picture(&left, &out, range, goal) {
+                Ok(canvas) => {
+                    extras.picture = Some(crate::console::PendingPicture {
+                        canvas,
+                        sequence: frame.sequence,
+                        notice: crate::console::notice(&session.id, frame.sequence, &report),
+                    });
+                }
+                Err(e) => {
+                    tracing::warn!(robot = %session.id, error = %e, "console picture not drawn")
+                }
+            }
         }
         let nominal = camera.mount.is_some();
         drop(work);
@@ -1092,6 +1121,7 @@ mod tests {
             publish_state: None,
             recorder: None,
             live: None,
+            console: None,
         }
     }
 

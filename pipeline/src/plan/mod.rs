@@ -153,6 +153,10 @@ pub const ROUTE_SWITCH_MIN_M: f64 = 0.3;
 /// A route is the robot's only while it is within this of it, metres (the follower's
 /// error is a few centimetres).
 const ROUTE_NEAR_M: f64 = 0.35;
+/// How far a blocked route's corner may move to go on round the same side, metres: a few
+/// cells, about the depth noise of an obstacle seen 2 m away by the simulated camera (a
+/// pixel of disparity is 0.17 m there).
+const ROUTE_REPAIR_M: f64 = 0.25;
 
 /// Unreached cell in a wavefront.
 const UNREACHED: u32 = u32::MAX;
@@ -826,8 +830,10 @@ impl Planner {
     /// The rest of the route the robot was on (`previous`, in this request's frame),
     /// from the point of it nearest to `start`, when it still leads where `plan` leads and
     /// is free of the last request's obstacles inflated by `keep_radius_m` (or by the
-    /// radius of its plan), and `plan` is not clearly shorter (see [`ROUTE_SWITCH_GAIN`]),
-    /// with its length in metres; `None` when `plan` should be taken.
+    /// radius of its plan) or can be repaired on the same side (see
+    /// [`Self::repaired_route`]), and `plan` is not clearly shorter (see
+    /// [`ROUTE_SWITCH_GAIN`]), with its length in metres; `None` when `plan` should be
+    /// taken. Call it after planning `plan`: it reads that plan's field.
     pub fn committed_route(
         &mut self,
         grid: &OccupancyGrid,
@@ -852,8 +858,25 @@ impl Planner {
         route.push(nearest);
         route.extend_from_slice(&previous[segment + 1..]);
         route.dedup_by(|a, b| (a[0] - b[0]).hypot(a[1] - b[1]) < 1e-9);
+        if let Some(leg) = self.first_blocked_leg(grid, &route)? {
+            route = self.repaired_route(grid, &route, leg, *end)?;
+        }
+        let length = crate::geometry::polyline_length(&route);
+        let saving = length - plan.length_m;
+        (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some((route, length))
+    }
+
+    /// The first leg of `route` (metres, the robot at its start) that crosses the obstacles
+    /// a kept route is checked against (see [`Self::keep_mask`]); `Ok(None)` when every leg
+    /// is free, `None` when a point is off the grid.
+    fn first_blocked_leg(
+        &mut self,
+        grid: &OccupancyGrid,
+        route: &[[f64; 2]],
+    ) -> Option<Option<usize>> {
         let (w, h) = (grid.width as usize, grid.height as usize);
         let blocked = self.keep_mask(grid);
+        let start = route.first()?;
         let start_cell = grid.cell_of(start[0], start[1])?;
         let start_free = !blocked[start_cell.1 as usize * w + start_cell.0 as usize];
         for (k, pair) in route.windows(2).enumerate() {
@@ -864,12 +887,91 @@ impl Planner {
             let a = grid.cell_of(pair[0][0], pair[0][1])?;
             let b = grid.cell_of(pair[1][0], pair[1][1])?;
             if !line_free_on(blocked, a, b, w, h) {
-                return None;
+                return Some(Some(k));
             }
         }
-        let length = crate::geometry::polyline_length(&route);
-        let saving = length - plan.length_m;
-        (saving < (ROUTE_SWITCH_GAIN * length).max(ROUTE_SWITCH_MIN_M)).then_some((route, length))
+        Some(None)
+    }
+
+    /// The route on the same side of the obstacles as `route`, whose leg `leg` is now
+    /// blocked (the obstacles beside it seen larger, or moved by the memory's noise): the
+    /// route up to its last point before the leg that is free with the last plan's radius,
+    /// then the point nearest the next one that is free too and in sight, then the last
+    /// field's ascent from there to `goal` (the last plan's end). Without it, a route round a box lost to one frame's noise gave way
+    /// to the plan of the moment, as often on the other side as on the same: the robot
+    /// turned back and forth (18 switches of side in 91 paths round the clutter's middle
+    /// box on a slow machine). `None` when the leg ends at the goal, or no such point is
+    /// within [`ROUTE_REPAIR_M`] of its end.
+    fn repaired_route(
+        &self,
+        grid: &OccupancyGrid,
+        route: &[[f64; 2]],
+        leg: usize,
+        goal: [f64; 2],
+    ) -> Option<Vec<[f64; 2]>> {
+        if leg + 2 >= route.len() {
+            return None;
+        }
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        let free = |p: [f64; 2]| {
+            grid.cell_of(p[0], p[1])
+                .filter(|&(c, r)| !self.blocked[r as usize * w + c as usize])
+        };
+        // The route is kept up to its last point before the leg that is free with the full
+        // radius (a corner only the keep radius cleared moves too).
+        let (kept, anchor) = (0..=leg)
+            .rev()
+            .find_map(|j| free(route[j]).map(|a| (j, a)))?;
+        let goal_cell = grid.cell_of(goal[0], goal[1])?;
+        let gi = goal_cell.1 as usize * w + goal_cell.0 as usize;
+        let via = self.free_point_near(grid, anchor, route[kept + 1])?;
+        let cells = self.ascend(self.last?.window, w, via, gi).0;
+        if cells.last() != Some(&goal_cell) {
+            return None;
+        }
+        let mut repaired = route[..=kept].to_vec();
+        repaired.extend(
+            self.shortcut(&cells, w, h)
+                .iter()
+                .map(|&(c, r)| grid.centre_of(c, r)),
+        );
+        if let Some(last) = repaired.last_mut() {
+            *last = goal;
+        }
+        Some(repaired)
+    }
+
+    /// The cell nearest to `target` (metres) within [`ROUTE_REPAIR_M`] that is free with
+    /// the last plan's radius, reaches the goal by its wavefront and is in sight of
+    /// `anchor`, as a grid index.
+    fn free_point_near(
+        &self,
+        grid: &OccupancyGrid,
+        anchor: (u32, u32),
+        target: [f64; 2],
+    ) -> Option<usize> {
+        let (w, h) = (grid.width as usize, grid.height as usize);
+        let reach = (ROUTE_REPAIR_M / grid.resolution_m).ceil() as i64;
+        let (tc, tr) = (
+            ((target[0] - grid.origin_m[0]) / grid.resolution_m).floor() as i64,
+            ((target[1] - grid.origin_m[1]) / grid.resolution_m).floor() as i64,
+        );
+        let rows = (tr - reach).max(0)..=(tr + reach).min(h as i64 - 1);
+        rows.flat_map(|r| {
+            ((tc - reach).max(0)..=(tc + reach).min(w as i64 - 1)).map(move |c| (c, r))
+        })
+        .map(|(c, r)| (c as u32, r as u32))
+        .filter(|&(c, r)| {
+            let i = r as usize * w + c as usize;
+            !self.blocked[i] && self.from_goal[i] != UNREACHED
+        })
+        .map(|(c, r)| {
+            let p = grid.centre_of(c, r);
+            ((p[0] - target[0]).hypot(p[1] - target[1]), (c, r))
+        })
+        .filter(|&(d, cell)| d <= ROUTE_REPAIR_M && self.line_free(anchor, cell, w, h))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, (c, r))| r as usize * w + c as usize)
     }
 
     /// The obstacles a kept route is checked against: inflated by `keep_radius_m` when the
@@ -1215,8 +1317,8 @@ mod tests {
     }
 
     /// The route commitment's hysteresis: a route that clears a box by more than
-    /// `keep_radius_m` but less than the full radius is kept; without a keep radius it is
-    /// given up.
+    /// `keep_radius_m` but less than the full radius is kept as it is; without a keep
+    /// radius its corners are moved clear of the box.
     #[test]
     fn a_route_is_kept_while_it_clears_the_keep_radius() -> TestResult {
         let mut g = OccupancyGrid::filled(0.05, [0.0, 0.0], 60, 40, FREE)?;
@@ -1238,9 +1340,73 @@ mod tests {
             })?;
             let plan = p.plan(&g, start, goal)?;
             assert_eq!(plan.status, PlanStatus::Found);
-            kept.push(p.committed_route(&g, start, &previous, &plan).is_some());
+            let (route, _) = p
+                .committed_route(&g, start, &previous, &plan)
+                .ok_or("route given up")?;
+            kept.push(route == previous);
         }
-        assert_eq!(kept, [true, false], "kept with a keep radius, without");
+        assert_eq!(
+            kept,
+            [true, false],
+            "kept as it is with a keep radius, without"
+        );
+        Ok(())
+    }
+
+    /// A route round one side of a box whose corner is now blocked (the box seen larger)
+    /// goes on round the same side, though the plan of the moment goes round the other
+    /// (a little shorter, not by enough to switch); with that side closed, the plan is
+    /// taken.
+    #[test]
+    fn a_blocked_route_is_repaired_on_its_side() -> TestResult {
+        let box_rows = |top: u32| -> Result<OccupancyGrid, Box<dyn std::error::Error>> {
+            let mut g = OccupancyGrid::filled(0.05, [0.0, 0.0], 80, 60, FREE)?;
+            for r in 24..top {
+                for c in 36..44 {
+                    g.set(c, r, OCCUPIED);
+                }
+            }
+            Ok(g)
+        };
+        let config = PlannerConfig {
+            robot_radius_m: 0.2,
+            keep_radius_m: Some(0.18),
+            ..Default::default()
+        };
+        // The box's rows 24..38 (centre row 31 against the robot's 30: the way below is
+        // a cell shorter); the route was planned above it when it looked to end at row 35.
+        let g = box_rows(38)?;
+        let (start, goal) = (g.centre_of(5, 30), g.centre_of(75, 30));
+        let previous = [start, g.centre_of(33, 39), g.centre_of(47, 39), goal];
+        let mut p = Planner::new(config.clone())?;
+        let plan = p.plan(&g, start, goal)?;
+        assert_eq!(plan.status, PlanStatus::Found);
+        let below = |route: &[[f64; 2]]| route.iter().any(|q| q[1] < g.centre_of(0, 24)[1]);
+        assert!(below(&plan.waypoints_m), "{:?}", plan.waypoints_m);
+        let (route, length) = p
+            .committed_route(&g, start, &previous, &plan)
+            .ok_or("route given up")?;
+        assert!(!below(&route), "{route:?}");
+        assert_ne!(route, previous);
+        // Every leg clears the box by the full radius now (the old corners did not).
+        let cell = |q: &[f64; 2]| g.cell_of(q[0], q[1]).ok_or("off the grid");
+        let (w, h) = (g.width as usize, g.height as usize);
+        let free_legs = |route: &[[f64; 2]]| -> Result<bool, &str> {
+            for leg in route.windows(2) {
+                if !p.line_free(cell(&leg[0])?, cell(&leg[1])?, w, h) {
+                    return Ok(false);
+                }
+            }
+            Ok(true)
+        };
+        assert!(free_legs(&route)?, "{route:?}");
+        assert!(!free_legs(&previous)?);
+        assert!((length - crate::geometry::polyline_length(&route)).abs() < 1e-9);
+        // Grown to the grid's edge: no way round above is left, the plan is taken.
+        let g = box_rows(60)?;
+        let mut p = Planner::new(config)?;
+        let plan = p.plan(&g, start, goal)?;
+        assert!(p.committed_route(&g, start, &previous, &plan).is_none());
         Ok(())
     }
 }

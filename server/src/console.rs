@@ -1,0 +1,242 @@
+//! The web console (issue 18, 1): `GET /` on the REST port serves one page, built into the
+//! binary (`console/console.html` and `console.js`: no CDN, no build step), that lists the fleet's robots with their
+//! health, rate, drops and errors and shows each one live: the picture of `stereonav
+//! process --picture` ([`crate::picture::demo_picture`]: the left image with the clusters
+//! outlined and their distances, the disparity, the floor suppressed, the map with the
+//! path, the goal and the robot), the frame's warnings, and the calibration's history as a
+//! plot.
+//!
+//! The page reads `/v1/console/events` (server-sent events: `robots`, the list as
+//! `/v1/robots` gives it, every [`ROBOTS_INTERVAL`]; `view`, a robot's new picture, with
+//! its sequence, warnings and path status) and fetches `/v1/robots/{id}/view.png` and the
+//! calibration. Every one of these asks for the operator role when auth is on (the page
+//! sends the token it is given as a bearer token); the page itself holds no data.
+//!
+//! A picture costs the worker its drawing (the frame's buffers are only borrowed while it
+//! runs) and the PNG after the frame's answer, and only while a console watches, at most
+//! every [`MIN_VIEW_INTERVAL`] per robot.
+
+use crate::draw::Canvas;
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use stereonav_pipeline::image::{PngPixels, encode_png};
+use stereonav_pipeline::pipeline::FrameReport;
+
+/// The page, served at `GET /`.
+pub const PAGE: &str = include_str!("console/console.html");
+/// Its script, served at `GET /console.js`.
+pub const SCRIPT: &str = include_str!("console/console.js");
+
+/// Least time between two pictures of one robot: 2.5 Hz, above the ≥ 2 Hz the console
+/// promises, and a fifth of a 10 Hz robot's frames.
+pub const MIN_VIEW_INTERVAL: Duration = Duration::from_millis(400);
+
+/// How often the robot list goes out on the event stream.
+pub const ROBOTS_INTERVAL: Duration = Duration::from_secs(1);
+
+/// Notices of new pictures a slow page may fall behind by before it skips to the latest
+/// (it fetches only the newest picture anyway).
+const NOTICES_KEPT: usize = 16;
+
+/// A robot's newest picture and what the page shows beside it.
+#[derive(Debug, Clone)]
+pub struct RobotView {
+    pub sequence: u64,
+    /// When it was drawn, nanoseconds since the Unix epoch.
+    pub time_ns: i64,
+    pub png: Arc<Vec<u8>>,
+    /// The frame's `view` event, JSON.
+    pub notice: serde_json::Value,
+}
+
+/// A picture drawn on the worker, to be encoded and published after the frame's answer.
+#[derive(Debug)]
+pub struct PendingPicture {
+    pub canvas: Canvas,
+    pub sequence: u64,
+    pub notice: serde_json::Value,
+}
+
+/// The consoles' shared state: who watches, each robot's newest picture, and the notices
+/// of new ones.
+#[derive(Debug)]
+pub struct Console {
+    watchers: AtomicUsize,
+    views: Mutex<HashMap<String, RobotView>>,
+    last_drawn: Mutex<HashMap<String, Instant>>,
+    notices: tokio::sync::broadcast::Sender<serde_json::Value>,
+    /// Set when the service stops: the event streams end (an open stream would hold the
+    /// REST server's graceful shutdown up).
+    stopped: tokio::sync::watch::Sender<bool>,
+}
+
+impl Default for Console {
+    fn default() -> Self {
+        Self {
+            watchers: AtomicUsize::new(0),
+            views: Mutex::default(),
+            last_drawn: Mutex::default(),
+            notices: tokio::sync::broadcast::channel(NOTICES_KEPT).0,
+            stopped: tokio::sync::watch::channel(false).0,
+        }
+    }
+}
+
+/// Counts a console as watching while it lives.
+#[derive(Debug)]
+pub struct Watching(Arc<Console>);
+
+impl Drop for Watching {
+    fn drop(&mut self) {
+        self.0.watchers.fetch_sub(1, Ordering::SeqCst);
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl Console {
+    /// A console watching from now until the guard drops, with the notices of new
+    /// pictures from now on.
+    pub fn watch(
+        self: &Arc<Self>,
+    ) -> (
+        Watching,
+        tokio::sync::broadcast::Receiver<serde_json::Value>,
+    ) {
+        self.watchers.fetch_add(1, Ordering::SeqCst);
+        (Watching(self.clone()), self.notices.subscribe())
+    }
+
+    /// Ends every console's event stream (the service is stopping).
+    pub fn stop(&self) {
+        self.stopped.send_replace(true);
+    }
+
+    /// Resolves once the service stops.
+    pub async fn stopped(&self) {
+        let mut rx = self.stopped.subscribe();
+        let _ = rx.wait_for(|s| *s).await;
+    }
+
+    /// Whether a console watches.
+    pub fn watched(&self) -> bool {
+        self.watchers.load(Ordering::SeqCst) > 0
+    }
+
+    /// Whether `robot`'s picture is due (a console watches and the last was drawn at least
+    /// [`MIN_VIEW_INTERVAL`] ago); a `true` claims the turn.
+    pub fn due(&self, robot: &str) -> bool {
+        if !self.watched() {
+            return false;
+        }
+        let mut last = lock(&self.last_drawn);
+        let now = Instant::now();
+        match last.get(robot) {
+            Some(t) if now.duration_since(*t) < MIN_VIEW_INTERVAL => false,
+            _ => {
+                last.insert(robot.to_owned(), now);
+                true
+            }
+        }
+    }
+
+    /// Encodes and keeps `robot`'s new picture and tells the consoles.
+    pub fn publish(&self, robot: &str, picture: PendingPicture) {
+        let rgb = picture.canvas.to_rgb();
+        let png = match encode_png(
+            picture.canvas.width(),
+            picture.canvas.height(),
+            PngPixels::Rgb8(&rgb),
+        ) {
+            Ok(png) => png,
+            Err(e) => {
+                tracing::warn!(robot, error = %e, "console picture not encoded");
+                return;
+            }
+        };
+        let view = RobotView {
+            sequence: picture.sequence,
+            time_ns: crate::now_ns(),
+            png: Arc::new(png),
+            notice: picture.notice.clone(),
+        };
+        lock(&self.views).insert(robot.to_owned(), view);
+        // No console listening is no error: the picture waits for the next one.
+        let _ = self.notices.send(picture.notice);
+    }
+
+    /// `robot`'s newest picture.
+    pub fn view(&self, robot: &str) -> Option<RobotView> {
+        lock(&self.views).get(robot).cloned()
+    }
+
+    /// The `view` notices of every robot's newest picture, for a console that just came.
+    pub fn latest_notices(&self) -> Vec<serde_json::Value> {
+        let mut views: Vec<(String, serde_json::Value)> = lock(&self.views)
+            .iter()
+            .map(|(id, v)| (id.clone(), v.notice.clone()))
+            .collect();
+        views.sort_by(|a, b| a.0.cmp(&b.0));
+        views.into_iter().map(|(_, n)| n).collect()
+    }
+
+    /// Forgets a robot whose session ended.
+    pub fn forget(&self, robot: &str) {
+        lock(&self.views).remove(robot);
+        lock(&self.last_drawn).remove(robot);
+    }
+}
+
+/// The `view` event of a robot's frame: its sequence, warnings, path status and clusters.
+pub fn notice(robot: &str, sequence: u64, report: &FrameReport) -> serde_json::Value {
+    serde_json::json!({
+        "robot_id": robot,
+        "sequence": sequence,
+        "warnings": report.warnings.iter().map(|w| serde_json::json!({
+            "kind": w.kind,
+            "message": w.message,
+        })).collect::<Vec<_>>(),
+        "path_status": report.path.as_ref().map(|p| p.status),
+        "clusters": report.clusters.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn picture(sequence: u64) -> Result<PendingPicture, Box<dyn std::error::Error>> {
+        Ok(PendingPicture {
+            canvas: Canvas::new(8, 4, [10, 20, 30])?,
+            sequence,
+            notice: serde_json::json!({ "robot_id": "r1", "sequence": sequence }),
+        })
+    }
+
+    /// Nothing is drawn while no console watches; while one does, a robot's picture is
+    /// due once per interval; a published picture is kept, encoded, and announced.
+    #[test]
+    fn pictures_are_due_only_while_watched() -> Result<(), Box<dyn std::error::Error>> {
+        let console = Arc::new(Console::default());
+        assert!(!console.due("r1"));
+        let (guard, mut notices) = console.watch();
+        assert!(console.due("r1"));
+        assert!(!console.due("r1"), "twice within the interval");
+        assert!(console.due("r2"), "another robot has its own interval");
+        console.publish("r1", picture(7)?);
+        let view = console.view("r1").ok_or("no view")?;
+        assert_eq!(view.sequence, 7);
+        assert_eq!(&view.png[1..4], b"PNG");
+        assert_eq!(notices.try_recv()?["sequence"], 7);
+        assert_eq!(console.latest_notices().len(), 1);
+        drop(guard);
+        assert!(!console.watched());
+        console.forget("r1");
+        assert!(console.view("r1").is_none());
+        Ok(())
+    }
+}
