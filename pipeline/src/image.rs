@@ -187,7 +187,28 @@ pub(crate) fn for_each_neighbour4(p: usize, w: usize, h: usize, mut visit: impl 
 
 /// Encodes 8-bit grey, 16-bit grey or 8-bit RGB pixels as PNG bytes.
 pub fn encode_png(width: u32, height: u32, pixels: PngPixels<'_>) -> Result<Vec<u8>, ImageError> {
+    encode_png_with(width, height, pixels, PngSpeed::Small)
+}
+
+/// What a PNG encoding favours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PngSpeed {
+    /// The encoder's default compression: files to keep.
+    Small,
+    /// Fast compression and the `Sub` filter: pictures sent while they are fresh (a
+    /// 1800×1070 frame picture in a few milliseconds instead of about 60).
+    Fast,
+}
+
+/// [`encode_png`] with the compression chosen.
+pub fn encode_png_with(
+    width: u32,
+    height: u32,
+    pixels: PngPixels<'_>,
+    speed: PngSpeed,
+) -> Result<Vec<u8>, ImageError> {
     use ::image::ImageEncoder;
+    use ::image::codecs::png::{CompressionType, FilterType, PngEncoder};
     let (bytes, color): (std::borrow::Cow<'_, [u8]>, _) = match pixels {
         PngPixels::Gray8(p) => (p.into(), ::image::ExtendedColorType::L8),
         // The encoder takes 16-bit samples in native byte order.
@@ -201,7 +222,13 @@ pub fn encode_png(width: u32, height: u32, pixels: PngPixels<'_>) -> Result<Vec<
         PngPixels::Rgb8(p) => (p.into(), ::image::ExtendedColorType::Rgb8),
     };
     let mut out = Vec::new();
-    ::image::codecs::png::PngEncoder::new(&mut out)
+    let encoder = match speed {
+        PngSpeed::Small => PngEncoder::new(&mut out),
+        PngSpeed::Fast => {
+            PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Sub)
+        }
+    };
+    encoder
         .write_image(&bytes, width, height, color)
         .map_err(|e| ImageError::Encode {
             message: e.to_string(),

@@ -16,12 +16,11 @@
 //! runs) and the PNG after the frame's answer, and only while a console watches, at most
 //! every [`MIN_VIEW_INTERVAL`] per robot.
 
-use crate::draw::Canvas;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use stereonav_pipeline::image::{PngPixels, encode_png};
+use stereonav_pipeline::image::{PngPixels, PngSpeed, encode_png_with};
 use stereonav_pipeline::pipeline::FrameReport;
 
 /// The page, served at `GET /`.
@@ -29,9 +28,21 @@ pub const PAGE: &str = include_str!("console/console.html");
 /// Its script, served at `GET /console.js`.
 pub const SCRIPT: &str = include_str!("console/console.js");
 
-/// Least time between two pictures of one robot: 2.5 Hz, above the ≥ 2 Hz the console
-/// promises, and a fifth of a 10 Hz robot's frames.
-pub const MIN_VIEW_INTERVAL: Duration = Duration::from_millis(400);
+/// Least time between two pictures of one robot: at most 2.9 Hz, and at least the 2 Hz
+/// the console promises for a robot streaming at 2 Hz or more (every second frame of a 5
+/// Hz robot, every fourth of a 10 Hz one). 400 ms let a 5 Hz robot's frames, 200 ms apart
+/// give or take, be drawn every third frame as often as every second: 1.9–2.0 Hz.
+pub const MIN_VIEW_INTERVAL: Duration = Duration::from_millis(350);
+
+/// The width the console's image panels keep to (at least, up to twice), pixels: a
+/// 640×480 frame is drawn at every second pixel, a quarter of the pixels to draw and encode,
+/// enough for a live view on a screen beside others.
+pub const PANEL_WIDTH_PX: u32 = 320;
+
+/// Every how many pixels a `width`-pixel frame's images are taken for its picture.
+pub fn picture_step(width: u32) -> u32 {
+    (width / PANEL_WIDTH_PX).max(1)
+}
 
 /// How often the robot list goes out on the event stream.
 pub const ROBOTS_INTERVAL: Duration = Duration::from_secs(1);
@@ -51,10 +62,14 @@ pub struct RobotView {
     pub notice: serde_json::Value,
 }
 
-/// A picture drawn on the worker, to be encoded and published after the frame's answer.
+/// A frame's picture parts copied on the worker, to be drawn, encoded and published after
+/// the frame's answer.
 #[derive(Debug)]
 pub struct PendingPicture {
-    pub canvas: Canvas,
+    pub copy: crate::picture::FrameCopy,
+    /// The colour scale's top, pixels.
+    pub max_disparity: u32,
+    pub goal: Option<[f64; 2]>,
     pub sequence: u64,
     pub notice: serde_json::Value,
 }
@@ -144,29 +159,46 @@ impl Console {
         }
     }
 
-    /// Encodes and keeps `robot`'s new picture and tells the consoles.
+    /// Draws, encodes and keeps `robot`'s new picture, and tells the consoles.
     pub fn publish(&self, robot: &str, picture: PendingPicture) {
-        let rgb = picture.canvas.to_rgb();
-        let png = match encode_png(
-            picture.canvas.width(),
-            picture.canvas.height(),
-            PngPixels::Rgb8(&rgb),
-        ) {
-            Ok(png) => png,
+        let drawn = crate::picture::picture(
+            &picture.copy.left,
+            &picture.copy.parts(),
+            picture.max_disparity,
+            picture.goal,
+            crate::picture::Panels::Live,
+        );
+        let canvas = match drawn {
+            Ok(canvas) => canvas,
             Err(e) => {
-                tracing::warn!(robot, error = %e, "console picture not encoded");
+                tracing::warn!(robot, error = %e, "console picture not drawn");
                 return;
             }
         };
+        let rgb = canvas.to_rgb();
+        let png = encode_png_with(
+            canvas.width(),
+            canvas.height(),
+            PngPixels::Rgb8(&rgb),
+            PngSpeed::Fast,
+        );
+        match png {
+            Ok(png) => self.keep(robot, picture.sequence, png, picture.notice),
+            Err(e) => tracing::warn!(robot, error = %e, "console picture not encoded"),
+        }
+    }
+
+    /// Keeps `robot`'s new picture (PNG bytes) and tells the consoles.
+    fn keep(&self, robot: &str, sequence: u64, png: Vec<u8>, notice: serde_json::Value) {
         let view = RobotView {
-            sequence: picture.sequence,
+            sequence,
             time_ns: crate::now_ns(),
             png: Arc::new(png),
-            notice: picture.notice.clone(),
+            notice: notice.clone(),
         };
         lock(&self.views).insert(robot.to_owned(), view);
         // No console listening is no error: the picture waits for the next one.
-        let _ = self.notices.send(picture.notice);
+        let _ = self.notices.send(notice);
     }
 
     /// `robot`'s newest picture.
@@ -209,16 +241,17 @@ pub fn notice(robot: &str, sequence: u64, report: &FrameReport) -> serde_json::V
 mod tests {
     use super::*;
 
-    fn picture(sequence: u64) -> Result<PendingPicture, Box<dyn std::error::Error>> {
-        Ok(PendingPicture {
-            canvas: Canvas::new(8, 4, [10, 20, 30])?,
-            sequence,
-            notice: serde_json::json!({ "robot_id": "r1", "sequence": sequence }),
-        })
+    /// Nothing is drawn while no console watches; while one does, a robot's picture is
+    /// due once per interval; a picture is kept and announced. (Drawing one from a real
+    /// frame: `rest`'s `an_open_console_gets_each_robots_picture`.)
+    #[test]
+    fn pictures_keep_to_about_320_px_a_panel() {
+        assert_eq!(
+            [160, 320, 639, 640, 1280].map(picture_step),
+            [1, 1, 1, 2, 4]
+        );
     }
 
-    /// Nothing is drawn while no console watches; while one does, a robot's picture is
-    /// due once per interval; a published picture is kept, encoded, and announced.
     #[test]
     fn pictures_are_due_only_while_watched() -> Result<(), Box<dyn std::error::Error>> {
         let console = Arc::new(Console::default());
@@ -227,10 +260,10 @@ mod tests {
         assert!(console.due("r1"));
         assert!(!console.due("r1"), "twice within the interval");
         assert!(console.due("r2"), "another robot has its own interval");
-        console.publish("r1", picture(7)?);
+        let notice = serde_json::json!({ "robot_id": "r1", "sequence": 7 });
+        console.keep("r1", 7, b"\x89PNG".to_vec(), notice);
         let view = console.view("r1").ok_or("no view")?;
         assert_eq!(view.sequence, 7);
-        assert_eq!(&view.png[1..4], b"PNG");
         assert_eq!(notices.try_recv()?["sequence"], 7);
         assert_eq!(console.latest_notices().len(), 1);
         drop(guard);

@@ -7,12 +7,14 @@ use crate::draw::{
     Area, Canvas, DrawError, LabelPlacer, Rgb, Swatch, colormap, colour_bar, colour_key,
     label_area, palette, scale_bar, text_size,
 };
+use std::borrow::Cow;
 use stereonav_pipeline::FrameOutput;
-use stereonav_pipeline::floor::PixelClass;
+use stereonav_pipeline::floor::{PixelClass, TextureGap};
 use stereonav_pipeline::image::GrayImage;
 use stereonav_pipeline::map::{OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
-use stereonav_pipeline::plan::PlanStatus;
-use stereonav_pipeline::segment::{ClusterKind, label::CLUSTER_BASE};
+use stereonav_pipeline::plan::{Plan, PlanStatus, Window};
+use stereonav_pipeline::segment::{Cluster, ClusterKind, label::CLUSTER_BASE};
+use stereonav_pipeline::stereo::DisparityImage;
 
 /// Height of the strip above each panel that holds its title, pixels.
 const TITLE_H: u32 = 20;
@@ -54,13 +56,192 @@ pub fn demo_picture(
     max_disparity: u32,
     goal: Option<[f64; 2]>,
 ) -> Result<Canvas, DrawError> {
+    picture(
+        left,
+        &FrameParts::of(frame),
+        max_disparity,
+        goal,
+        Panels::All,
+    )
+}
+
+/// Which panels a frame picture has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Panels {
+    /// Two rows: left image, disparity and map; floor suppressed, clusters and the
+    /// diffusion field (`process --picture`, the demo, `replay --out-dir`).
+    All,
+    /// One row, what a live view needs: the clusters with their distances on the left
+    /// image, the disparity, the map with the path, the goal and the robot (the web
+    /// console: half the drawing and encoding of [`Panels::All`]).
+    Live,
+}
+
+/// What the frame picture draws: a frame's output as it is ([`FrameParts::of`]) or a copy
+/// of it ([`FrameCopy::parts`]).
+#[derive(Debug)]
+pub struct FrameParts<'a> {
+    pub disparity: &'a DisparityImage,
+    pub classes: Option<&'a [PixelClass]>,
+    pub clusters: &'a [Cluster],
+    /// Per-pixel labels (see [`stereonav_pipeline::segment::label`]).
+    pub labels: &'a [u16],
+    pub gaps: &'a [TextureGap],
+    pub map: Option<&'a OccupancyGrid>,
+    pub path: Option<&'a Plan>,
+    /// The planner's inflated obstacles, row-major over the map.
+    pub blocked: Option<&'a [bool]>,
+    /// The planner's diffusion window and ln u over it (see
+    /// [`stereonav_pipeline::plan::Planner::last_field`]).
+    pub field: Option<(Window, Cow<'a, [f64]>)>,
+}
+
+impl<'a> FrameParts<'a> {
+    pub fn of(frame: &'a FrameOutput<'_>) -> Self {
+        Self {
+            disparity: frame.disparity,
+            classes: frame.classes,
+            clusters: frame.clusters,
+            labels: frame.labels,
+            gaps: frame.gaps,
+            map: frame.map,
+            path: frame.path.as_ref(),
+            blocked: frame.planner.map(|p| p.blocked()),
+            field: frame
+                .planner
+                .and_then(|p| p.last_field())
+                .map(|(w, f)| (w, Cow::Owned(f))),
+        }
+    }
+}
+
+/// A frame's picture parts, copied (the pipeline's buffers are reused by the next frame)
+/// and the image ones taken at every `step`-th pixel: drawn after the frame's answer, at
+/// a fraction of the cost (the web console's pictures, see [`crate::console`]).
+#[derive(Debug)]
+pub struct FrameCopy {
+    pub left: GrayImage,
+    disparity: DisparityImage,
+    classes: Option<Vec<PixelClass>>,
+    labels: Vec<u16>,
+    clusters: Vec<Cluster>,
+    gaps: Vec<TextureGap>,
+    map: Option<OccupancyGrid>,
+    path: Option<Plan>,
+    blocked: Option<Vec<bool>>,
+    field: Option<(Window, Vec<f64>)>,
+}
+
+impl FrameCopy {
+    /// The parts of `frame` (whose left image is `left`) every `step` pixels (1: all).
+    pub fn of(left: &GrayImage, frame: &FrameOutput<'_>, step: u32) -> Result<Self, DrawError> {
+        let step = step.max(1);
+        let (w, h) = (frame.disparity.width(), frame.disparity.height());
+        let misfit = |what| DrawError::Parts {
+            what,
+            width: w,
+            height: h,
+        };
+        let n_full = (w * h) as usize;
+        if (left.width(), left.height()) != (w, h) {
+            return Err(misfit("left image"));
+        }
+        if frame.labels.len() != n_full || frame.classes.is_some_and(|c| c.len() != n_full) {
+            return Err(misfit("labels"));
+        }
+        let (sw, sh) = (w.div_ceil(step), h.div_ceil(step));
+        let sample = |i: usize| {
+            let (x, y) = ((i as u32 % sw) * step, (i as u32 / sw) * step);
+            (y * w + x) as usize
+        };
+        let n = (sw * sh) as usize;
+        let pixels = left.pixels();
+        let left = GrayImage::from_vec(sw, sh, (0..n).map(|i| pixels[sample(i)]).collect())
+            .map_err(|_| misfit("left image"))?;
+        let values = frame.disparity.values();
+        let disparity =
+            DisparityImage::from_vec(sw, sh, (0..n).map(|i| values[sample(i)]).collect())
+                .ok_or_else(|| misfit("disparity"))?;
+        let shrink = |b: [u32; 4]| b.map(|v| v / step);
+        Ok(Self {
+            left,
+            disparity,
+            classes: frame
+                .classes
+                .map(|c| (0..n).map(|i| c[sample(i)]).collect()),
+            labels: (0..n).map(|i| frame.labels[sample(i)]).collect(),
+            clusters: frame
+                .clusters
+                .iter()
+                .map(|k| Cluster {
+                    bbox_px: shrink(k.bbox_px),
+                    ..k.clone()
+                })
+                .collect(),
+            gaps: frame
+                .gaps
+                .iter()
+                .map(|g| TextureGap {
+                    bbox_px: shrink(g.bbox_px),
+                    ..g.clone()
+                })
+                .collect(),
+            map: frame.map.cloned(),
+            path: frame.path.clone(),
+            blocked: frame.planner.map(|p| p.blocked().to_vec()),
+            field: frame.planner.and_then(|p| p.last_field()),
+        })
+    }
+
+    pub fn parts(&self) -> FrameParts<'_> {
+        FrameParts {
+            disparity: &self.disparity,
+            classes: self.classes.as_deref(),
+            clusters: &self.clusters,
+            labels: &self.labels,
+            gaps: &self.gaps,
+            map: self.map.as_ref(),
+            path: self.path.as_ref(),
+            blocked: self.blocked.as_deref(),
+            field: self
+                .field
+                .as_ref()
+                .map(|(w, f)| (*w, Cow::Borrowed(f.as_slice()))),
+        }
+    }
+}
+
+/// The picture of a frame's parts (see [`demo_picture`]).
+pub fn picture(
+    left: &GrayImage,
+    frame: &FrameParts<'_>,
+    max_disparity: u32,
+    goal: Option<[f64; 2]>,
+    panels: Panels,
+) -> Result<Canvas, DrawError> {
     let (w, h) = (left.width(), left.height());
     let cell_h = TITLE_H + h + KEY_H;
     let map_layout = frame.map.map(|map| MapLayout::new(map, 2 * w, h));
     let width = 2 * w + map_layout.as_ref().map_or(0, MapLayout::column_width);
-    let mut canvas = Canvas::new(width, 2 * cell_h, BACKGROUND)?;
+    let rows = if panels == Panels::All { 2 } else { 1 };
+    let mut canvas = Canvas::new(width, rows * cell_h, BACKGROUND)?;
     let grey: Vec<u8> = left.to_u8().iter().flat_map(|&g| [g, g, g]).collect();
     let panel = |column: u32, row: u32| [column * w, row * cell_h];
+    if panels == Panels::Live {
+        clusters_panel(&mut canvas, panel(0, 0), [w, h], frame, &grey);
+        disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
+        if let (Some(layout), Some(map)) = (map_layout, frame.map) {
+            let view = MapView {
+                layout,
+                map,
+                frame,
+                goal,
+                blocked: frame.blocked,
+            };
+            view.occupancy_panel(&mut canvas, [0, 0]);
+        }
+        return Ok(canvas);
+    }
     left_panel(&mut canvas, panel(0, 0), [w, h], &grey);
     disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
     suppressed_panel(&mut canvas, panel(0, 1), frame, max_disparity);
@@ -71,7 +252,7 @@ pub fn demo_picture(
             map,
             frame,
             goal,
-            blocked: frame.planner.map(|p| p.blocked()),
+            blocked: frame.blocked,
         };
         view.occupancy_panel(&mut canvas, [0, 0]);
         view.field_panel(&mut canvas, [0, cell_h]);
@@ -125,7 +306,7 @@ pub(crate) fn disparity_colour(d: f32, dmax: f64) -> Rgb {
     }
 }
 
-fn disparity_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, max: u32) {
+fn disparity_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameParts<'_>, max: u32) {
     let disparity = frame.disparity;
     let (w, h) = (disparity.width(), disparity.height());
     let dmax = f64::from(max.max(1));
@@ -163,7 +344,7 @@ fn disparity_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, m
     );
 }
 
-fn suppressed_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameOutput<'_>, max: u32) {
+fn suppressed_panel(canvas: &mut Canvas, at: [u32; 2], frame: &FrameParts<'_>, max: u32) {
     let disparity = frame.disparity;
     let (w, h) = (disparity.width(), disparity.height());
     let dmax = f64::from(max.max(1));
@@ -213,7 +394,7 @@ fn clusters_panel(
     canvas: &mut Canvas,
     at: [u32; 2],
     [w, h]: [u32; 2],
-    frame: &FrameOutput<'_>,
+    frame: &FrameParts<'_>,
     grey: &[u8],
 ) {
     // The image dimmed, each cluster's pixels tinted with its colour.
@@ -369,7 +550,7 @@ fn cell_colour(v: i8, inflated: bool) -> Rgb {
 struct MapView<'a, 'f> {
     layout: MapLayout,
     map: &'a OccupancyGrid,
-    frame: &'a FrameOutput<'f>,
+    frame: &'a FrameParts<'f>,
     goal: Option<[f64; 2]>,
     blocked: Option<&'a [bool]>,
 }
@@ -394,7 +575,7 @@ impl MapView<'_, '_> {
     /// The robot's arrow, the path and the goal; whether the goal is off the map.
     fn marks(&self, canvas: &mut Canvas, at: [u32; 2]) -> bool {
         let to_px = |p: [f64; 2]| self.layout.ground_px(self.map, at, p);
-        if let Some(path) = &self.frame.path {
+        if let Some(path) = self.frame.path {
             let points: Vec<[f32; 2]> = path.waypoints_m.iter().map(|&p| to_px(p)).collect();
             canvas.polyline(&points, 2.5, PATH);
         }
@@ -447,7 +628,7 @@ impl MapView<'_, '_> {
 
     /// The diffusion field's cells (ln u over the planner's window), else the map's.
     fn field_rgb(&self) -> Vec<u8> {
-        let field = self.frame.planner.and_then(|p| p.last_field());
+        let field = self.frame.field.as_ref();
         let (lo, hi) = field.as_ref().map_or((0.0, 0.0), |(_, f)| {
             f.iter()
                 .filter(|v| v.is_finite())
@@ -512,11 +693,11 @@ impl MapView<'_, '_> {
 }
 
 /// What the diffusion panel says when it has no field to show.
-fn no_field_reason(frame: &FrameOutput<'_>, goal: Option<[f64; 2]>) -> Option<&'static str> {
+fn no_field_reason(frame: &FrameParts<'_>, goal: Option<[f64; 2]>) -> Option<&'static str> {
     if goal.is_none() {
         return Some("no goal");
     }
-    match frame.path.as_ref().map(|p| p.status) {
+    match frame.path.map(|p| p.status) {
         None => Some("not planned"),
         Some(PlanStatus::StartBlocked) => Some("no path: the start is blocked"),
         Some(PlanStatus::GoalBlocked) => Some("no path: the goal is blocked"),

@@ -144,7 +144,7 @@ fn robots_body(rest: &Rest) -> Value {
 /// What the console's page and script may load: only this origin (the pictures as blobs
 /// fetched from it); no inline script.
 const CONSOLE_POLICY: &str = "default-src 'none'; script-src 'self'; connect-src 'self'; \
-img-src 'self' blob:; style-src 'unsafe-inline'; base-uri 'none'; form-action 'none'; \
+img-src 'self' blob: data:; style-src 'unsafe-inline'; base-uri 'none'; form-action 'none'; \
 frame-ancestors 'none'";
 
 /// The web console's page: open, as it holds no data (every request it makes asks).
@@ -372,7 +372,11 @@ mod tests {
     type TestResult = Result<(), Box<dyn std::error::Error>>;
 
     fn engine() -> Engine {
-        Engine::start(EngineConfig {
+        Engine::start(engine_config()).0
+    }
+
+    fn engine_config() -> EngineConfig {
+        EngineConfig {
             workers: 1,
             max_sessions: 4,
             session_idle: Duration::from_secs(60),
@@ -384,8 +388,150 @@ mod tests {
             recorder: None,
             live: None,
             console: None,
+        }
+    }
+
+    fn engine_with_console() -> Engine {
+        Engine::start(EngineConfig {
+            console: Some(Arc::new(crate::console::Console::default())),
+            ..engine_config()
         })
         .0
+    }
+
+    /// A TOKENS.toml text with an operator token `ops-secret` and a robot token
+    /// `robot-secret` for `scout-1`.
+    fn tokens() -> Result<Auth, Box<dyn std::error::Error>> {
+        use sha2::Digest as _;
+        let digest = |t: &str| hex::encode(sha2::Sha256::digest(t.as_bytes()));
+        let text = format!(
+            "[[token]]\nname = \"ops\"\nrole = \"operator\"\nsha256 = \"{}\"\n\n\
+             [[token]]\nname = \"scout\"\nrole = \"robot\"\nrobot_id = \"scout-1\"\nsha256 = \"{}\"\n",
+            digest("ops-secret"),
+            digest("robot-secret")
+        );
+        Ok(Auth::from_tokens_text(
+            &text,
+            std::path::Path::new("TOKENS.toml"),
+        )?)
+    }
+
+    /// The console's page and script come from the binary, open (they hold no data), with
+    /// a policy that allows only this origin; its events and pictures ask for the operator
+    /// role when auth is on.
+    #[tokio::test]
+    async fn the_console_page_is_open_and_its_data_asks_for_the_operator() -> TestResult {
+        let e = engine_with_console();
+        let auth = Arc::new(tokens()?);
+        let send = |uri: &str, token: Option<&str>| {
+            let mut request = Request::builder().uri(uri);
+            if let Some(t) = token {
+                request = request.header(header::AUTHORIZATION, format!("Bearer {t}"));
+            }
+            let app = router(e.clone(), auth.clone(), None);
+            async move {
+                Ok::<_, Box<dyn std::error::Error>>(
+                    app.oneshot(request.body(Body::empty())?).await?,
+                )
+            }
+        };
+        let page = send("/", None).await?;
+        assert_eq!(page.status(), StatusCode::OK);
+        let policy = page
+            .headers()
+            .get(header::CONTENT_SECURITY_POLICY)
+            .ok_or("no policy")?
+            .to_str()?
+            .to_owned();
+        assert!(policy.contains("script-src 'self'"), "{policy}");
+        let body = page.into_body().collect().await?.to_bytes();
+        assert!(std::str::from_utf8(&body)?.contains("<script src=\"/console.js\">"));
+        let script = send("/console.js", None).await?;
+        assert_eq!(script.status(), StatusCode::OK);
+        for (token, status) in [
+            (None, StatusCode::UNAUTHORIZED),
+            (Some("robot-secret"), StatusCode::FORBIDDEN),
+        ] {
+            assert_eq!(send("/v1/console/events", token).await?.status(), status);
+        }
+        assert_eq!(
+            send("/v1/robots/scout-1/view.png", None).await?.status(),
+            StatusCode::UNAUTHORIZED
+        );
+        let events = send("/v1/console/events", Some("ops-secret")).await?;
+        assert_eq!(events.status(), StatusCode::OK);
+        Ok(())
+    }
+
+    /// While an event stream is open, a robot's frame is drawn: its picture is served as
+    /// a PNG and announced on the stream; once the stream is gone nothing is drawn.
+    #[tokio::test]
+    async fn an_open_console_gets_each_robots_picture() -> TestResult {
+        let e = engine_with_console();
+        let console = e.console().ok_or("no console")?.clone();
+        let app = router(e.clone(), Arc::new(Auth::open()), None);
+        let (status, _, _) = call(&e, "GET", "/v1/robots/scout-1/view.png").await?;
+        assert_eq!(status, StatusCode::NOT_FOUND);
+        let events = app
+            .clone()
+            .oneshot(
+                Request::builder()
+                    .uri("/v1/console/events")
+                    .body(Body::empty())?,
+            )
+            .await?;
+        assert_eq!(
+            events
+                .headers()
+                .get(header::CONTENT_TYPE)
+                .ok_or("no type")?,
+            "text/event-stream"
+        );
+        let mut body = events.into_body();
+        // The first robot list arrives at once.
+        let first = tokio::time::timeout(Duration::from_secs(5), body.frame())
+            .await?
+            .ok_or("stream ended")??;
+        let text = String::from_utf8(first.into_data().map_err(|_| "not data")?.to_vec())?;
+        assert!(text.starts_with("event: robots"), "{text}");
+        assert!(console.watched());
+        e.submit(testing::frame("scout-1", 1)?).await??;
+        let mut seen = String::new();
+        while !seen.contains("event: view") {
+            let f = tokio::time::timeout(Duration::from_secs(5), body.frame())
+                .await?
+                .ok_or("stream ended")??;
+            if let Ok(data) = f.into_data() {
+                seen.push_str(std::str::from_utf8(&data)?);
+            }
+        }
+        assert!(seen.contains(r#""robot_id":"scout-1""#), "{seen}");
+        assert!(seen.contains(r#""sequence":1"#), "{seen}");
+        let response = app
+            .oneshot(
+                Request::builder()
+                    .uri("/v1/robots/scout-1/view.png")
+                    .body(Body::empty())?,
+            )
+            .await?;
+        assert_eq!(response.status(), StatusCode::OK);
+        assert_eq!(
+            response
+                .headers()
+                .get("x-stereonav-sequence")
+                .ok_or("no sequence")?,
+            "1"
+        );
+        let png = response.into_body().collect().await?.to_bytes();
+        assert!(png.starts_with(b"\x89PNG"));
+        drop(body);
+        // The stream's task sees the body gone at its next send or check.
+        let deadline = std::time::Instant::now() + Duration::from_secs(5);
+        while console.watched() && std::time::Instant::now() < deadline {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert!(!console.watched(), "still watched after the stream closed");
+        Ok(())
     }
 
     /// One request through the router, no socket: (status, content type, body).

@@ -932,16 +932,19 @@ impl Engine {
         if let Some(console) = &self.inner.config.console
             && console.due(&session.id)
         {
-            match crate::picture::demo_picture(&left, &out, range, goal) {
-                Ok(canvas) => {
+            let step = crate::console::picture_step(left.width());
+            match crate::picture::FrameCopy::of(&left, &out, step) {
+                Ok(copy) => {
                     extras.picture = Some(crate::console::PendingPicture {
-                        canvas,
+                        copy,
+                        max_disparity: range,
+                        goal,
                         sequence: frame.sequence,
                         notice: crate::console::notice(&session.id, frame.sequence, &report),
                     });
                 }
                 Err(e) => {
-                    tracing::warn!(robot = %session.id, error = %e, "console picture not drawn")
+                    tracing::warn!(robot = %session.id, error = %e, "console picture not copied")
                 }
             }
         }

@@ -159,7 +159,7 @@ function onView(n) {
     return li;
   }));
   c.meta.textContent = "frame " + n.sequence + " · path " + (n.path_status || "none") +
-    " · " + n.clusters + " clusters";
+    " · " + n.clusters + (n.clusters === 1 ? " cluster" : " clusters");
   c.wanted = n.sequence;
   loadPicture(c);
 }
@@ -225,12 +225,13 @@ function drawCalibration(canvas, cal) {
   }
   const t0 = history[0].time_ns;
   const t1 = Math.max(history[history.length - 1].time_ns, t0 + 1);
-  const strips = [["pitch °", "pitch_deg"], ["height m", "height_m"], ["roll °", "roll_deg"]];
+  const strips = [["pitch °", "pitch_deg", 2], ["height m", "height_m", 3],
+                  ["roll °", "roll_deg", 2]];
   const top = 22;
   const h = (canvas.height - top) / strips.length;
   const left = 70;
   const width = canvas.width - left - 8;
-  strips.forEach(([name, key], k) => {
+  strips.forEach(([name, key, digits], k) => {
     const y0 = top + k * h;
     const values = history.map((e) => e.calibration[key]).filter((v) => typeof v === "number");
     g.strokeStyle = "#333";
@@ -246,8 +247,8 @@ function drawCalibration(canvas, cal) {
       lo -= 0.5;
       hi += 0.5;
     }
-    g.fillText(hi.toFixed(2), left - 40, y0 + 14);
-    g.fillText(lo.toFixed(2), left - 40, y0 + h - 6);
+    g.fillText(hi.toFixed(digits), left - 44, y0 + 14);
+    g.fillText(lo.toFixed(digits), left - 44, y0 + h - 6);
     const x = (t) => left + (width * (t - t0)) / (t1 - t0);
     const y = (v) => y0 + 4 + (h - 10) * (1 - (v - lo) / (hi - lo));
     g.strokeStyle = "#68f";
