@@ -7,7 +7,6 @@
 use base64::Engine as _;
 use futures_util::{SinkExt as _, StreamExt as _};
 use serde_json::{Value, json};
-use std::io::BufRead as _;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use stereonav_e2e::{TestError, TestResult, drive, options, scene, serve};
@@ -74,22 +73,17 @@ impl Browser {
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
             .spawn()?;
-        let stderr = child.stderr.take().ok_or("no stderr")?;
-        let (tx, rx) = std::sync::mpsc::channel();
-        // Reads the DevTools address, then keeps draining so Chromium never blocks.
-        std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stderr)
-                .lines()
-                .map_while(Result::ok)
-            {
-                if let Some(url) = line.split("DevTools listening on ").nth(1) {
-                    let _ = tx.send(url.trim().to_owned());
-                }
-            }
-        });
-        let ws_url = rx
+        const MARKER: &str = "DevTools listening on ";
+        let rx = stereonav_e2e::lines_containing(child.stderr.take().ok_or("no stderr")?, MARKER);
+        let line = rx
             .recv_timeout(Duration::from_secs(30))
             .map_err(|_| "Chromium printed no DevTools address in 30 s")?;
+        let ws_url = line
+            .split(MARKER)
+            .nth(1)
+            .ok_or("no address after the marker")?
+            .trim()
+            .to_owned();
         Ok(Self {
             child,
             ws_url,

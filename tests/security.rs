@@ -279,19 +279,10 @@ fn without_tokens_it_will_not_listen_beyond_loopback() -> TestResult {
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()?;
-    let stderr = child.stderr.take().ok_or("no stderr")?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        use std::io::BufRead as _;
-        for line in std::io::BufReader::new(stderr)
-            .lines()
-            .map_while(Result::ok)
-        {
-            if line.contains("stereonav serve: gRPC on") {
-                let _ = tx.send(line);
-            }
-        }
-    });
+    let rx = stereonav_e2e::lines_containing(
+        child.stderr.take().ok_or("no stderr")?,
+        "stereonav serve: gRPC on",
+    );
     let banner = rx.recv_timeout(Duration::from_secs(30));
     child.kill()?;
     child.wait()?;

@@ -133,31 +133,44 @@ pub fn serve_on(grpc: u16, http: u16, extra: &[&str]) -> Result<Service, TestErr
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()?;
-    let stderr = child.stderr.take().ok_or("no stderr")?;
-    let (tx, rx) = std::sync::mpsc::channel();
-    // Reads the service's log for the banner, then keeps draining it so the service never
-    // blocks on a full pipe.
-    std::thread::spawn(move || {
-        use std::io::BufRead as _;
-        let mut sent = false;
-        for line in std::io::BufReader::new(stderr).lines() {
-            let Ok(line) = line else { break };
-            if !sent && let Some(ports) = banner_ports(&line) {
-                let _ = tx.send(ports);
-                sent = true;
-            }
-        }
-    });
+    let banners = lines_containing(child.stderr.take().ok_or("no stderr")?, "gRPC on ");
     let mut svc = Service {
         child,
         grpc: 0,
         http: 0,
     };
-    let (g, h) = rx
-        .recv_timeout(Duration::from_secs(30))
-        .map_err(|_| "the service did not report its addresses in 30 s")?;
-    (svc.grpc, svc.http) = (g, h);
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    (svc.grpc, svc.http) = loop {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        let line = banners
+            .recv_timeout(left)
+            .map_err(|_| "the service did not report its addresses in 30 s")?;
+        if let Some(ports) = banner_ports(&line) {
+            break ports;
+        }
+    };
     Ok(svc)
+}
+
+/// Drains a child's output on a thread of its own, so the child never blocks on a full
+/// pipe, and sends each line that contains `marker`.
+pub fn lines_containing(
+    output: impl std::io::Read + Send + 'static,
+    marker: &'static str,
+) -> std::sync::mpsc::Receiver<String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        use std::io::BufRead as _;
+        for line in std::io::BufReader::new(output)
+            .lines()
+            .map_while(Result::ok)
+        {
+            if line.contains(marker) {
+                let _ = tx.send(line);
+            }
+        }
+    });
+    rx
 }
 
 /// The ports of `stereonav serve`'s banner, "… gRPC on 127.0.0.1:P, REST on http://127.0.0.1:Q, …".

@@ -227,35 +227,31 @@ pub fn picture(
     let mut canvas = Canvas::new(width, rows * cell_h, BACKGROUND)?;
     let grey: Vec<u8> = left.to_u8().iter().flat_map(|&g| [g, g, g]).collect();
     let panel = |column: u32, row: u32| [column * w, row * cell_h];
-    if panels == Panels::Live {
-        clusters_panel(&mut canvas, panel(0, 0), [w, h], frame, &grey);
-        disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
-        if let (Some(layout), Some(map)) = (map_layout, frame.map) {
-            let view = MapView {
-                layout,
-                map,
-                frame,
-                goal,
-                blocked: frame.blocked,
-            };
-            view.occupancy_panel(&mut canvas, [0, 0]);
+    let map_view = map_layout.zip(frame.map).map(|(layout, map)| MapView {
+        layout,
+        map,
+        frame,
+        goal,
+        blocked: frame.blocked,
+    });
+    match panels {
+        Panels::Live => {
+            clusters_panel(&mut canvas, panel(0, 0), [w, h], frame, &grey);
+            disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
+            if let Some(view) = &map_view {
+                view.occupancy_panel(&mut canvas, [0, 0]);
+            }
         }
-        return Ok(canvas);
-    }
-    left_panel(&mut canvas, panel(0, 0), [w, h], &grey);
-    disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
-    suppressed_panel(&mut canvas, panel(0, 1), frame, max_disparity);
-    clusters_panel(&mut canvas, panel(1, 1), [w, h], frame, &grey);
-    if let (Some(layout), Some(map)) = (map_layout, frame.map) {
-        let view = MapView {
-            layout,
-            map,
-            frame,
-            goal,
-            blocked: frame.blocked,
-        };
-        view.occupancy_panel(&mut canvas, [0, 0]);
-        view.field_panel(&mut canvas, [0, cell_h]);
+        Panels::All => {
+            left_panel(&mut canvas, panel(0, 0), [w, h], &grey);
+            disparity_panel(&mut canvas, panel(1, 0), frame, max_disparity);
+            suppressed_panel(&mut canvas, panel(0, 1), frame, max_disparity);
+            clusters_panel(&mut canvas, panel(1, 1), [w, h], frame, &grey);
+            if let Some(view) = &map_view {
+                view.occupancy_panel(&mut canvas, [0, 0]);
+                view.field_panel(&mut canvas, [0, cell_h]);
+            }
+        }
     }
     Ok(canvas)
 }
