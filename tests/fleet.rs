@@ -270,6 +270,32 @@ async fn a_fleet_shares_robots_and_hands_them_over() -> TestResult {
             "{robot} in /v1/robots {listed:?}"
         );
     }
+    // A robot's console picture from a replica that does not own it: relayed from its
+    // owner, which starts drawing at the first request (404 until its next frame).
+    let relayed = robots
+        .iter()
+        .find(|r| owner_during(r, &after_crash) == "replica-b")
+        .ok_or("no robot at replica-b")?;
+    let c = replicas[2].as_ref().ok_or("replica-c")?;
+    let asked = Instant::now();
+    let picture = loop {
+        let (status, body) = http(
+            c.http,
+            "GET",
+            &format!("/v1/robots/{relayed}/view.png"),
+            None,
+        )?;
+        if status == 200 || asked.elapsed() > Duration::from_secs(3) {
+            break (status, body);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    println!(
+        "{relayed}: picture relayed by replica-c after {:.2} s",
+        asked.elapsed().as_secs_f64()
+    );
+    assert_eq!(picture.0, 200, "{}", picture.1);
+    assert!(picture.1.contains("PNG"), "not a PNG");
     tokio::time::sleep_until(at(JOIN_AT_S).into()).await;
     let joined_unix_ns = SystemTime::now().duration_since(UNIX_EPOCH)?.as_nanos() as i64;
     let joiner = replica("replica-d", &endpoint, &config)?;

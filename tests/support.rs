@@ -306,8 +306,10 @@ pub fn http(
         s,
         "{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Content-Length: 0\r\nConnection: close\r\n\r\n"
     )?;
-    let mut text = String::new();
-    s.read_to_string(&mut text)?;
+    // A body that is not text (a PNG) comes back lossily: the status is what is read.
+    let mut bytes = Vec::new();
+    s.read_to_end(&mut bytes)?;
+    let text = String::from_utf8_lossy(&bytes).into_owned();
     let status = text.split_whitespace().nth(1).ok_or("no status")?.parse()?;
     let body = text
         .split_once("\r\n\r\n")

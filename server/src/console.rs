@@ -44,6 +44,25 @@ pub fn picture_step(width: u32) -> u32 {
     (width / PANEL_WIDTH_PX).max(1)
 }
 
+/// How long a picture asked for by another replica keeps this one drawing: a few of the
+/// page's requests, so that a closed page stops the drawing soon.
+pub const RELAY_WATCH: Duration = Duration::from_secs(3);
+
+/// A relayed picture's bytes: its frame's sequence (8 bytes, big-endian), then the PNG.
+pub fn relay_bytes(view: &RobotView) -> Vec<u8> {
+    let mut out = Vec::with_capacity(8 + view.png.len());
+    out.extend_from_slice(&view.sequence.to_be_bytes());
+    out.extend_from_slice(&view.png);
+    out
+}
+
+/// The sequence and PNG of [`relay_bytes`]; `None` when too short or not a PNG.
+pub fn from_relay_bytes(bytes: &[u8]) -> Option<(u64, Vec<u8>)> {
+    let (sequence, png) = bytes.split_first_chunk::<8>()?;
+    png.starts_with(b"\x89PNG")
+        .then(|| (u64::from_be_bytes(*sequence), png.to_vec()))
+}
+
 /// How often the robot list goes out on the event stream.
 pub const ROBOTS_INTERVAL: Duration = Duration::from_secs(1);
 
@@ -79,6 +98,9 @@ pub struct PendingPicture {
 #[derive(Debug)]
 pub struct Console {
     watchers: AtomicUsize,
+    /// Until when another replica's console watches (it asked for a picture of a robot
+    /// this replica owns).
+    relayed_until: Mutex<Option<Instant>>,
     views: Mutex<HashMap<String, RobotView>>,
     last_drawn: Mutex<HashMap<String, Instant>>,
     notices: tokio::sync::broadcast::Sender<serde_json::Value>,
@@ -91,6 +113,7 @@ impl Default for Console {
     fn default() -> Self {
         Self {
             watchers: AtomicUsize::new(0),
+            relayed_until: Mutex::default(),
             views: Mutex::default(),
             last_drawn: Mutex::default(),
             notices: tokio::sync::broadcast::channel(NOTICES_KEPT).0,
@@ -137,9 +160,17 @@ impl Console {
         let _ = rx.wait_for(|s| *s).await;
     }
 
-    /// Whether a console watches.
+    /// Whether a console watches, here or (see [`Self::relay`]) on another replica.
     pub fn watched(&self) -> bool {
         self.watchers.load(Ordering::SeqCst) > 0
+            || lock(&self.relayed_until).is_some_and(|t| Instant::now() < t)
+    }
+
+    /// `robot`'s newest picture for another replica's console, which watches from now on
+    /// for [`RELAY_WATCH`] (its page asks again every 0.4 s while it is open).
+    pub fn relay(&self, robot: &str) -> Option<RobotView> {
+        *lock(&self.relayed_until) = Some(Instant::now() + RELAY_WATCH);
+        self.view(robot)
     }
 
     /// Whether `robot`'s picture is due (a console watches and the last was drawn at least
@@ -244,6 +275,30 @@ mod tests {
     /// Nothing is drawn while no console watches; while one does, a robot's picture is
     /// due once per interval; a picture is kept and announced. (Drawing one from a real
     /// frame: `rest`'s `an_open_console_gets_each_robots_picture`.)
+    /// A relayed picture reads back as it was sent; a request from another replica makes
+    /// this one draw for a while.
+    #[test]
+    fn a_relayed_picture_reads_back() {
+        let view = RobotView {
+            sequence: 42,
+            time_ns: 0,
+            png: Arc::new(b"\x89PNG rest".to_vec()),
+            notice: serde_json::Value::Null,
+        };
+        let bytes = relay_bytes(&view);
+        assert_eq!(
+            from_relay_bytes(&bytes),
+            Some((42, b"\x89PNG rest".to_vec()))
+        );
+        assert_eq!(from_relay_bytes(&bytes[..7]), None);
+        assert_eq!(from_relay_bytes(b"00000000GIF89a"), None);
+        let console = Console::default();
+        assert!(!console.watched());
+        assert!(console.relay("r1").is_none());
+        assert!(console.watched());
+        assert!(console.due("r1"));
+    }
+
     #[test]
     fn pictures_keep_to_about_320_px_a_panel() {
         assert_eq!(

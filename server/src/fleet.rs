@@ -833,6 +833,19 @@ impl Ingress {
         self.ask(robot, keys.calibration()).await
     }
 
+    /// A robot's newest console picture from its owner (`<prefix>/@fleet/view/<robot>`):
+    /// its sequence and PNG bytes. Asking makes the owner draw for a while (see
+    /// [`crate::console::Console::relay`]).
+    pub async fn view(&self, robot: &str) -> Result<(u64, Vec<u8>), ForwardError> {
+        stereonav_common::zenoh_link::check_chunk("robot id", robot)
+            .map_err(|_| ForwardError::RobotId(robot.to_owned()))?;
+        let bytes = self.ask_bytes(robot, view_key(&self.prefix, robot)).await?;
+        crate::console::from_relay_bytes(&bytes).ok_or_else(|| ForwardError::Refused {
+            robot: robot.to_owned(),
+            message: "the owner's picture is malformed".to_owned(),
+        })
+    }
+
     /// Resets a robot's calibration at its owner (`<prefix>/@fleet/reset/<robot>`).
     pub async fn reset(&self, robot: &str) -> Result<pb::CalibrationState, ForwardError> {
         stereonav_common::zenoh_link::check_chunk("robot id", robot)
@@ -842,6 +855,15 @@ impl Ingress {
 
     /// The first successful reply to a query, as a `CalibrationState`.
     async fn ask(&self, robot: &str, key: String) -> Result<pb::CalibrationState, ForwardError> {
+        let bytes = self.ask_bytes(robot, key).await?;
+        pb::CalibrationState::decode(bytes.as_slice()).map_err(|source| ForwardError::Decode {
+            robot: robot.to_owned(),
+            source,
+        })
+    }
+
+    /// The first successful reply to a query, its bytes.
+    async fn ask_bytes(&self, robot: &str, key: String) -> Result<Vec<u8>, ForwardError> {
         let replies = self
             .session
             .get(key)
@@ -851,13 +873,7 @@ impl Ingress {
         let mut refused = None;
         while let Ok(reply) = replies.recv_async().await {
             match reply.result() {
-                Ok(sample) => {
-                    return pb::CalibrationState::decode(sample.payload().to_bytes().as_ref())
-                        .map_err(|source| ForwardError::Decode {
-                            robot: robot.to_owned(),
-                            source,
-                        });
-                }
+                Ok(sample) => return Ok(sample.payload().to_bytes().into_owned()),
                 Err(e) => {
                     refused = Some(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned())
                 }
@@ -906,6 +922,11 @@ impl ForwardLink {
             .await
             .map_err(|e| ForwardError::Zenoh(zenoh_error(&format!("frame of {}", self.robot), e)))
     }
+}
+
+/// The key of a robot's console picture, asked of its owner.
+pub fn view_key(prefix: &str, robot: &str) -> String {
+    format!("{prefix}/@fleet/view/{robot}")
 }
 
 /// The key of a robot's calibration reset, asked of its owner.

@@ -184,23 +184,36 @@ async fn robot_view(
     if let Err(refused) = allow(&rest, &headers, Action::ReadRobot(&id)) {
         return refused;
     }
-    match rest.engine.console().and_then(|c| c.view(&id)) {
-        Some(view) => (
-            [
-                (header::CONTENT_TYPE, "image/png".to_owned()),
-                (header::CACHE_CONTROL, "no-store".to_owned()),
-                (
-                    header::HeaderName::from_static("x-stereonav-sequence"),
-                    view.sequence.to_string(),
-                ),
-            ],
-            view.png.as_ref().clone(),
-        )
-            .into_response(),
-        None => not_here(format!(
-            "no picture of robot {id} here (none drawn yet, or it streams to another replica)"
-        )),
+    if let Some(fleet) = FleetHandle::elsewhere(rest.fleet.as_ref(), &id) {
+        return match fleet.ingress.view(&id).await {
+            Ok((sequence, png)) => picture_response(sequence, png),
+            Err(ForwardError::Refused { message, .. }) => not_here(message),
+            Err(e) => (
+                StatusCode::BAD_GATEWAY,
+                Json(json!({ "error": crate::error_chain(&e) })),
+            )
+                .into_response(),
+        };
     }
+    match rest.engine.console().and_then(|c| c.view(&id)) {
+        Some(view) => picture_response(view.sequence, view.png.as_ref().clone()),
+        None => not_here(format!("no picture of robot {id} yet")),
+    }
+}
+
+fn picture_response(sequence: u64, png: Vec<u8>) -> Response {
+    (
+        [
+            (header::CONTENT_TYPE, "image/png".to_owned()),
+            (header::CACHE_CONTROL, "no-store".to_owned()),
+            (
+                header::HeaderName::from_static("x-stereonav-sequence"),
+                sequence.to_string(),
+            ),
+        ],
+        png,
+    )
+        .into_response()
 }
 
 /// The console's server-sent events: `view` (a robot's new picture; first one per robot

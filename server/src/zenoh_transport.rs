@@ -103,6 +103,8 @@ pub struct ZenohService {
     queries: Queries,
     /// In a fleet: calibration resets asked of this replica as a robot's owner.
     resets: Option<Queries>,
+    /// In a fleet: console pictures asked of this replica as a robot's owner.
+    views: Option<Queries>,
 }
 
 type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
@@ -161,6 +163,15 @@ impl ZenohService {
             ),
             None => None,
         };
+        let views = match &fleet {
+            Some(_) => Some(
+                session
+                    .declare_queryable(crate::fleet::view_key(&prefix, "*"))
+                    .await
+                    .map_err(|e| zenoh_error("queryable for console pictures", e))?,
+            ),
+            None => None,
+        };
         let ingress = fleet
             .as_ref()
             .map(|_| crate::fleet::Ingress::new(session.clone(), &prefix));
@@ -181,6 +192,7 @@ impl ZenohService {
             ingress,
             queries,
             resets,
+            views,
         })
     }
 
@@ -208,6 +220,7 @@ impl ZenohService {
             ingress: _,
             queries,
             resets,
+            views,
         } = self;
         let fleet_task = fleet.map(|f| tokio::spawn(f.run(stop.clone())));
         let mut outboxes = Outboxes::default();
@@ -282,6 +295,19 @@ impl ZenohService {
                     let _ = match reply {
                         Some(s) => query.reply(query.key_expr().clone(), crate::grpc::calibration_state(&s).encode_to_vec()).await,
                         None => query.reply_err(format!("no session for robot {robot:?}")).await,
+                    };
+                }
+                query = next_query(views.as_ref()) => {
+                    let Some(query) = query else { break };
+                    let key = query.key_expr().as_str().to_owned();
+                    let robot = key.rsplit('/').next().unwrap_or_default().to_owned();
+                    if !fleet_view.as_ref().is_some_and(|v| v.owns(&robot)) {
+                        continue;
+                    }
+                    let view = engine.console().and_then(|c| c.relay(&robot));
+                    let _ = match view {
+                        Some(v) => query.reply(query.key_expr().clone(), crate::console::relay_bytes(&v)).await,
+                        None => query.reply_err(format!("no picture of robot {robot:?} yet")).await,
                     };
                 }
                 changed = stop.changed() => {

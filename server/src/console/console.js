@@ -12,6 +12,9 @@ const STALE_S = 2.0;
 const CALIBRATION_EVERY_MS = 2000;
 /// Wait before reconnecting a lost event stream, milliseconds.
 const RECONNECT_MS = 2000;
+/// How often the picture of a robot streaming to another replica is asked for (this
+/// replica relays it from its owner; no event announces it), milliseconds.
+const RELAYED_EVERY_MS = 400;
 
 const state = {
   token: "",
@@ -141,7 +144,8 @@ function onRobots(list) {
     const c = card(r.robot_id);
     const elsewhere = r.frames === undefined && r.owner;
     c.remote.hidden = !elsewhere;
-    c.remote.textContent = elsewhere ? "streams to replica " + r.owner + ": its console shows it" : "";
+    c.remote.textContent = elsewhere ? "streams to replica " + r.owner + " (picture relayed)" : "";
+    c.relayed = Boolean(elsewhere && r.streaming);
     if (r.frames !== undefined && Date.now() - c.calibrationAt > CALIBRATION_EVERY_MS) {
       c.calibrationAt = Date.now();
       loadCalibration(c);
@@ -171,27 +175,56 @@ async function loadPicture(c) {
   }
   c.fetching = true;
   const wanted = c.wanted;
-  try {
-    const r = await fetch("/v1/robots/" + encodeURIComponent(c.id) + "/view.png",
-                          { headers: authHeaders(), cache: "no-store" });
-    if (r.ok) {
-      const blob = await r.blob();
-      const old = c.url;
-      c.url = URL.createObjectURL(blob);
-      c.img.src = c.url;
-      c.img.dataset.sequence = r.headers.get("x-stereonav-sequence") || String(wanted);
-      if (old) {
-        URL.revokeObjectURL(old);
-      }
-    }
-  } catch (e) {
-    setStatus("picture of " + c.id + " not loaded: " + e.message, "down");
-  }
-  c.shown = Math.max(c.shown, wanted);
+  const sequence = await fetchPicture(c);
+  c.shown = Math.max(c.shown, wanted, sequence || 0);
   c.fetching = false;
   if (c.wanted > c.shown) {
     loadPicture(c);
   }
+}
+
+/// Shows the robot's picture if it is newer than the one shown; its sequence, or null.
+async function fetchPicture(c) {
+  try {
+    const r = await fetch("/v1/robots/" + encodeURIComponent(c.id) + "/view.png",
+                          { headers: authHeaders(), cache: "no-store" });
+    if (!r.ok) {
+      // 404: no picture yet (a relayed one starts with the first request).
+      return null;
+    }
+    const sequence = Number(r.headers.get("x-stereonav-sequence"));
+    const blob = await r.blob();
+    if (sequence > 0 && sequence <= c.shown) {
+      return sequence;
+    }
+    const old = c.url;
+    c.url = URL.createObjectURL(blob);
+    c.img.src = c.url;
+    c.img.dataset.sequence = String(sequence);
+    if (old) {
+      URL.revokeObjectURL(old);
+    }
+    return sequence;
+  } catch (e) {
+    setStatus("picture of " + c.id + " not loaded: " + e.message, "down");
+    return null;
+  }
+}
+
+/// The pictures of robots that stream to other replicas, asked for in turn.
+async function pollRelayed() {
+  for (const c of state.cards.values()) {
+    if (c.relayed && !c.fetching) {
+      c.fetching = true;
+      const sequence = await fetchPicture(c);
+      if (sequence) {
+        c.shown = Math.max(c.shown, sequence);
+        c.meta.textContent = "frame " + sequence + " (relayed by this replica)";
+      }
+      c.fetching = false;
+    }
+  }
+  setTimeout(pollRelayed, RELAYED_EVERY_MS);
 }
 
 async function loadCalibration(c) {
@@ -361,3 +394,4 @@ async function listen() {
 document.getElementById("login").addEventListener("submit", onLogin);
 takeToken();
 listen();
+pollRelayed();
