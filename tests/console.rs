@@ -9,7 +9,7 @@ use futures_util::{SinkExt as _, StreamExt as _};
 use serde_json::{Value, json};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-use stereonav_e2e::{TestError, TestResult, drive, options, scene, serve};
+use stereonav_e2e::{TestError, TestResult, drive, drive_with, options, scene, serve};
 use tokio_tungstenite::tungstenite::Message;
 
 const ROBOT: &str = "console-1";
@@ -199,6 +199,12 @@ impl Page {
         Ok(base64::engine::general_purpose::STANDARD.decode(data)?)
     }
 
+    /// Opens `url` in the page.
+    async fn navigate(&mut self, url: &str) -> TestResult {
+        self.call("Page.navigate", json!({ "url": url })).await?;
+        Ok(())
+    }
+
     /// The console errors, uncaught exceptions and failed loads the page reported.
     fn errors(&self) -> Vec<String> {
         self.events
@@ -293,5 +299,107 @@ async fn the_console_shows_a_streaming_robot_live() -> TestResult {
     let errors = page.errors();
     assert!(errors.is_empty(), "the page reported errors: {errors:#?}");
     robot.abort();
+    Ok(())
+}
+
+const OPERATOR_TOKEN: &str = "ops-secret";
+const ROBOT_TOKEN: &str = "robot-secret";
+
+/// With `--tokens`, the page asks for a token and the robot appears once an operator's is
+/// typed in; a token given in the address (`#token=`) is used and taken out of the address.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_console_asks_for_an_operator_token() -> TestResult {
+    const ROBOT: &str = "console-2";
+    let dir = std::env::temp_dir().join(format!("stereonav-console-auth-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let tokens = dir.join("tokens.toml");
+    let digest = stereonav_server::auth::token_digest;
+    std::fs::write(
+        &tokens,
+        format!(
+            "[[token]]\nname = \"ops\"\nsha256 = \"{}\"\nrole = \"operator\"\n\n\
+             [[token]]\nname = \"{ROBOT}\"\nsha256 = \"{}\"\nrole = \"robot\"\nrobot_id = \"{ROBOT}\"\n",
+            digest(OPERATOR_TOKEN),
+            digest(ROBOT_TOKEN)
+        ),
+    )?;
+    let svc = serve(&["--no-zenoh", "--tokens", tokens.to_str().ok_or("path")?])?;
+    let room = scene("corridor-box.toml")?;
+    let mut opts = options(ROBOT, [3.0, 0.0]);
+    opts.max_duration = Duration::from_secs(60);
+    let transport = stereonav_agent::transport::GrpcTransport {
+        url: format!("http://127.0.0.1:{}", svc.grpc),
+        token: Some(ROBOT_TOKEN.into()),
+        ca_pem: None,
+        identity_pem: None,
+    };
+    let robot = tokio::spawn(async move {
+        drive_with(&room, &opts, &transport)
+            .await
+            .map(|t| t.outcome)
+    });
+    let browser = Browser::start()?;
+    let listed =
+        format!("document.querySelector('#robots tbody')?.innerText.includes('{ROBOT}') === true");
+    let shown = format!(
+        "(() => {{ const i = document.querySelector('article[data-robot=\"{ROBOT}\"] img'); return Boolean(i && i.complete && i.naturalWidth > 0); }})()"
+    );
+    // Without a token: the form, and no robot.
+    let mut page = Page::open(&browser).await?;
+    page.navigate(&format!("http://127.0.0.1:{}/", svc.http))
+        .await?;
+    page.wait_for(
+        "document.getElementById('login')?.hidden === false",
+        "the token form",
+    )
+    .await?;
+    let status = page
+        .eval("document.getElementById('status').textContent")
+        .await?;
+    assert_eq!(status, json!("the service asks for a token"));
+    assert_eq!(page.eval(&listed).await?, json!(false));
+    // A robot's token may not watch.
+    page.eval(&format!(
+        "document.getElementById('token').value = '{ROBOT_TOKEN}'; document.getElementById('login').requestSubmit(); true"
+    ))
+    .await?;
+    page.wait_for(
+        "document.getElementById('status').textContent.includes('operator role needed')",
+        "a robot token refused",
+    )
+    .await?;
+    // An operator's token typed in: the robot and its picture.
+    page.eval(&format!(
+        "document.getElementById('token').value = '{OPERATOR_TOKEN}'; document.getElementById('login').requestSubmit(); true"
+    ))
+    .await?;
+    page.wait_for(&listed, "the robot listed after the token")
+        .await?;
+    page.wait_for(&shown, "its picture after the token").await?;
+    // The refusals are the only errors the page reported.
+    page.eval("1").await?;
+    let reported = page.errors();
+    let errors: Vec<&String> = reported
+        .iter()
+        .filter(|e| !(e.contains("status of 401") || e.contains("status of 403")))
+        .collect();
+    println!(
+        "console: {} refusals reported by the page",
+        reported.len() - errors.len()
+    );
+    assert!(errors.is_empty(), "the page reported errors: {errors:#?}");
+    // In the address, in a fresh tab (its own session storage): used, then taken out.
+    let mut page = Page::open(&browser).await?;
+    page.navigate(&format!(
+        "http://127.0.0.1:{}/#token={OPERATOR_TOKEN}",
+        svc.http
+    ))
+    .await?;
+    page.wait_for(&listed, "the robot listed with the token in the address")
+        .await?;
+    assert_eq!(page.eval("location.hash").await?, json!(""));
+    assert!(page.errors().is_empty(), "{:#?}", page.errors());
+    robot.abort();
+    let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }

@@ -415,8 +415,7 @@ mod tests {
     /// A TOKENS.toml text with an operator token `ops-secret` and a robot token
     /// `robot-secret` for `scout-1`.
     fn tokens() -> Result<Auth, Box<dyn std::error::Error>> {
-        use sha2::Digest as _;
-        let digest = |t: &str| hex::encode(sha2::Sha256::digest(t.as_bytes()));
+        let digest = crate::auth::token_digest;
         let text = format!(
             "[[token]]\nname = \"ops\"\nrole = \"operator\"\nsha256 = \"{}\"\n\n\
              [[token]]\nname = \"scout\"\nrole = \"robot\"\nrobot_id = \"scout-1\"\nsha256 = \"{}\"\n",
