@@ -65,6 +65,8 @@ impl Browser {
                 "--disable-background-networking",
                 "--disable-component-update",
                 "--disable-sync",
+                // Containers often have a small /dev/shm; Chromium then crashes without it.
+                "--disable-dev-shm-usage",
                 "--remote-debugging-port=0",
                 "--window-size=1500,1100",
             ])
