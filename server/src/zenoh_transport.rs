@@ -109,6 +109,18 @@ pub struct ZenohService {
 
 type Queries = zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>;
 
+/// A queryable on `key`; `what` names it in the error.
+async fn queryable(
+    session: &zenoh::Session,
+    key: String,
+    what: &str,
+) -> Result<Queries, ZenohLinkError> {
+    session
+        .declare_queryable(key)
+        .await
+        .map_err(|e| zenoh_error(&format!("queryable for {what}"), e))
+}
+
 impl ZenohService {
     /// Opens the session and declares the keys; fails when Zenoh cannot start (a listen
     /// endpoint in use, say), so that the service fails its start. With `fleet`, frames
@@ -150,27 +162,28 @@ impl ZenohService {
             ),
         };
         let fleet_view = fleet.as_ref().map(crate::fleet::Fleet::view);
-        let queries = session
-            .declare_queryable(format!("{prefix}/*/calibration"))
-            .await
-            .map_err(|e| zenoh_error("queryable for calibration", e))?;
-        let resets = match &fleet {
-            Some(_) => Some(
-                session
-                    .declare_queryable(crate::fleet::reset_key(&prefix, "*"))
-                    .await
-                    .map_err(|e| zenoh_error("queryable for calibration resets", e))?,
+        let queries = queryable(&session, format!("{prefix}/*/calibration"), "calibration").await?;
+        // What a replica answers as a robot's owner: calibration resets, console pictures.
+        let (resets, views) = match &fleet {
+            Some(_) => (
+                Some(
+                    queryable(
+                        &session,
+                        crate::fleet::reset_key(&prefix, "*"),
+                        "calibration resets",
+                    )
+                    .await?,
+                ),
+                Some(
+                    queryable(
+                        &session,
+                        crate::fleet::view_key(&prefix, "*"),
+                        "console pictures",
+                    )
+                    .await?,
+                ),
             ),
-            None => None,
-        };
-        let views = match &fleet {
-            Some(_) => Some(
-                session
-                    .declare_queryable(crate::fleet::view_key(&prefix, "*"))
-                    .await
-                    .map_err(|e| zenoh_error("queryable for console pictures", e))?,
-            ),
-            None => None,
+            None => (None, None),
         };
         let ingress = fleet
             .as_ref()
