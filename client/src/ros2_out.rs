@@ -11,6 +11,7 @@
 //! Humble and Jazzy (the same for these types); `tests` holds bytes written by rosbags.
 
 use crate::base::Pose2;
+use stereonav_pipeline::geometry::quaternion_xyzw as quaternion;
 use stereonav_pipeline::map::OccupancyGrid;
 use stereonav_pipeline::pipeline::ClusterReport;
 use stereonav_pipeline::segment::ClusterKind;
@@ -118,19 +119,6 @@ impl Writer {
             self.f64(v);
         }
     }
-}
-
-/// The quaternion `[x, y, z, w]` of roll, pitch, yaw (radians, applied as yaw · pitch · roll).
-fn quaternion(roll: f64, pitch: f64, yaw: f64) -> [f64; 4] {
-    let (sr, cr) = (roll / 2.0).sin_cos();
-    let (sp, cp) = (pitch / 2.0).sin_cos();
-    let (sy, cy) = (yaw / 2.0).sin_cos();
-    [
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-        cr * cp * cy + sr * sp * sy,
-    ]
 }
 
 /// `nav_msgs/OccupancyGrid` of `grid` (ground frame at `pose`) in the odom frame.

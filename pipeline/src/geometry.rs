@@ -191,6 +191,23 @@ pub fn mount_from_plane(normal: [f64; 3], height_m: f64) -> Mount {
 mod tests {
     use super::*;
 
+    /// The quaternion is nalgebra's of the same roll, pitch and yaw (fixed axes, yaw
+    /// applied last), and turns x forward by the yaw alone when roll and pitch are 0.
+    #[test]
+    fn the_quaternion_follows_rep_103() {
+        for (roll, pitch, yaw) in [(0.0, 0.0, 1.2), (0.1, -0.35, 2.5), (-0.7, 0.2, -3.0)] {
+            let q = quaternion_xyzw(roll, pitch, yaw);
+            let expected = nalgebra::UnitQuaternion::from_euler_angles(roll, pitch, yaw);
+            let c = expected.coords;
+            for (got, want) in q.iter().zip([c.x, c.y, c.z, c.w]) {
+                assert!((got - want).abs() < 1e-12, "{q:?} vs {c:?}");
+            }
+        }
+        let half = std::f64::consts::FRAC_PI_4;
+        let q = quaternion_xyzw(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        assert!((q[2] - half.sin()).abs() < 1e-12 && (q[3] - half.cos()).abs() < 1e-12);
+    }
+
     fn camera() -> CameraModel {
         CameraModel {
             width: 640,
@@ -260,6 +277,21 @@ mod tests {
         let g = frame.camera_to_ground([0.0, 0.0, 1.0]);
         assert!(g[0] > 0.0 && g[1].abs() < 1e-12);
     }
+}
+
+/// The unit quaternion `[x, y, z, w]` of roll, pitch and yaw (radians, about the fixed x,
+/// y and z axes, applied as yaw · pitch · roll: REP 103's convention, as ROS's
+/// `setRPY`), for the transforms and poses the views and ROS 2 outputs publish.
+pub fn quaternion_xyzw(roll: f64, pitch: f64, yaw: f64) -> [f64; 4] {
+    let (sr, cr) = (roll / 2.0).sin_cos();
+    let (sp, cp) = (pitch / 2.0).sin_cos();
+    let (sy, cy) = (yaw / 2.0).sin_cos();
+    [
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    ]
 }
 
 /// The turn from heading `from` to heading `to`, radians in [−π, π).

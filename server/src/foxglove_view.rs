@@ -60,17 +60,10 @@ pub fn stamp(ns: i64) -> Timestamp {
     )
 }
 
-/// The quaternion of roll, pitch, yaw (radians, applied as yaw · pitch · roll).
+/// The quaternion of roll, pitch, yaw (see [`stereonav_pipeline::geometry::quaternion_xyzw`]).
 fn quaternion(roll: f64, pitch: f64, yaw: f64) -> Quaternion {
-    let (sr, cr) = (roll / 2.0).sin_cos();
-    let (sp, cp) = (pitch / 2.0).sin_cos();
-    let (sy, cy) = (yaw / 2.0).sin_cos();
-    Quaternion {
-        x: sr * cp * cy - cr * sp * sy,
-        y: cr * sp * cy + sr * cp * sy,
-        z: cr * cp * sy - sr * sp * cy,
-        w: cr * cp * cy + sr * sp * sy,
-    }
+    let [x, y, z, w] = stereonav_pipeline::geometry::quaternion_xyzw(roll, pitch, yaw);
+    Quaternion { x, y, z, w }
 }
 
 fn color([r, g, b, a]: [f64; 4]) -> Color {
