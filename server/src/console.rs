@@ -16,6 +16,7 @@
 //! runs) and the PNG after the frame's answer, and only while a console watches, at most
 //! every [`MIN_VIEW_INTERVAL`] per robot.
 
+use crate::lock;
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -38,6 +39,9 @@ pub const MIN_VIEW_INTERVAL: Duration = Duration::from_millis(350);
 /// 640×480 frame is drawn at every second pixel, a quarter of the pixels to draw and encode,
 /// enough for a live view on a screen beside others.
 pub const PANEL_WIDTH_PX: u32 = 320;
+
+/// The panels of the console's pictures: what a live view needs.
+pub const PANELS: crate::picture::Panels = crate::picture::Panels::Live;
 
 /// Every how many pixels a `width`-pixel frame's images are taken for its picture.
 pub fn picture_step(width: u32) -> u32 {
@@ -74,8 +78,6 @@ const NOTICES_KEPT: usize = 16;
 #[derive(Debug, Clone)]
 pub struct RobotView {
     pub sequence: u64,
-    /// When it was drawn, nanoseconds since the Unix epoch.
-    pub time_ns: i64,
     pub png: Arc<Vec<u8>>,
     /// The frame's `view` event, JSON.
     pub notice: serde_json::Value,
@@ -130,10 +132,6 @@ impl Drop for Watching {
     fn drop(&mut self) {
         self.0.watchers.fetch_sub(1, Ordering::SeqCst);
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 impl Console {
@@ -197,7 +195,7 @@ impl Console {
             &picture.copy.parts(),
             picture.max_disparity,
             picture.goal,
-            crate::picture::Panels::Live,
+            PANELS,
         );
         let canvas = match drawn {
             Ok(canvas) => canvas,
@@ -223,7 +221,6 @@ impl Console {
     fn keep(&self, robot: &str, sequence: u64, png: Vec<u8>, notice: serde_json::Value) {
         let view = RobotView {
             sequence,
-            time_ns: crate::now_ns(),
             png: Arc::new(png),
             notice: notice.clone(),
         };
@@ -281,7 +278,6 @@ mod tests {
     fn a_relayed_picture_reads_back() {
         let view = RobotView {
             sequence: 42,
-            time_ns: 0,
             png: Arc::new(b"\x89PNG rest".to_vec()),
             notice: serde_json::Value::Null,
         };

@@ -23,6 +23,7 @@
 //!   frames. A replica that stops (SIGTERM) publishes its robots' final state before its
 //!   token goes.
 
+use crate::lock;
 use crate::sessions::{Engine, StatePublisher};
 use crate::state_dir::RobotState;
 use prost::Message;
@@ -141,10 +142,6 @@ impl FleetView {
     pub fn owns(&self, robot: &str) -> bool {
         lock(&self.membership).owner(robot) == Some(self.replica_id.as_str())
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// The engine's side of state publication: a [`StatePublisher`] for the engine's

@@ -16,6 +16,7 @@
 //! `--allow-unauthenticated` (see [`crate::serve`]).
 
 use crate::foxglove_view::{TurnView, frame_id, stamp, turn_view};
+use crate::lock;
 use foxglove::messages::{FrameTransform, Grid, Log, RawImage, SceneUpdate, Timestamp};
 use foxglove::{Channel, Context};
 use std::collections::HashMap;
@@ -102,10 +103,6 @@ impl std::fmt::Debug for LiveView {
             .field("addr", &self.addr)
             .finish_non_exhaustive()
     }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl LiveView {

@@ -133,8 +133,15 @@ pub struct FrameCopy {
 }
 
 impl FrameCopy {
-    /// The parts of `frame` (whose left image is `left`) every `step` pixels (1: all).
-    pub fn of(left: &GrayImage, frame: &FrameOutput<'_>, step: u32) -> Result<Self, DrawError> {
+    /// The parts of `frame` (whose left image is `left`) every `step` pixels (1: all) that
+    /// `panels` draw (the floor classes and the field only for [`Panels::All`]).
+    pub fn of(
+        left: &GrayImage,
+        frame: &FrameOutput<'_>,
+        step: u32,
+        panels: Panels,
+    ) -> Result<Self, DrawError> {
+        let all = panels == Panels::All;
         let step = step.max(1);
         let (w, h) = (frame.disparity.width(), frame.disparity.height());
         let misfit = |what| DrawError::Parts {
@@ -168,6 +175,7 @@ impl FrameCopy {
             disparity,
             classes: frame
                 .classes
+                .filter(|_| all)
                 .map(|c| (0..n).map(|i| c[sample(i)]).collect()),
             labels: (0..n).map(|i| frame.labels[sample(i)]).collect(),
             clusters: frame
@@ -189,7 +197,7 @@ impl FrameCopy {
             map: frame.map.cloned(),
             path: frame.path.clone(),
             blocked: frame.planner.map(|p| p.blocked().to_vec()),
-            field: frame.planner.and_then(|p| p.last_field()),
+            field: frame.planner.filter(|_| all).and_then(|p| p.last_field()),
         })
     }
 

@@ -34,6 +34,7 @@
 //! when it is rotated and when the service stops; one cut short by a crash keeps what was
 //! written before its last chunk.
 
+use crate::lock;
 use crate::now_ns;
 use crate::state_dir::RobotState;
 use foxglove::messages as fox;
@@ -144,10 +145,6 @@ pub struct RecordingInfo {
     pub replica_id: String,
     /// The service's pipeline configuration, TOML.
     pub pipeline_toml: String,
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Recorder {

@@ -325,11 +325,7 @@ fn forwarded(
 }
 
 fn not_found(id: &str) -> Response {
-    (
-        StatusCode::NOT_FOUND,
-        Json(json!({ "error": format!("no session for robot {id:?}") })),
-    )
-        .into_response()
+    not_here(format!("no session for robot {id:?}"))
 }
 
 async fn calibration(

@@ -17,12 +17,13 @@
 //! while frames come, at once after a reset, and for every session at shutdown), and taken
 //! up again at start or when the robot's first frame comes with the camera it had.
 
+use crate::lock;
 use crate::now_ns;
 use crate::record::{Outcome, Recorder, Start, Turn};
 use crate::state_dir::{RobotState, StateDir};
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard, mpsc};
+use std::sync::{Arc, Condvar, Mutex, mpsc};
 use std::time::{Duration, Instant};
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::GrayImage;
@@ -263,12 +264,6 @@ fn snapshot_of(session: &Session, work: &Work) -> Option<RobotState> {
         history: st.history.iter().cloned().collect(),
         pipeline,
     })
-}
-
-fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
-    // A poisoned lock means a worker panicked mid-frame; its data is still consistent
-    // enough to report and to carry on with.
-    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 struct Inner {
@@ -933,7 +928,8 @@ impl Engine {
             && console.due(&session.id)
         {
             let step = crate::console::picture_step(left.width());
-            match crate::picture::FrameCopy::of(&left, &out, step) {
+            let panels = crate::console::PANELS;
+            match crate::picture::FrameCopy::of(&left, &out, step, panels) {
                 Ok(copy) => {
                     extras.picture = Some(crate::console::PendingPicture {
                         copy,
