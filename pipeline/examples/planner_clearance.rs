@@ -100,13 +100,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let maps: u32 = std::env::args().nth(1).map_or(Ok(10), |a| a.parse())?;
     let mut planner = Planner::new(PlannerConfig::default())?;
     println!(
-        "| grid | paths | worst length ratio | mean clearance, m | least clearance, m | plan ms (mean, max) |"
+        "| grid | paths | worst length ratio | mean clearance, m | least clearance, m | plan ms (mean, max) | inflate / Lee / diffusion / path ms (mean) |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for n in [40u32, 100, 200, 400] {
         let mut rng = Rng(0x5eed_0000 + u64::from(n));
         let (mut paths, mut worst, mut mean_sum, mut least) = (0, 0.0f64, 0.0, f64::INFINITY);
         let (mut ms_sum, mut ms_max) = (0.0, 0.0f64);
+        let mut steps = [0.0f64; 4];
         for _ in 0..maps {
             let g = random_map(n, &mut rng)?;
             let (start, goal) = (g.centre_of(3, 3), g.centre_of(n - 4, n - 4));
@@ -124,12 +125,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             least = least.min(min);
             ms_sum += plan.timing_ms.total_ms;
             ms_max = ms_max.max(plan.timing_ms.total_ms);
+            let t = plan.timing_ms;
+            for (sum, ms) in
+                steps
+                    .iter_mut()
+                    .zip([t.inflate_ms, t.lee_ms, t.diffusion_ms, t.path_ms])
+            {
+                *sum += ms;
+            }
         }
         let k = f64::from(paths.max(1));
         println!(
-            "| {n}² | {paths} | {worst:.3} | {:.3} | {least:.3} | {:.1}, {ms_max:.1} |",
+            "| {n}² | {paths} | {worst:.3} | {:.3} | {least:.3} | {:.1}, {ms_max:.1} | {:.2} / {:.2} / {:.2} / {:.2} |",
             mean_sum / k,
-            ms_sum / k
+            ms_sum / k,
+            steps[0] / k,
+            steps[1] / k,
+            steps[2] / k,
+            steps[3] / k,
         );
     }
     Ok(())

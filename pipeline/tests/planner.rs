@@ -505,3 +505,72 @@ fn keeps_the_route_it_is_on_unless_another_is_clearly_better() -> TestResult {
     assert!(p.committed_route(&g, start, &elsewhere, &plan).is_none());
     Ok(())
 }
+
+/// Maps large enough for the field to be solved through two coarse levels (the default):
+/// every path collision-free and within 1.15× the shortest, as on the small maps above, and
+/// no path exactly when there is none. Also solved without the levels (eq. 9–10 on the
+/// grid itself): the two paths' lengths within 10 % of each other.
+#[test]
+fn coarse_levels_plan_as_near_the_shortest_on_large_maps() -> TestResult {
+    let mut rng = Rng(0x0bad_cafe_f00d_5eed);
+    let mut planner = Planner::new(PlannerConfig::default())?;
+    let mut exact = Planner::new(PlannerConfig {
+        coarse_levels: 0,
+        ..Default::default()
+    })?;
+    let (w, h) = (200u32, 200u32);
+    let (mut found, mut none, mut worst, mut apart) = (0, 0, 0.0f64, 0.0f64);
+    for _ in 0..8 {
+        let grid = random_map(&mut rng, w, h, 24)?;
+        // The inflated obstacles, from a first request; then a free cell in each far corner.
+        planner.plan(&grid, grid.centre_of(0, 0), grid.centre_of(0, 0))?;
+        let blocked = planner.blocked().to_vec();
+        let free_near = |c0: u32, r0: u32| {
+            (0..20 * 20)
+                .map(|k| (c0 + k % 20, r0 + k / 20))
+                .find(|&(c, r)| !blocked[(r * w + c) as usize])
+        };
+        let (Some((sc, sr)), Some((gc, gr))) = (free_near(2, 2), free_near(178, 178)) else {
+            continue;
+        };
+        let (start, goal) = (grid.centre_of(sc, sr), grid.centre_of(gc, gr));
+        let plan = planner.plan(&grid, start, goal)?;
+        let (s, t) = ((sr * w + sc) as usize, (gr * w + gc) as usize);
+        match dijkstra(&blocked, w as usize, h as usize, s, t) {
+            None => {
+                assert_eq!(plan.status, PlanStatus::NoPath);
+                none += 1;
+            }
+            Some(best) => {
+                assert_eq!(plan.status, PlanStatus::Found);
+                assert_eq!(planner.last_coarse_levels(), Some(2));
+                assert!(collision_free(&blocked, w as usize, &plan.waypoints_m));
+                let ratio = plan.length_m / (best * RES);
+                worst = worst.max(ratio);
+                assert!(
+                    ratio <= 1.15,
+                    "path {} m vs shortest {} m",
+                    plan.length_m,
+                    best * RES
+                );
+                let reference = exact.plan(&grid, start, goal)?;
+                assert_eq!(exact.last_coarse_levels(), Some(0));
+                let difference = plan.length_m / reference.length_m - 1.0;
+                apart = apart.max(difference.abs());
+                assert!(
+                    difference.abs() <= 0.1,
+                    "{} m through coarse levels, {} m without",
+                    plan.length_m,
+                    reference.length_m
+                );
+                found += 1;
+            }
+        }
+    }
+    println!("found {found}, no path {none}, worst length ratio {worst:.3}, apart {apart:.3}");
+    assert!(
+        found >= 4 && none >= 1,
+        "{found} of 8 maps had a path, {none} none"
+    );
+    Ok(())
+}

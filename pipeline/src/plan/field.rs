@@ -121,6 +121,85 @@ pub(super) struct Layout<'a> {
     pub psi_row: &'a [f64],
 }
 
+/// A layout that owns its buffers: a coarser level's, built from a finer one by
+/// [`Self::coarsen`].
+#[derive(Debug, Default)]
+pub(super) struct Coarse {
+    pw: usize,
+    ph: usize,
+    active: Vec<bool>,
+    dist: Vec<u32>,
+    goal: usize,
+    psi_col: Vec<f64>,
+    psi_row: Vec<f64>,
+}
+
+impl Coarse {
+    /// The layout it holds.
+    pub fn layout(&self) -> Layout<'_> {
+        Layout {
+            pw: self.pw,
+            ph: self.ph,
+            active: &self.active,
+            dist: &self.dist,
+            goal: self.goal,
+            psi_col: &self.psi_col,
+            psi_row: &self.psi_row,
+        }
+    }
+
+    /// The layout of `fine` in 2×2 blocks: interior cell (X, Y) covers fine interior cells
+    /// 2X − 1 ..= 2X, 2Y − 1 ..= 2Y. A block is active when any of its cells is (a gap of
+    /// one fine cell stays open; inflated obstacles are thicker than two blocks, see
+    /// [`super::Planner`], so no wall disappears), and holds the goal when one of its cells
+    /// does; its distance is the least of its cells', halved (a coarse step is two fine
+    /// ones); ψ is the mean of the two fine columns' (rows'), which is as exact a change of
+    /// variables as any other.
+    pub fn coarsen(&mut self, fine: &Layout) {
+        let cw = (fine.pw - 1) / 2;
+        self.pw = padded_width(cw);
+        self.ph = (fine.ph - 1) / 2 + 2;
+        let n = self.pw * self.ph;
+        self.active.clear();
+        self.active.resize(n, false);
+        self.dist.clear();
+        self.dist.resize(n, u32::MAX);
+        for y in 1..fine.ph - 1 {
+            for x in 1..fine.pw - 1 {
+                let k = y * fine.pw + x;
+                let c = block_of(y) * self.pw + block_of(x);
+                if fine.active[k] {
+                    self.active[c] = true;
+                }
+                if fine.active[k] || k == fine.goal {
+                    self.dist[c] = self.dist[c].min(fine.dist[k] / 2);
+                }
+            }
+        }
+        let (gx, gy) = (fine.goal % fine.pw, fine.goal / fine.pw);
+        self.goal = block_of(gy) * self.pw + block_of(gx);
+        self.active[self.goal] = false;
+        self.dist[self.goal] = 0;
+        coarse_psi(fine.psi_col, self.pw, &mut self.psi_col);
+        coarse_psi(fine.psi_row, self.ph, &mut self.psi_row);
+    }
+}
+
+/// The coarse index of fine padded index `i` (interior 1, 2 → 1; 3, 4 → 2; 0 → 0).
+fn block_of(i: usize) -> usize {
+    i.div_ceil(2)
+}
+
+/// ψ of `n` coarse columns (or rows): the mean of the two fine ones a block covers, the
+/// nearest fine one's beyond the fine padding (those cells are 0, only the weights' range
+/// matters there).
+fn coarse_psi(fine: &[f64], n: usize, out: &mut Vec<f64>) {
+    let at = |i: usize| fine[i.min(fine.len() - 1)];
+    out.clear();
+    out.push(fine[0]);
+    out.extend((1..n).map(|c| 0.5 * (at(2 * c - 1) + at(2 * c))));
+}
+
 /// The kernel's buffers; they grow to the largest window seen and are reused.
 #[derive(Debug, Default)]
 pub(super) struct Field<T> {
@@ -175,6 +254,59 @@ impl<T: Real> Field<T> {
         } else {
             simd::iterate::<T, false>(self, lay, b, iterations);
         }
+    }
+
+    /// Like [`Self::solve`], but v starts from `coarse`'s solution on `coarse_lay` (the 2×2
+    /// blocks of `lay`, [`Coarse::coarsen`]), each cell its block's u in this level's ψ,
+    /// and the front is not waited for: the iterations refine what the coarse level
+    /// diffused.
+    pub fn solve_from(
+        &mut self,
+        lay: &Layout,
+        (a, b, iterations): (f64, f64, u32),
+        coarse: &Field<T>,
+        coarse_lay: &Layout,
+    ) {
+        self.prepare(lay, a);
+        self.prolong(lay, coarse, coarse_lay);
+        self.row_min_dist.iter_mut().for_each(|d| *d = 0);
+        let b = T::of(b);
+        if b > T::ZERO {
+            simd::iterate::<T, true>(self, lay, b, iterations);
+        } else {
+            simd::iterate::<T, false>(self, lay, b, iterations);
+        }
+    }
+
+    /// v of every active cell from its block's: `v = v_c·e^(ψ − ψ_c)`, ψ_c with the coarse
+    /// rows' renormalisation, which this level's rows take over (so the factor is about 1).
+    fn prolong(&mut self, lay: &Layout, coarse: &Field<T>, coarse_lay: &Layout) {
+        let renorm = |yc: usize| coarse.psi_row[yc] - coarse_lay.psi_row[yc];
+        for y in 0..lay.ph {
+            self.psi_row[y] = lay.psi_row[y] + renorm(block_of(y).min(coarse_lay.ph - 1));
+        }
+        self.row_weights(lay.ph);
+        let col_factor: Vec<T> = (0..lay.pw)
+            .map(|x| {
+                let xc = block_of(x).min(coarse_lay.pw - 1);
+                T::of((lay.psi_col[x] - coarse_lay.psi_col[xc]).exp())
+            })
+            .collect();
+        for y in 1..lay.ph - 1 {
+            let yc = block_of(y);
+            let row_factor = T::of((lay.psi_row[y] - coarse_lay.psi_row[yc]).exp());
+            let fine = &mut self.v[y * lay.pw..(y + 1) * lay.pw];
+            let from = &coarse.v[yc * coarse_lay.pw..(yc + 1) * coarse_lay.pw];
+            for (x, v) in fine.iter_mut().enumerate().take(lay.pw - 1).skip(1) {
+                if lay.active[y * lay.pw + x] {
+                    *v = from[block_of(x)] * col_factor[x] * row_factor;
+                }
+            }
+        }
+        let goal_row = lay.goal / lay.pw;
+        self.goal_value = T::of(renorm(block_of(goal_row)).exp());
+        self.v[lay.goal] = self.goal_value;
+        self.next[lay.goal] = self.goal_value;
     }
 
     /// The iterations; `DECAY`: whether b is not 0 (the default is 0: a term less).
@@ -364,6 +496,29 @@ impl<T: Real> Field<T> {
     }
 }
 
+/// The field on `lay` after `iterations` iterations, solved first on the coarser levels of
+/// `coarse` (each the 2×2 blocks of the one before): the coarsest runs the iterations a
+/// walk needs to cover the same distances, a quarter per level (a coarse step is two fine
+/// ones, so four times the variance), with four times the decay per step; each finer
+/// level starts from the coarser one's field and refines it by `refine` iterations.
+pub(super) fn solve_multilevel<T: Real>(
+    field: &mut Field<T>,
+    lay: &Layout,
+    coarse: &mut [(Coarse, Field<T>)],
+    (a, b, iterations): (f64, f64, u32),
+    refine: u32,
+) {
+    let Some(((grid, coarse_field), coarser)) = coarse.split_first_mut() else {
+        field.solve(lay, a, b, iterations);
+        return;
+    };
+    grid.coarsen(lay);
+    let coarse_lay = grid.layout();
+    let coarse_steps = (a, 4.0 * b, iterations.div_ceil(4));
+    solve_multilevel(coarse_field, &coarse_lay, coarser, coarse_steps, refine);
+    field.solve_from(lay, (a, b, refine), coarse_field, &coarse_lay);
+}
+
 /// Runs the kernel compiled for the widest vector instructions this CPU has: the loops are
 /// plain Rust, inlined (`#[inline(always)]`) into a function built with AVX-512 or AVX2
 /// enabled, which the compiler vectorises 16 or 8 `f32` wide instead of the build's 4
@@ -405,5 +560,59 @@ mod simd {
     #[target_feature(enable = "avx2")]
     fn avx2<T: Real, const DECAY: bool>(f: &mut Field<T>, lay: &Layout, b: T, n: u32) {
         f.iterate::<DECAY>(lay, b, n);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A fine layout 5 × 3 (padded 16 × 5): a block is active when any of its cells is,
+    /// holds the goal when one of its cells does, and takes its cells' least distance halved.
+    #[test]
+    fn coarse_blocks_take_any_active_cell_and_the_least_distance() {
+        let pw = padded_width(5);
+        let ph = 5;
+        let mut active = vec![false; pw * ph];
+        let mut dist = vec![u32::MAX; pw * ph];
+        // Fine interior rows 1..=3, columns 1..=5; the goal at (1, 1).
+        for (x, y, d) in [(2, 1, 1), (3, 1, 2), (4, 2, 3), (5, 3, 6), (1, 3, 5)] {
+            active[y * pw + x] = true;
+            dist[y * pw + x] = d;
+        }
+        let goal = pw + 1;
+        dist[goal] = 0;
+        let psi_col: Vec<f64> = (0..pw).map(|x| x as f64).collect();
+        let psi_row: Vec<f64> = (0..ph).map(|y| 10.0 * y as f64).collect();
+        let fine = Layout {
+            pw,
+            ph,
+            active: &active,
+            dist: &dist,
+            goal,
+            psi_col: &psi_col,
+            psi_row: &psi_row,
+        };
+        let mut coarse = Coarse::default();
+        coarse.coarsen(&fine);
+        let lay = coarse.layout();
+        assert_eq!((lay.pw, lay.ph), (padded_width(7), 4));
+        let at = |x: usize, y: usize| y * lay.pw + x;
+        // Block (1, 1) holds the goal (fine (1, 1)) and fine (2, 1): the goal, not active.
+        assert_eq!(lay.goal, at(1, 1));
+        assert!(!lay.active[at(1, 1)]);
+        assert_eq!(lay.dist[at(1, 1)], 0);
+        // Block (2, 1): fine (3, 1) d 2 and (4, 2) d 3 → active, 1.
+        assert!(lay.active[at(2, 1)]);
+        assert_eq!(lay.dist[at(2, 1)], 1);
+        // Block (3, 2): fine (5, 3) d 6 → 3; block (1, 2): fine (1, 3) d 5 → 2.
+        assert!(lay.active[at(3, 2)] && lay.active[at(1, 2)]);
+        assert_eq!((lay.dist[at(3, 2)], lay.dist[at(1, 2)]), (3, 2));
+        // Nothing else.
+        assert_eq!(lay.active.iter().filter(|&&a| a).count(), 3);
+        // ψ: the mean of the two fine columns (rows) a block covers.
+        assert_eq!(lay.psi_col[2], 3.5);
+        assert_eq!(lay.psi_row[1], 15.0);
+        assert_eq!(lay.psi_row[2], 35.0);
     }
 }

@@ -20,7 +20,6 @@
 
 use crate::map::{OCCUPIED_THRESHOLD, OccupancyGrid, UNKNOWN};
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
 
 mod field;
 
@@ -82,6 +81,14 @@ pub struct PlannerConfig {
     /// In a pipeline config file this is derived (`[robot]`): setting it there is an error.
     #[serde(deserialize_with = "crate::pipeline::derived_field", skip_serializing)]
     pub keep_radius_m: Option<f64>,
+    /// Coarser grids (2×2 cells each, then 2×2 of those) the field is solved on first, at
+    /// most: the coarsest runs eq. 9–10 for as long as the walk needs to cover the same
+    /// distances (a sixteenth of the work a level), and each finer one refines what it
+    /// diffused for [`REFINE_ITERATIONS`]. Fewer are used where a block would not fit
+    /// twice across an inflated obstacle, where the coarsest would run fewer than
+    /// [`MIN_COARSE_ITERATIONS`], or where the decay per coarse step would exceed the
+    /// update's weight. 0: eq. 9–10 on the grid itself, all K iterations.
+    pub coarse_levels: u32,
 }
 
 impl Default for PlannerConfig {
@@ -96,6 +103,7 @@ impl Default for PlannerConfig {
             toward_unreachable_goal: false,
             tight_radius_m: None,
             keep_radius_m: None,
+            coarse_levels: 2,
         }
     }
 }
@@ -173,6 +181,18 @@ pub const NEIGHBOURS: [(i32, i32); 8] = [
 ];
 /// Variance per axis of one step of the 9-point average (offsets −1, 0, 1 alike).
 const STEP_VARIANCE: f64 = 2.0 / 3.0;
+/// The weight of each of the 9 cells in eq. 9's average: 1/(1 + M), M = 8 neighbours.
+const NINE_POINT_WEIGHT: f64 = 1.0 / 9.0;
+/// The most coarse levels [`PlannerConfig::coarse_levels`] may ask for: 16 × 16 blocks.
+const MAX_COARSE_LEVELS: u32 = 4;
+/// Iterations each finer level runs on what the coarser one diffused: enough for the
+/// field to take the fine obstacles' edges and the goal's cell (a few cells of diffusion,
+/// √(24·2/3) = 4 cells), which is what the ascent and its line-of-sight cuts need; the
+/// routes round obstacles were already chosen by the coarse field.
+pub const REFINE_ITERATIONS: u32 = 24;
+/// The coarsest level runs at least this many iterations, or it is not used: below it
+/// the refinements cost as much as what they save.
+pub const MIN_COARSE_ITERATIONS: u32 = 32;
 
 /// The planner; buffers grow to the largest grid seen and are reused.
 #[derive(Debug, Default)]
@@ -181,10 +201,13 @@ pub struct Planner {
     blocked: Vec<bool>,
     from_goal: Vec<u32>,
     from_start: Vec<u32>,
-    queue: VecDeque<u32>,
+    queue: Vec<u32>,
     /// The field in `f32`, and in `f64` where `f32`'s range did not hold.
     field32: field::Field<f32>,
     field64: field::Field<f64>,
+    /// The coarser levels' layouts and fields, finest first.
+    coarse32: Vec<(field::Coarse, field::Field<f32>)>,
+    coarse64: Vec<(field::Coarse, field::Field<f64>)>,
     /// Over the padded window: wavefront distance to the goal, and the cells the
     /// diffusion updates (reachable, not the goal).
     dist: Vec<u32>,
@@ -197,6 +220,17 @@ pub struct Planner {
     last_request: Option<LastRequest>,
     /// The obstacles inflated by `keep_radius_m` for the route commitment.
     keep_blocked: Vec<bool>,
+    /// Per cell, where it is in the path being cut of its loops (`u32::MAX`: not in it).
+    seen: Vec<u32>,
+    inflation: InflationScratch,
+}
+
+/// The buffers of [`inflate`]: the disc's half-width per row offset, and a row's
+/// distances to its nearest obstacle.
+#[derive(Debug, Default)]
+struct InflationScratch {
+    half_width: Vec<u32>,
+    nearest: Vec<u32>,
 }
 
 /// What [`Planner::committed_route`] needs of the last request.
@@ -214,6 +248,8 @@ struct LastField {
     goal: usize,
     precision: Precision,
     iterations: u32,
+    /// The coarse levels it was solved through.
+    levels: usize,
 }
 
 /// Which of the planner's fields holds the last solve.
@@ -269,6 +305,12 @@ impl Planner {
                 "0 to 0.1 per iteration",
             ),
             (
+                "coarse_levels",
+                f64::from(c.coarse_levels),
+                c.coarse_levels <= MAX_COARSE_LEVELS,
+                "0 to 4",
+            ),
+            (
                 "window_slack",
                 c.window_slack,
                 c.window_slack >= 1.0 && c.window_slack <= 10.0,
@@ -310,6 +352,12 @@ impl Planner {
     /// The inflated obstacle mask of the last request, row-major.
     pub fn blocked(&self) -> &[bool] {
         &self.blocked
+    }
+
+    /// How many coarse levels the last request's field was solved through
+    /// ([`PlannerConfig::coarse_levels`]); `None` when no field was solved.
+    pub fn last_coarse_levels(&self) -> Option<usize> {
+        self.last.map(|last| last.levels)
     }
 
     /// The diffusion window and its field, ln u per cell of the window row-major (−∞ where
@@ -497,14 +545,24 @@ impl Planner {
         if si != gi {
             let window = self.window(w, h, lee);
             let iterations = (self.config.iteration_factor * f64::from(lee)).ceil() as u32;
-            self.diffuse(window, w, (si, gi), (Precision::F32, lee, iterations));
+            let radius_cells = self.last_request.map_or(0.0, |r| r.radius_m) / grid.resolution_m;
+            let levels = self.coarse_levels(iterations, radius_cells);
+            self.diffuse(
+                window,
+                w,
+                (si, gi),
+                (Precision::F32, lee, iterations),
+                levels,
+            );
             let (path, lost) = self.ascend(window, w, si, gi);
             cells = path;
             // The ascent met a cell whose value f32 could not hold: solve again in f64.
             if lost {
-                self.diffuse(window, w, (si, gi), (Precision::F64, lee, iterations));
+                let solve = (Precision::F64, lee, iterations);
+                self.diffuse(window, w, (si, gi), solve, levels);
                 cells = self.ascend(window, w, si, gi).0;
             }
+            self.erase_loops(&mut cells, w);
             plan.iterations = iterations;
             plan.timing_ms.diffusion_ms = ms(t2, std::time::Instant::now());
         }
@@ -577,8 +635,10 @@ impl Planner {
         self.from_start.resize(w * h, UNREACHED);
         self.queue.clear();
         self.from_start[start] = 0;
-        self.queue.push_back(start as u32);
-        while let Some(i) = self.queue.pop_front() {
+        self.queue.push(start as u32);
+        let mut head = 0;
+        while let Some(&i) = self.queue.get(head) {
+            head += 1;
             let i = i as usize;
             if !self.blocked[i] {
                 return Some(i);
@@ -596,7 +656,7 @@ impl Planner {
                 let j = nr as usize * w + nc as usize;
                 if self.from_start[j] == UNREACHED && !hard(j) {
                     self.from_start[j] = d + 1;
-                    self.queue.push_back(j as u32);
+                    self.queue.push(j as u32);
                 }
             }
         }
@@ -639,7 +699,7 @@ impl Planner {
     ) {
         let unknown_is_free = self.config.unknown_is_free;
         obstacles_into(
-            &mut self.blocked,
+            (&mut self.blocked, &mut self.inflation),
             grid,
             (radius_m, unknown_is_free),
             start,
@@ -670,13 +730,50 @@ impl Planner {
         }
     }
 
-    /// Runs eq. 9–10 on the window (see [`field`]) in the given precision.
+    /// How many coarse levels the field of `iterations` iterations is solved on, with
+    /// obstacles inflated by `radius_cells` (see [`PlannerConfig::coarse_levels`]).
+    fn coarse_levels(&self, iterations: u32, radius_cells: f64) -> usize {
+        // An inflated obstacle is at least 2r + 1 cells across; a block of 2^l cells must
+        // fit twice, or a wall one block thick would let the field through diagonally.
+        let thickness = 2.0 * radius_cells.floor() + 1.0;
+        let mut levels = 0;
+        while levels < self.config.coarse_levels {
+            let block = f64::from(1u32 << (levels + 1));
+            let steps = iterations >> (2 * (levels + 1));
+            let decay = self.config.decay * block * block;
+            if 2.0 * block > thickness
+                || steps < MIN_COARSE_ITERATIONS
+                || decay >= NINE_POINT_WEIGHT
+            {
+                break;
+            }
+            levels += 1;
+        }
+        levels as usize
+    }
+
+    /// How many fine iterations' worth of diffusion a solve through `levels` coarse levels
+    /// runs: K, or more where the coarsest level's front (a cell an iteration) would not
+    /// cross the window in K/4^l iterations (for l ≥ 2: 3L/4^l coarse iterations against
+    /// the window's L/2^l cells and more). A multiple of 4^l, so each level's share is whole.
+    fn diffusion_span(&self, lee: u32, iterations: u32, levels: usize) -> u32 {
+        if levels == 0 {
+            return iterations;
+        }
+        let block = 1u32 << levels;
+        let crossing = (self.window_limit(lee) as u32).div_ceil(block) + 2;
+        iterations.div_ceil(block * block).max(crossing) * block * block
+    }
+
+    /// Runs eq. 9–10 on the window (see [`field`]) in the given precision, through
+    /// `levels` coarser levels.
     fn diffuse(
         &mut self,
         win: Window,
         w: usize,
         (start, goal): (usize, usize),
         (precision, lee, iterations): (Precision, u32, u32),
+        levels: usize,
     ) {
         let limit = self.window_limit(lee);
         let (ww, wh) = (win.width(), win.height());
@@ -702,7 +799,8 @@ impl Planner {
         }
         let goal_local = (goal / w - win.r0 as usize + 1) * pw + (goal % w - win.c0 as usize + 1);
         self.active[goal_local] = false;
-        self.rescaling(win, w, (start, goal), iterations);
+        let span = self.diffusion_span(lee, iterations, levels);
+        self.rescaling(win, w, (start, goal), span);
         let layout = field::Layout {
             pw,
             ph,
@@ -712,16 +810,25 @@ impl Planner {
             psi_col: &self.psi_col,
             psi_row: &self.psi_row,
         };
-        let (a, b) = (1.0 / 9.0, self.config.decay);
+        let steps = (NINE_POINT_WEIGHT, self.config.decay, span);
         match precision {
-            Precision::F32 => self.field32.solve(&layout, a, b, iterations),
-            Precision::F64 => self.field64.solve(&layout, a, b, iterations),
+            Precision::F32 => {
+                self.coarse32.resize_with(levels, Default::default);
+                let (field, coarse) = (&mut self.field32, &mut self.coarse32[..]);
+                field::solve_multilevel(field, &layout, coarse, steps, REFINE_ITERATIONS);
+            }
+            Precision::F64 => {
+                self.coarse64.resize_with(levels, Default::default);
+                let (field, coarse) = (&mut self.field64, &mut self.coarse64[..]);
+                field::solve_multilevel(field, &layout, coarse, steps, REFINE_ITERATIONS);
+            }
         }
         self.last = Some(LastField {
             window: win,
             goal: goal_local,
             precision,
             iterations,
+            levels,
         });
     }
 
@@ -769,43 +876,101 @@ impl Planner {
         let mut path = vec![((start % w) as u32, (start / w) as u32)];
         let mut cur = start;
         let h = self.blocked.len() / w;
-        // A path visits each cell at most once.
+        // Where no neighbour is higher (a local maximum, or a flat stretch where u = 0) the
+        // path descends Lee's wavefront until it comes to a cell above the highest such
+        // value met; so each climb starts above every earlier one and the path does not go
+        // round in a circle, and the wavefront always leads on to the goal.
+        let mut ceiling = f64::NEG_INFINITY;
+        let mut climbing = true;
         for _ in 0..self.blocked.len() {
             if cur == goal {
                 break;
             }
-            let (c, r) = ((cur % w) as i64, (cur / w) as i64);
+            let here = ln_u(cur);
+            let floor = if climbing { here } else { ceiling };
             let mut best: Option<(f64, usize)> = None;
-            let mut lee_next: Option<usize> = None;
-            for &(dc, dr) in &NEIGHBOURS {
-                let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
-                if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
-                    continue;
-                }
-                let j = nr as usize * w + nc as usize;
-                if self.blocked[j]
-                    || self.from_goal[j] == UNREACHED
-                    || !step_clear(&self.blocked, w, c, r, i64::from(dc), i64::from(dr))
-                {
-                    continue;
-                }
+            for j in self.steps_from(cur, w, h) {
                 let v = ln_u(j);
-                if v > ln_u(cur) && best.is_none_or(|(bv, _)| v > bv) {
+                if v > floor && best.is_none_or(|(bv, _)| v > bv) {
                     best = Some((v, j));
                 }
-                if self.from_goal[j] < self.from_goal[cur]
-                    && lee_next.is_none_or(|l| self.from_goal[j] < self.from_goal[l])
-                {
-                    lee_next = Some(j);
-                }
             }
-            let Some(next) = best.map(|(_, j)| j).or(lee_next) else {
+            if best.is_none() && climbing {
+                ceiling = ceiling.max(here);
+                climbing = false;
+            }
+            let next = match best {
+                Some((_, j)) => {
+                    climbing = true;
+                    Some(j)
+                }
+                None => self.lee_step(cur, w, h),
+            };
+            let Some(next) = next else {
+                break;
+            };
+            cur = next;
+            path.push(((cur % w) as u32, (cur / w) as u32));
+        }
+        // Not reached within a step per cell (it cannot be, see above): down the wavefront.
+        while cur != goal {
+            let Some(next) = self.lee_step(cur, w, h) else {
                 break;
             };
             cur = next;
             path.push(((cur % w) as u32, (cur / w) as u32));
         }
         (path, lost.get())
+    }
+
+    /// The cells a path may step to from `cur`: not blocked, reached by the goal's
+    /// wavefront, and no corner cut.
+    fn steps_from(&self, cur: usize, w: usize, h: usize) -> impl Iterator<Item = usize> + '_ {
+        let (c, r) = ((cur % w) as i64, (cur / w) as i64);
+        NEIGHBOURS.iter().filter_map(move |&(dc, dr)| {
+            let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+            if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                return None;
+            }
+            let j = nr as usize * w + nc as usize;
+            let open = !self.blocked[j]
+                && self.from_goal[j] != UNREACHED
+                && step_clear(&self.blocked, w, c, r, i64::from(dc), i64::from(dr));
+            open.then_some(j)
+        })
+    }
+
+    /// The step down Lee's wavefront from `cur` (the first of the nearest to the goal).
+    fn lee_step(&self, cur: usize, w: usize, h: usize) -> Option<usize> {
+        self.steps_from(cur, w, h)
+            .filter(|&j| self.from_goal[j] < self.from_goal[cur])
+            .min_by_key(|&j| self.from_goal[j])
+    }
+
+    /// `path` with every loop cut out: where a cell comes again, the cells between are
+    /// dropped (a descent down the wavefront may cross the cells of an earlier one).
+    fn erase_loops(&mut self, path: &mut Vec<(u32, u32)>, w: usize) {
+        self.seen.clear();
+        self.seen.resize(self.blocked.len(), u32::MAX);
+        let mut kept = 0;
+        for i in 0..path.len() {
+            let cell = path[i];
+            let k = cell.1 as usize * w + cell.0 as usize;
+            match self.seen[k] {
+                u32::MAX => {
+                    self.seen[k] = kept as u32;
+                    path[kept] = cell;
+                    kept += 1;
+                }
+                at => {
+                    for &(c, r) in &path[at as usize + 1..kept] {
+                        self.seen[r as usize * w + c as usize] = u32::MAX;
+                    }
+                    kept = at as usize + 1;
+                }
+            }
+        }
+        path.truncate(kept);
     }
 
     /// Keeps the cells of `path` needed for straight, collision-free segments between them.
@@ -981,7 +1146,7 @@ impl Planner {
             (Some(keep), Some(req)) if req.radius_m == self.config.robot_radius_m => {
                 let unknown_is_free = self.config.unknown_is_free;
                 obstacles_into(
-                    &mut self.keep_blocked,
+                    (&mut self.keep_blocked, &mut self.inflation),
                     grid,
                     (keep, unknown_is_free),
                     req.start,
@@ -1086,29 +1251,51 @@ fn wavefront(
     h: usize,
     from: usize,
     dist: &mut Vec<u32>,
-    queue: &mut VecDeque<u32>,
+    queue: &mut Vec<u32>,
 ) {
     dist.clear();
     dist.resize(w * h, UNREACHED);
+    // Breadth first: each cell is queued once, so the queue is a list read from the front,
+    // written without branches (a cell's slot is taken only when it is new; one slot more
+    // than cells for the write after the last).
     queue.clear();
+    queue.resize(w * h + 1, 0);
     dist[from] = 0;
-    queue.push_back(from as u32);
-    while let Some(i) = queue.pop_front() {
-        let i = i as usize;
-        let (c, r) = ((i % w) as i64, (i / w) as i64);
+    queue[0] = from as u32;
+    let (mut head, mut len) = (0, 1);
+    let offsets = NEIGHBOURS.map(|(dc, dr)| (dc as isize, dr as isize * w as isize));
+    while head < len {
+        let i = queue[head] as usize;
+        head += 1;
+        let (c, r) = (i % w, i / w);
         let next = dist[i] + 1;
+        if c > 0 && r > 0 && c + 1 < w && r + 1 < h {
+            for &(dc, dr) in &offsets {
+                let j = (i as isize + dr + dc) as usize;
+                // A diagonal step does not cut the corner of a blocked cell.
+                let corner = dc != 0
+                    && dr != 0
+                    && (blocked[(i as isize + dc) as usize] | blocked[(i as isize + dr) as usize]);
+                let new = (dist[j] == UNREACHED) & !blocked[j] & !corner;
+                queue[len] = j as u32;
+                len += usize::from(new);
+                dist[j] = if new { next } else { dist[j] };
+            }
+            continue;
+        }
         for &(dc, dr) in &NEIGHBOURS {
-            let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+            let (nc, nr) = (c as i64 + i64::from(dc), r as i64 + i64::from(dr));
             if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
                 continue;
             }
             let j = nr as usize * w + nc as usize;
-            if !blocked[j]
-                && dist[j] == UNREACHED
-                && step_clear(blocked, w, c, r, i64::from(dc), i64::from(dr))
+            if dist[j] == UNREACHED
+                && !blocked[j]
+                && step_clear(blocked, w, c as i64, r as i64, i64::from(dc), i64::from(dr))
             {
                 dist[j] = next;
-                queue.push_back(j as u32);
+                queue[len] = j as u32;
+                len += 1;
             }
         }
     }
@@ -1117,13 +1304,13 @@ fn wavefront(
 /// Into `blocked`: the cells within `radius_m` of an obstacle (and unknown cells, unless
 /// `unknown_is_free`), and with a horizon the cells beyond `horizon_m` from `start`.
 fn obstacles_into(
-    blocked: &mut Vec<bool>,
+    (blocked, scratch): (&mut Vec<bool>, &mut InflationScratch),
     grid: &OccupancyGrid,
     (radius_m, unknown_is_free): (f64, bool),
     start: [f64; 2],
     horizon_m: Option<f64>,
 ) {
-    inflate(blocked, grid, radius_m, unknown_is_free);
+    inflate((blocked, scratch), grid, radius_m, unknown_is_free);
     if let Some(r) = horizon_m {
         block_beyond(blocked, grid, start, r);
     }
@@ -1131,40 +1318,78 @@ fn obstacles_into(
 
 /// Marks cells within `radius_m` of an obstacle (and unknown cells, unless
 /// `unknown_is_free`) as blocked.
-fn inflate(blocked: &mut Vec<bool>, grid: &OccupancyGrid, radius_m: f64, unknown_is_free: bool) {
-    let (w, h) = (grid.width as i64, grid.height as i64);
+/// Marks every cell whose centre is within `radius_m` of an obstacle cell's centre: the
+/// disc is a half-width per row offset (the largest `dc` with dc² + dr² ≤ r², in cells),
+/// and a cell is within half-width k of an obstacle of a row when the row's nearest
+/// obstacle is at most k columns away; so each row's column distances are found once
+/// (two passes) and compared for each row offset, O(cells · diameter).
+fn inflate(
+    (blocked, scratch): (&mut Vec<bool>, &mut InflationScratch),
+    grid: &OccupancyGrid,
+    radius_m: f64,
+    unknown_is_free: bool,
+) {
+    let (w, h) = (grid.width as usize, grid.height as usize);
     blocked.clear();
-    blocked.resize((w * h) as usize, false);
+    blocked.resize(w * h, false);
     let rad = radius_m / grid.resolution_m;
-    let reach = rad.floor() as i64;
-    // Disk offsets: a cell is blocked when its centre is within the radius of an
-    // obstacle cell's centre.
     let r2 = rad * rad;
-    for r in 0..h {
-        for c in 0..w {
-            let v = grid.data[(r * w + c) as usize];
-            let obstacle = v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free);
-            if !obstacle {
-                continue;
-            }
-            for dr in -reach..=reach {
-                let rr = r + dr;
-                if rr < 0 || rr >= h {
-                    continue;
-                }
-                for dc in -reach..=reach {
-                    let cc = c + dc;
-                    if cc < 0 || cc >= w || ((dc * dc + dr * dr) as f64) > r2 {
-                        continue;
-                    }
-                    blocked[(rr * w + cc) as usize] = true;
-                }
+    let reach = rad.floor() as usize;
+    let InflationScratch {
+        half_width,
+        nearest,
+    } = scratch;
+    half_width.clear();
+    half_width.extend((0..=reach).map(|dr| {
+        let fits = |dc: usize| ((dc * dc + dr * dr) as f64) <= r2;
+        (0..=reach).take_while(|&dc| fits(dc)).count() as u32 - 1
+    }));
+    nearest.clear();
+    nearest.resize(w, u32::MAX);
+    for source in 0..h {
+        let row = &grid.data[source * w..(source + 1) * w];
+        if !row_distances(row, unknown_is_free, nearest) {
+            continue;
+        }
+        let rows = source.saturating_sub(reach)..(source + reach + 1).min(h);
+        for target in rows {
+            let k = half_width[source.abs_diff(target)];
+            for (b, &d) in blocked[target * w..(target + 1) * w]
+                .iter_mut()
+                .zip(nearest.iter())
+            {
+                *b |= d <= k;
             }
         }
     }
 }
 
-/// Blocks the cells whose centres lie more than `radius_m` from `start`.
+/// Per column, the distance in columns to the row's nearest obstacle cell (`u32::MAX`
+/// when the row has none); false when it has none.
+fn row_distances(row: &[i8], unknown_is_free: bool, nearest: &mut [u32]) -> bool {
+    let obstacle = |v: i8| v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free);
+    let mut last = None;
+    for (c, (&v, d)) in row.iter().zip(nearest.iter_mut()).enumerate() {
+        if obstacle(v) {
+            last = Some(c);
+        }
+        *d = last.map_or(u32::MAX, |l| (c - l) as u32);
+    }
+    if last.is_none() {
+        return false;
+    }
+    let mut next = None;
+    for (c, (&v, d)) in row.iter().zip(nearest.iter_mut()).enumerate().rev() {
+        if obstacle(v) {
+            next = Some(c);
+        }
+        if let Some(n) = next {
+            *d = (*d).min((n - c) as u32);
+        }
+    }
+    true
+}
+
 fn block_beyond(blocked: &mut [bool], grid: &OccupancyGrid, start: [f64; 2], radius_m: f64) {
     let w = grid.width as usize;
     let r2 = radius_m * radius_m;
@@ -1252,6 +1477,7 @@ mod tests {
         for decay in [0.0, 0.002] {
             let mut p = Planner::new(PlannerConfig {
                 decay,
+                coarse_levels: 0,
                 ..Default::default()
             })?;
             let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
@@ -1265,7 +1491,7 @@ mod tests {
                     let w = g.width as usize;
                     let win = p.last.ok_or("no field")?.window;
                     let (si, gi) = (3 * w + 3, 36 * w + 44);
-                    p.diffuse(win, w, (si, gi), (Precision::F64, lee, plan.iterations));
+                    p.diffuse(win, w, (si, gi), (Precision::F64, lee, plan.iterations), 0);
                 }
                 assert_eq!(p.last.ok_or("no field")?.precision, precision);
                 let (_, got) = p.last_field().ok_or("no field")?;
@@ -1407,6 +1633,196 @@ mod tests {
         let mut p = Planner::new(config)?;
         let plan = p.plan(&g, start, goal)?;
         assert!(p.committed_route(&g, start, &previous, &plan).is_none());
+        Ok(())
+    }
+
+    /// A small xorshift for the tests' random masks and maps.
+    fn xorshift(state: &mut u64) -> u64 {
+        *state ^= *state << 13;
+        *state ^= *state >> 7;
+        *state ^= *state << 17;
+        *state
+    }
+
+    /// The row-distance inflation blocks exactly the cells within the radius of an obstacle
+    /// cell (unknown ones too where they are not free), for radii below, at and between
+    /// whole cells.
+    #[test]
+    fn inflation_is_the_disc_round_every_obstacle_cell() -> TestResult {
+        let mut state = 0x9e37_79b9_7f4a_7c15;
+        let (w, h) = (37u32, 23u32);
+        let mut g = OccupancyGrid::filled(0.05, [0.0, 0.0], w, h, FREE)?;
+        for _ in 0..25 {
+            let (c, r) = (xorshift(&mut state) % 37, xorshift(&mut state) % 23);
+            let value = if xorshift(&mut state).is_multiple_of(3) {
+                UNKNOWN
+            } else {
+                OCCUPIED
+            };
+            g.set(c as u32, r as u32, value);
+        }
+        let mut scratch = InflationScratch::default();
+        let mut blocked = Vec::new();
+        for radius in [0.0, 0.03, 0.05, 0.12, 0.205, 0.5] {
+            for unknown_is_free in [true, false] {
+                inflate((&mut blocked, &mut scratch), &g, radius, unknown_is_free);
+                let rad = radius / 0.05;
+                for (i, &got) in blocked.iter().enumerate() {
+                    let (c, r) = ((i % w as usize) as i64, (i / w as usize) as i64);
+                    let want = g.data.iter().enumerate().any(|(j, &v)| {
+                        let hard = v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free);
+                        let (cc, rr) = ((j % w as usize) as i64, (j / w as usize) as i64);
+                        hard && (((cc - c).pow(2) + (rr - r).pow(2)) as f64) <= rad * rad
+                    });
+                    assert_eq!(
+                        got, want,
+                        "radius {radius}, unknown free {unknown_is_free}, cell {i}"
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The branch-free wavefront gives a plain breadth-first search's distances, with no
+    /// corner of a blocked cell cut, on masks with blocked cells at the borders too.
+    #[test]
+    fn the_wavefront_is_a_breadth_first_search() {
+        let mut state = 0x2545_f491_4f6c_dd1d;
+        let (w, h) = (29usize, 17usize);
+        let mut dist = Vec::new();
+        let mut queue = Vec::new();
+        for round in 0..20 {
+            let blocked: Vec<bool> = (0..w * h)
+                .map(|_| xorshift(&mut state).is_multiple_of(4))
+                .collect();
+            let from = (xorshift(&mut state) as usize) % (w * h);
+            wavefront(&blocked, w, h, from, &mut dist, &mut queue);
+            let mut want = vec![UNREACHED; w * h];
+            let mut fifo = std::collections::VecDeque::from([from]);
+            want[from] = 0;
+            while let Some(i) = fifo.pop_front() {
+                let (c, r) = ((i % w) as i64, (i / w) as i64);
+                for (dc, dr) in NEIGHBOURS {
+                    let (nc, nr) = (c + i64::from(dc), r + i64::from(dr));
+                    if nc < 0 || nr < 0 || nc >= w as i64 || nr >= h as i64 {
+                        continue;
+                    }
+                    let j = nr as usize * w + nc as usize;
+                    let corner = dc != 0
+                        && dr != 0
+                        && (blocked[r as usize * w + nc as usize]
+                            || blocked[nr as usize * w + c as usize]);
+                    if want[j] == UNREACHED && !blocked[j] && !corner {
+                        want[j] = want[i] + 1;
+                        fifo.push_back(j);
+                    }
+                }
+            }
+            assert_eq!(dist, want, "round {round}");
+        }
+    }
+
+    /// Where the field has a false peak (a local maximum the path climbs to), the path
+    /// goes on down the wavefront to the goal, through free cells without a loop, where it
+    /// used to turn between the peak and the next cell down until it gave up short of the goal.
+    #[test]
+    fn the_ascent_goes_on_past_a_false_peak() -> TestResult {
+        let g = room()?;
+        let mut p = Planner::new(PlannerConfig::default())?;
+        let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
+        assert_eq!(plan.status, PlanStatus::Found);
+        let w = g.width as usize;
+        let (si, gi) = (3 * w + 3, 36 * w + 44);
+        let last = p.last.ok_or("no field")?;
+        let (cells, _) = p.ascend(last.window, w, si, gi);
+        // Raise the field at the path's sixth cell far above the goal's.
+        let (c, r) = cells[5];
+        let pw = field::padded_width(last.window.width());
+        let k = (r - last.window.r0 + 1) as usize * pw + (c - last.window.c0 + 1) as usize;
+        match last.precision {
+            Precision::F32 => p.field32.v[k] = 1e30,
+            Precision::F64 => p.field64.v[k] = 1e30,
+        }
+        let (mut path, _) = p.ascend(last.window, w, si, gi);
+        assert!(path.contains(&(c, r)), "the path climbs to the peak");
+        assert_eq!(path.last(), Some(&(44, 36)), "the path ends at the goal");
+        assert!(path.len() < 200, "{} cells", path.len());
+        let before = path.len();
+        p.erase_loops(&mut path, w);
+        assert_eq!(path.len(), before, "no cell twice");
+        for step in path.windows(2) {
+            let ((c0, r0), (c1, r1)) = (step[0], step[1]);
+            let (dc, dr) = (i64::from(c1) - i64::from(c0), i64::from(r1) - i64::from(r0));
+            assert!(dc.abs() <= 1 && dr.abs() <= 1 && (dc, dr) != (0, 0));
+            assert!(!p.blocked[r1 as usize * w + c1 as usize]);
+            assert!(step_clear(
+                &p.blocked,
+                w,
+                i64::from(c0),
+                i64::from(r0),
+                dc,
+                dr
+            ));
+        }
+        Ok(())
+    }
+
+    /// Loops are cut at the first cell that comes again.
+    #[test]
+    fn loops_are_cut_out_of_a_path() -> TestResult {
+        let g = room()?;
+        let mut p = Planner::new(PlannerConfig::default())?;
+        p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
+        let mut path = vec![
+            (1, 1),
+            (2, 1),
+            (3, 2),
+            (2, 2),
+            (2, 1),
+            (3, 1),
+            (4, 2),
+            (3, 1),
+            (4, 1),
+        ];
+        p.erase_loops(&mut path, g.width as usize);
+        assert_eq!(path, vec![(1, 1), (2, 1), (3, 1), (4, 1)]);
+        Ok(())
+    }
+
+    /// Coarse levels are used only where a block fits twice across an inflated obstacle,
+    /// the coarsest level runs at least [`MIN_COARSE_ITERATIONS`], the decay per coarse step
+    /// stays below the update's weight, and no more than the config allows.
+    #[test]
+    fn coarse_levels_follow_the_obstacles_the_iterations_and_the_decay() -> TestResult {
+        let levels = |config: PlannerConfig, iterations: u32, radius_cells: f64| {
+            Planner::new(config).map(|p| p.coarse_levels(iterations, radius_cells))
+        };
+        let plain = PlannerConfig::default();
+        // 0.205 m at 5 cm: obstacles at least 9 cells across, blocks of 2 and 4 fit twice.
+        assert_eq!(levels(plain.clone(), 1500, 4.1)?, 2);
+        // 2.5 cells: at least 5 across, a block of 2 only.
+        assert_eq!(levels(plain.clone(), 1500, 2.5)?, 1);
+        assert_eq!(levels(plain.clone(), 1500, 1.0)?, 0);
+        // 16 · 32 iterations are needed for two levels, 4 · 32 for one.
+        assert_eq!(levels(plain.clone(), 511, 4.1)?, 1);
+        assert_eq!(levels(plain.clone(), 127, 4.1)?, 0);
+        let decaying = PlannerConfig {
+            decay: 0.01,
+            ..plain.clone()
+        };
+        // 0.04 per step of 2 cells is below 1/9, 0.16 per step of 4 is not.
+        assert_eq!(levels(decaying, 1500, 4.1)?, 1);
+        let one = PlannerConfig {
+            coarse_levels: 1,
+            ..plain.clone()
+        };
+        assert_eq!(levels(one, 1500, 4.1)?, 1);
+        let exact = PlannerConfig {
+            coarse_levels: 0,
+            ..plain
+        };
+        assert_eq!(levels(exact, 1500, 4.1)?, 0);
         Ok(())
     }
 }
