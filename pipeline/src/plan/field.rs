@@ -22,6 +22,16 @@
 //! cells stay 0), and only once the front can have reached it: a cell D wavefront steps
 //! from the goal is 0 for the first D iterations.
 //!
+//! **Coarse to fine** ([`solve_multilevel`]). A level of 2×2 blocks ([`Coarse::coarsen`]:
+//! a block is open where any of its cells is, so no gap closes) covers the same diffusion
+//! time in a quarter of the steps (a coarse step moves a walk twice as far: four times
+//! the variance) on a quarter of the cells. The coarsest level runs the whole time; each
+//! finer level starts from the coarser field (a block's u in every cell of it, in the
+//! finer level's ψ, [`Field::solve_from`]) and refines it for a few iterations, which is
+//! as far as the fine edges of obstacles change it. A gap narrower than a block conducts
+//! more on the coarse level than it does: the refinement drains most of what passed too
+//! easily, and a false peak it leaves behind is walked past by the ascent.
+//!
 //! What is left of u's range after the rescaling (detours, narrow passages) mostly fits
 //! `f32`; values below [`Real::FLUSH`] are set to 0. Where the path's ascent meets such a
 //! cell that the front has reached, [`super::Planner`] solves the field again in `f64`.

@@ -9,9 +9,15 @@
 //!    (the paper's Fig. 8).
 //! 3. Eq. 9–10 on the window: `u' = (Σ_neighbours u + u)/(1 + M) − τ·g·u`, the goal held at
 //!    1, blocked cells and cells outside the window at 0, K = `iteration_factor`·L
-//!    iterations (the paper's 3×).
-//! 4. Steepest ascent of u from the start, then line-of-sight shortcuts against the inflated
-//!    obstacles give the waypoints.
+//!    iterations (the paper's 3×). By default it is solved coarse to fine
+//!    (`coarse_levels`, see [`field::solve_multilevel`]): on 2×2 and 4×4 blocks first, for
+//!    the same diffusion time in a sixteenth of the steps a level, then refined on each
+//!    finer grid for [`REFINE_ITERATIONS`]; the coarse field chooses the routes round the
+//!    obstacles, the fine one takes their exact edges. About 10× less work than K steps
+//!    on the grid at 200 × 200, with paths as long and clearance as large (docs/BENCHMARKS.md).
+//! 4. Steepest ascent of u from the start (down Lee's wavefront where no neighbour is
+//!    higher, until above the highest such value met), then line-of-sight shortcuts against
+//!    the inflated obstacles give the waypoints.
 //!
 //! The window holds exactly the cells on paths at most `window_slack`·L long (not their
 //! bounding box). The field is solved rescaled so that its range fits `f32`, as a separable
