@@ -2,7 +2,7 @@
 //! 8-connected, no corner cutting) on random maps.
 
 use stereonav_pipeline::map::{FREE, OCCUPIED, OccupancyGrid};
-use stereonav_pipeline::plan::{PlanStatus, Planner, PlannerConfig};
+use stereonav_pipeline::plan::{Plan, PlanStatus, Planner, PlannerConfig};
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
@@ -162,6 +162,41 @@ fn nearest_occupied_centre(g: &OccupancyGrid, pts: &[[f64; 2]]) -> f64 {
     nearest
 }
 
+/// The plan from cell `s` to `t` against Dijkstra on `blocked`: "no path" exactly when there
+/// is none (counted in `none`), else found, collision-free and at most 1.15× the shortest;
+/// its length over the shortest's when there is a path.
+fn checked_against_dijkstra(
+    plan: &Plan,
+    blocked: &[bool],
+    (w, h): (usize, usize),
+    (s, t): (usize, usize),
+    none: &mut u32,
+) -> Option<f64> {
+    let Some(best) = dijkstra(blocked, w, h, s, t) else {
+        assert_eq!(plan.status, PlanStatus::NoPath);
+        *none += 1;
+        return None;
+    };
+    assert_eq!(plan.status, PlanStatus::Found);
+    assert!(
+        collision_free(blocked, w, &plan.waypoints_m),
+        "{:?}",
+        plan.waypoints_m
+    );
+    let ratio = if best > 0.0 {
+        plan.length_m / (best * RES)
+    } else {
+        1.0
+    };
+    assert!(
+        ratio <= 1.15,
+        "path {} m vs shortest {} m",
+        plan.length_m,
+        best * RES
+    );
+    Some(ratio)
+}
+
 #[test]
 fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> TestResult {
     let mut rng = Rng(0x1234_5678_9abc_def1);
@@ -188,42 +223,22 @@ fn random_maps_near_optimal_collision_free_and_no_path_exactly_when_none() -> Te
             &blocked[..],
             "inflation differs from the test's"
         );
-        match dijkstra(&blocked, w as usize, h as usize, s, t) {
-            None => {
-                assert_eq!(plan.status, PlanStatus::NoPath);
-                none += 1;
-            }
-            Some(best) => {
-                assert_eq!(plan.status, PlanStatus::Found);
-                assert!(
-                    collision_free(&blocked, w as usize, &plan.waypoints_m),
-                    "{:?}",
-                    plan.waypoints_m
-                );
-                // Not only the cells: every point of the path keeps the radius (issue 13).
-                let nearest = nearest_occupied_centre(&grid, &plan.waypoints_m);
-                closest = closest.min(nearest);
-                assert!(
-                    nearest > config.robot_radius_m,
-                    "a path point {nearest} m from an obstacle centre, radius {} m: {:?}",
-                    config.robot_radius_m,
-                    plan.waypoints_m
-                );
-                let ratio = if best > 0.0 {
-                    plan.length_m / (best * RES)
-                } else {
-                    1.0
-                };
-                worst = worst.max(ratio);
-                assert!(
-                    ratio <= 1.15,
-                    "path {} m vs shortest {} m",
-                    plan.length_m,
-                    best * RES
-                );
-                found += 1;
-            }
-        }
+        let sizes = (w as usize, h as usize);
+        let Some(ratio) = checked_against_dijkstra(&plan, &blocked, sizes, (s, t), &mut none)
+        else {
+            continue;
+        };
+        worst = worst.max(ratio);
+        // Not only the cells: every point of the path keeps the radius (issue 13).
+        let nearest = nearest_occupied_centre(&grid, &plan.waypoints_m);
+        closest = closest.min(nearest);
+        assert!(
+            nearest > config.robot_radius_m,
+            "a path point {nearest} m from an obstacle centre, radius {} m: {:?}",
+            config.robot_radius_m,
+            plan.waypoints_m
+        );
+        found += 1;
     }
     println!(
         "found {found}, no path {none}, worst length ratio {worst:.3}, closest {closest:.3} m"
@@ -536,36 +551,24 @@ fn coarse_levels_plan_as_near_the_shortest_on_large_maps() -> TestResult {
         let (start, goal) = (grid.centre_of(sc, sr), grid.centre_of(gc, gr));
         let plan = planner.plan(&grid, start, goal)?;
         let (s, t) = ((sr * w + sc) as usize, (gr * w + gc) as usize);
-        match dijkstra(&blocked, w as usize, h as usize, s, t) {
-            None => {
-                assert_eq!(plan.status, PlanStatus::NoPath);
-                none += 1;
-            }
-            Some(best) => {
-                assert_eq!(plan.status, PlanStatus::Found);
-                assert_eq!(planner.last_coarse_levels(), Some(2));
-                assert!(collision_free(&blocked, w as usize, &plan.waypoints_m));
-                let ratio = plan.length_m / (best * RES);
-                worst = worst.max(ratio);
-                assert!(
-                    ratio <= 1.15,
-                    "path {} m vs shortest {} m",
-                    plan.length_m,
-                    best * RES
-                );
-                let reference = exact.plan(&grid, start, goal)?;
-                assert_eq!(exact.last_coarse_levels(), Some(0));
-                let difference = plan.length_m / reference.length_m - 1.0;
-                apart = apart.max(difference.abs());
-                assert!(
-                    difference.abs() <= 0.1,
-                    "{} m through coarse levels, {} m without",
-                    plan.length_m,
-                    reference.length_m
-                );
-                found += 1;
-            }
-        }
+        let sizes = (w as usize, h as usize);
+        let Some(ratio) = checked_against_dijkstra(&plan, &blocked, sizes, (s, t), &mut none)
+        else {
+            continue;
+        };
+        worst = worst.max(ratio);
+        assert_eq!(planner.last_coarse_levels(), Some(2));
+        let reference = exact.plan(&grid, start, goal)?;
+        assert_eq!(exact.last_coarse_levels(), Some(0));
+        let difference = plan.length_m / reference.length_m - 1.0;
+        apart = apart.max(difference.abs());
+        assert!(
+            difference.abs() <= 0.1,
+            "{} m through coarse levels, {} m without",
+            plan.length_m,
+            reference.length_m
+        );
+        found += 1;
     }
     println!("found {found}, no path {none}, worst length ratio {worst:.3}, apart {apart:.3}");
     assert!(

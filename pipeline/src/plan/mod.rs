@@ -1525,17 +1525,25 @@ mod tests {
         Ok(())
     }
 
-    /// A cell on the ascent whose f32 value was flushed to 0 is reported, so the field is
-    /// solved again in f64.
-    #[test]
-    fn the_ascent_reports_a_value_the_precision_lost() -> TestResult {
+    /// The room planned from cell (3, 3) to (44, 36): the planner, the grid's width, the
+    /// start's and the goal's cells, and the field's place.
+    type PlannedRoom = (Planner, usize, (usize, usize), LastField);
+
+    fn planned_room() -> Result<PlannedRoom, Box<dyn std::error::Error>> {
         let g = room()?;
         let mut p = Planner::new(PlannerConfig::default())?;
         let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
         assert_eq!(plan.status, PlanStatus::Found);
         let w = g.width as usize;
-        let (si, gi) = (3 * w + 3, 36 * w + 44);
         let last = p.last.ok_or("no field")?;
+        Ok((p, w, (3 * w + 3, 36 * w + 44), last))
+    }
+
+    /// A cell on the ascent whose f32 value was flushed to 0 is reported, so the field is
+    /// solved again in f64.
+    #[test]
+    fn the_ascent_reports_a_value_the_precision_lost() -> TestResult {
+        let (mut p, w, (si, gi), last) = planned_room()?;
         assert_eq!(last.precision, Precision::F32);
         let (cells, lost) = p.ascend(last.window, w, si, gi);
         assert!(!lost);
@@ -1734,13 +1742,7 @@ mod tests {
     /// used to turn between the peak and the next cell down until it gave up short of the goal.
     #[test]
     fn the_ascent_goes_on_past_a_false_peak() -> TestResult {
-        let g = room()?;
-        let mut p = Planner::new(PlannerConfig::default())?;
-        let plan = p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
-        assert_eq!(plan.status, PlanStatus::Found);
-        let w = g.width as usize;
-        let (si, gi) = (3 * w + 3, 36 * w + 44);
-        let last = p.last.ok_or("no field")?;
+        let (mut p, w, (si, gi), last) = planned_room()?;
         let (cells, _) = p.ascend(last.window, w, si, gi);
         // Raise the field at the path's sixth cell far above the goal's.
         let (c, r) = cells[5];
@@ -1777,9 +1779,7 @@ mod tests {
     /// Loops are cut at the first cell that comes again.
     #[test]
     fn loops_are_cut_out_of_a_path() -> TestResult {
-        let g = room()?;
-        let mut p = Planner::new(PlannerConfig::default())?;
-        p.plan(&g, g.centre_of(3, 3), g.centre_of(44, 36))?;
+        let (mut p, w, _, _) = planned_room()?;
         let mut path = vec![
             (1, 1),
             (2, 1),
@@ -1791,7 +1791,7 @@ mod tests {
             (3, 1),
             (4, 1),
         ];
-        p.erase_loops(&mut path, g.width as usize);
+        p.erase_loops(&mut path, w);
         assert_eq!(path, vec![(1, 1), (2, 1), (3, 1), (4, 1)]);
         Ok(())
     }
