@@ -540,6 +540,7 @@ pub async fn run(
         grpc_builder
             .http2_keepalive_interval(Some(KEEPALIVE))
             .http2_keepalive_timeout(Some(KEEPALIVE))
+            .max_frame_size(Some(HTTP2_MAX_FRAME_BYTES))
             .add_service(health_service.clone())
             .add_service(perception)
             .serve_with_incoming_shutdown(
@@ -662,6 +663,14 @@ pub async fn run(
     let _ = tokio::time::timeout(SHUTDOWN_GRACE, joined).await;
     Ok(())
 }
+
+/// The largest HTTP/2 frame the service lets a client send, bytes (the protocol's default
+/// is 16 KiB, its limit 16 MiB). At 16 KiB a 600 KB raw frame came as 38 DATA frames, each
+/// taken on its own by both ends' HTTP/2 tasks; with 1 MiB it comes in one or two. Measured (one
+/// robot at 2 Hz, raw 640×480, loopback, "outside the pipeline" p50): unary 2.4–2.6 →
+/// 1.6 ms, stream 2.0 → 1.4 ms (docs/BENCHMARKS.md). Larger receive windows alone did not
+/// help.
+const HTTP2_MAX_FRAME_BYTES: u32 = 1 << 20;
 
 /// The accepted gRPC connections with `TCP_NODELAY` (see [`set_no_delay`]). tonic's own
 /// `tcp_nodelay` applies only to listeners it binds itself, not to an incoming stream.
