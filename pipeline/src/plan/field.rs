@@ -235,6 +235,8 @@ pub(super) struct Field<T> {
     span: Vec<(usize, usize)>,
     h_span: Vec<(usize, usize)>,
     row_min_dist: Vec<u32>,
+    /// Per padded column, `e^(ψc − ψc of its block)` while a coarser field is taken over.
+    col_factor: Vec<T>,
 }
 
 /// The weight of neighbour j in k's scale: `e^(ψk − ψj)`.
@@ -296,12 +298,12 @@ impl<T: Real> Field<T> {
             self.psi_row[y] = lay.psi_row[y] + renorm(block_of(y).min(coarse_lay.ph - 1));
         }
         self.row_weights(lay.ph);
-        let col_factor: Vec<T> = (0..lay.pw)
-            .map(|x| {
-                let xc = block_of(x).min(coarse_lay.pw - 1);
-                T::of((lay.psi_col[x] - coarse_lay.psi_col[xc]).exp())
-            })
-            .collect();
+        self.col_factor.clear();
+        self.col_factor.extend((0..lay.pw).map(|x| {
+            let xc = block_of(x).min(coarse_lay.pw - 1);
+            T::of((lay.psi_col[x] - coarse_lay.psi_col[xc]).exp())
+        }));
+        let col_factor = &self.col_factor;
         for y in 1..lay.ph - 1 {
             let yc = block_of(y);
             let row_factor = T::of((lay.psi_row[y] - coarse_lay.psi_row[yc]).exp());
