@@ -165,24 +165,13 @@ impl ZenohService {
         let queries = queryable(&session, format!("{prefix}/*/calibration"), "calibration").await?;
         // What a replica answers as a robot's owner: calibration resets, console pictures.
         let (resets, views) = match &fleet {
-            Some(_) => (
-                Some(
-                    queryable(
-                        &session,
-                        crate::fleet::reset_key(&prefix, "*"),
-                        "calibration resets",
-                    )
-                    .await?,
-                ),
-                Some(
-                    queryable(
-                        &session,
-                        crate::fleet::view_key(&prefix, "*"),
-                        "console pictures",
-                    )
-                    .await?,
-                ),
-            ),
+            Some(_) => {
+                let reset_key = crate::fleet::reset_key(&prefix, "*");
+                let resets = queryable(&session, reset_key, "calibration resets").await?;
+                let view_key = crate::fleet::view_key(&prefix, "*");
+                let views = queryable(&session, view_key, "console pictures").await?;
+                (Some(resets), Some(views))
+            }
             None => (None, None),
         };
         let ingress = fleet

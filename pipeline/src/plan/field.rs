@@ -260,12 +260,7 @@ impl<T: Real> Field<T> {
     /// leaves v in `self.v`.
     pub fn solve(&mut self, lay: &Layout, a: f64, b: f64, iterations: u32) {
         self.prepare(lay, a);
-        let b = T::of(b);
-        if b > T::ZERO {
-            simd::iterate::<T, true>(self, lay, b, iterations);
-        } else {
-            simd::iterate::<T, false>(self, lay, b, iterations);
-        }
+        self.run(lay, b, iterations);
     }
 
     /// Like [`Self::solve`], but v starts from `coarse`'s solution on `coarse_lay` (the 2×2
@@ -282,6 +277,11 @@ impl<T: Real> Field<T> {
         self.prepare(lay, a);
         self.prolong(lay, coarse, coarse_lay);
         self.row_min_dist.iter_mut().for_each(|d| *d = 0);
+        self.run(lay, b, iterations);
+    }
+
+    /// The iterations from the prepared state, with or without the decay term.
+    fn run(&mut self, lay: &Layout, b: f64, iterations: u32) {
         let b = T::of(b);
         if b > T::ZERO {
             simd::iterate::<T, true>(self, lay, b, iterations);
