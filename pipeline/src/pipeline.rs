@@ -523,7 +523,7 @@ impl Pipeline {
         timing.segment_ms = ms(t1, Instant::now());
         texture_gap_warnings(self.floor.gaps(), &mut self.warnings);
         // Only a mount that this frame's floor did not confirm can be wrong this way.
-        if !calibration.accepted() || calibration.weak_in_use {
+        if !calibration.floor_in_use_seen() {
             let shares = crate::checks::floor_view_shares(
                 self.floor.classes(),
                 self.camera.width,

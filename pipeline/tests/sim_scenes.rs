@@ -453,6 +453,62 @@ fn a_near_box_at_the_left_edge_of_the_view_makes_nothing_behind_it() -> TestResu
     Ok(())
 }
 
+/// A robot by a stair's edge, turning to face the lower floor: the lower floor fills most of
+/// the view and is the lowest large plane, strong frame after frame from views over 25°
+/// apart — what an override of the reference asks for. The floor the robot stands on is
+/// still in view nearer, so the mount stays, and the lower floor is a drop, not a wrong
+/// mount (seen in the closed loop: the 0.45 m mount was replaced by the lower floor's
+/// 0.66 m and the floor under the robot became an obstacle around the goal).
+#[test]
+fn a_lower_floor_beyond_a_stair_edge_never_replaces_the_floor_the_robot_stands_on() -> TestResult {
+    use stereonav_pipeline::geometry::Pose2;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenes/stair-side.toml");
+    let mut s = Scene::from_toml(&std::fs::read_to_string(path)?, "stair-side.toml")?;
+    let mut p = Pipeline::new(&s.camera_model()?, &PipelineConfig::default())?;
+    let r = render(&s)?;
+    let first = p
+        .process_at(&r.left, &r.right, None, Some(Pose2::default()))?
+        .report();
+    assert_mount(&first, &s.mount);
+    let mut lower_floor_frames = 0;
+    // 0.6 m from the edge (y = 0.1), turning from 69° to 126°: the lower floor in view.
+    for k in 0..9 {
+        let theta = 1.2 + 0.125 * f64::from(k);
+        (s.robot.x, s.robot.y, s.robot.yaw_deg) = (3.44, -0.53, theta.to_degrees());
+        let pose = Pose2 {
+            x: 3.44,
+            y: -0.53,
+            theta,
+        };
+        let r = render(&s)?;
+        let report = p.process_at(&r.left, &r.right, None, Some(pose))?.report();
+        let c = &report.calibration;
+        let height = c.height_m.unwrap_or(f64::NAN);
+        assert!(
+            (height - s.mount.height_m).abs() < 0.03,
+            "heading {theta:.2}: mount in use {height:.3} m, {:?}",
+            c.reason
+        );
+        let kinds = warning_kinds(&report);
+        for kind in ["calibration_replaced", "implausible_geometry"] {
+            assert!(
+                !kinds.contains(&kind.to_owned()),
+                "heading {theta:.2}: {kind}: {:?}",
+                report.warnings
+            );
+        }
+        let measured = c.measured.map_or(0.0, |m| m.height_m);
+        if measured > s.mount.height_m + 0.1 {
+            let reason = c.reason.clone().unwrap_or_default();
+            assert!(reason.contains("below the floor in use"), "{reason}");
+            lower_floor_frames += 1;
+        }
+    }
+    // The case this test is about happened: most frames found the lower floor.
+    assert!(lower_floor_frames >= 5, "{lower_floor_frames} frames");
+    Ok(())
+}
+
 #[test]
 fn a_hole_is_a_negative_obstacle() -> TestResult {
     let mut s = scenes::empty_floor();

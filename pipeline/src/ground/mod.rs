@@ -23,7 +23,11 @@
 //! the anchor (for the nominal mount with a
 //! `nominal_mount_disagrees` warning naming both): the floor is the same plane from every
 //! view, a wall that fills the view is not. Without odometry one frame with overwhelming
-//! support replaces a nominal mount at once (a single pair can say so).
+//! support replaces a nominal mount at once (a single pair can say so). But a lower floor
+//! beyond a drop is the same plane from many views too: a strong plane lower than the
+//! reference, in a frame that still shows the reference floor nearer the robot (the
+//! reference refined on the frame keeps strong support there), is a drop — rejected as
+//! such, it breaks any run, and the mount in use counts as confirmed by the frame.
 //!
 //! **Learned mode** (paper 2.2.1, "direct learning"): a per-row floor-disparity profile is
 //! learned from the row histograms of frames, for floors that are not planar.
@@ -239,6 +243,10 @@ pub enum RejectReason {
         limit: f64,
         unit: &'static str,
     },
+    /// The estimate is a plane `below_m` metres below the floor in use, which this frame
+    /// still shows nearer the robot (`floor_share` of the image): a drop, not a changed
+    /// mount. The mount in use stands, confirmed by this frame.
+    LowerFloor { below_m: f64, floor_share: f64 },
 }
 
 impl std::fmt::Display for RejectReason {
@@ -266,6 +274,14 @@ impl std::fmt::Display for RejectReason {
             } => write!(
                 f,
                 "{what} is {change:.3} {unit} from the anchored mount (the nominal one, else the first accepted), limit {limit:.3} {unit}"
+            ),
+            RejectReason::LowerFloor {
+                below_m,
+                floor_share,
+            } => write!(
+                f,
+                "a plane {below_m:.3} m below the floor in use, which still fills {:.1} % of the image nearer the robot: a drop beyond the floor, the mount in use stands",
+                100.0 * floor_share
             ),
         }
     }
@@ -316,6 +332,13 @@ pub struct GroundEstimate {
 impl GroundEstimate {
     pub fn accepted(&self) -> bool {
         self.rejected.is_none()
+    }
+
+    /// Whether this frame's floor confirms the mount in use: its strong estimate accepted,
+    /// or the floor in use seen nearer than a lower plane beyond it.
+    pub fn floor_in_use_seen(&self) -> bool {
+        (self.accepted() && !self.weak_in_use)
+            || matches!(self.rejected, Some(RejectReason::LowerFloor { .. }))
     }
 }
 
@@ -375,6 +398,17 @@ impl Disagreement {
             || self.turned_rad >= config.override_turn_deg.to_radians()
             || self.travelled_m >= config.override_travel_m
     }
+}
+
+/// A strong estimate of this frame, as the sanity check judges it.
+#[derive(Debug, Clone, Copy)]
+struct Measured {
+    mount: Mount,
+    support: FloorSupport,
+    /// See [`search::FloorFound::median_row`].
+    median_row: f64,
+    /// The frame's odometry pose, if known.
+    pose: Option<Pose2>,
 }
 
 /// The floor as the pipeline sees it for one frame.
@@ -795,11 +829,11 @@ impl GroundCalibrator {
         let found = self
             .search
             .find(&self.config, &self.camera, disparity, &seeds)
-            .and_then(|f| Some((f.plane.to_mount(&self.camera)?, f.support)));
+            .and_then(|f| Some((f.plane.to_mount(&self.camera)?, f.support, f.median_row)));
         if self.config.model == FloorModelKind::Learned {
             self.learn_profile(disparity);
         }
-        let Some((measured, support)) = found else {
+        let Some((measured, support, median_row)) = found else {
             return Ok(GroundEstimate {
                 mount: self.reference(),
                 measured: None,
@@ -836,7 +870,13 @@ impl GroundCalibrator {
                 out.weak_in_use = true;
             }
         } else {
-            self.judge_strong(measured, &support, pixels, pose, &mut out);
+            let seen = Measured {
+                mount: measured,
+                support,
+                median_row,
+                pose,
+            };
+            self.judge_strong(&seen, pixels, disparity, &mut out);
         }
         out.confirmed =
             !out.weak_in_use && self.last_accepted.is_some() && out.mount == self.last_accepted;
@@ -848,12 +888,12 @@ impl GroundCalibrator {
     /// keep disagreeing with.
     fn judge_strong(
         &mut self,
-        measured: Mount,
-        support: &FloorSupport,
+        seen: &Measured,
         pixels: usize,
-        pose: Option<Pose2>,
+        disparity: &DisparityImage,
         out: &mut GroundEstimate,
     ) {
+        let (measured, support, pose) = (seen.mount, &seen.support, seen.pose);
         let Some(reference) = self.reference() else {
             self.accept(measured, out);
             return;
@@ -867,6 +907,12 @@ impl GroundCalibrator {
             self.accept(measured, out);
             return;
         };
+        if let Some(lower) = self.lower_floor_beyond(&reference, seen, pixels, disparity) {
+            // A view over a drop says nothing against the mount: it breaks a run.
+            self.disagreeing = None;
+            out.rejected = Some(lower);
+            return;
+        }
         let run = match self.disagreeing.as_mut() {
             // Agreeing within the anchor's tolerance: the floor from another view gives the
             // same mount within the noise; a wall's foot seen while turning does not (within
@@ -906,6 +952,44 @@ impl GroundCalibrator {
             }
             out.rejected = Some(reason);
         }
+    }
+
+    /// A strong plane found lower than the reference (by more than the anchor's height
+    /// tolerance) while this frame still shows the reference floor nearer the robot: the
+    /// reference refined on this frame's pixels stays within the anchor's tolerance of it,
+    /// with strong support (the share below it aside: the lower plane lies there) whose
+    /// middle row lies nearer than the lower plane's. The robot stands on the floor it sees
+    /// nearest, so the lower plane lies beyond a drop. Seen: a robot turning by a stair's
+    /// edge had its 0.45 m mount replaced by 0.66 m, the lower floor's (three frames over
+    /// the drop, views 25° apart), and took the floor it stood on for an obstacle.
+    fn lower_floor_beyond(
+        &mut self,
+        reference: &Mount,
+        measured: &Measured,
+        pixels: usize,
+        disparity: &DisparityImage,
+    ) -> Option<RejectReason> {
+        let below_m = measured.mount.height_m - reference.height_m;
+        if below_m <= self.config.anchor_max_height_m {
+            return None;
+        }
+        let seed = GroundFrame::new(&self.camera, reference).floor_plane();
+        let floor = self
+            .search
+            .refine_and_measure(&self.config, &self.camera, disparity, seed)?;
+        let floor_mount = floor.plane.to_mount(&self.camera)?;
+        let support = FloorSupport {
+            below_fraction: 0.0,
+            ..floor.support
+        };
+        let strong = self.config.verdict(&support, pixels).1.is_none();
+        let same = drift(&self.config, reference, &floor_mount).is_none();
+        (strong && same && floor.median_row > measured.median_row).then(|| {
+            RejectReason::LowerFloor {
+                below_m,
+                floor_share: floor.support.pixels as f64 / pixels.max(1) as f64,
+            }
+        })
     }
 
     fn accept(&mut self, measured: Mount, out: &mut GroundEstimate) {

@@ -115,6 +115,9 @@ pub(super) struct FloorSearch {
 pub(super) struct FloorFound {
     pub plane: FloorDisparityPlane,
     pub support: FloorSupport,
+    /// The image row halfway through the support (counting its pixels from the bottom):
+    /// rows grow downwards, so a larger row lies nearer the robot.
+    pub median_row: f64,
 }
 
 impl FloorSearch {
@@ -322,6 +325,31 @@ impl FloorSearch {
             .refine_dense(config, disparity, found)
             .filter(|p| plausible_plane_of(config, camera, p))
             .unwrap_or(found);
+        self.measure(camera, disparity, plane)
+    }
+
+    /// `plane` refined on this frame's pixels (by [`Self::find`]'s dense refinement) and
+    /// measured, for a plane known beforehand (the reference floor): `None` when too few
+    /// pixels lie near it to refine it. Call after [`Self::find`] on the same frame (its
+    /// samples give the share below).
+    pub fn refine_and_measure(
+        &mut self,
+        config: &GroundConfig,
+        camera: &CameraModel,
+        disparity: &DisparityImage,
+        plane: FloorDisparityPlane,
+    ) -> Option<FloorFound> {
+        let refined = self.refine_dense(config, disparity, plane)?;
+        self.measure(camera, disparity, refined)
+    }
+
+    /// The support figures of `plane` on this frame.
+    fn measure(
+        &mut self,
+        camera: &CameraModel,
+        disparity: &DisparityImage,
+        plane: FloorDisparityPlane,
+    ) -> Option<FloorFound> {
         let pixels = self.measure_support(disparity, &plane);
         let grid_score = self.score(&plane, None);
         let noise_px = self.floor_noise(camera, disparity, &plane)?;
@@ -336,7 +364,21 @@ impl FloorSearch {
                 noise_px,
                 below_fraction: grid_score.below as f64 / grid_score.in_view.max(1) as f64,
             },
+            median_row: self.support_median_row(),
         })
+    }
+
+    /// The row halfway through the last measured support, counted from the bottom.
+    fn support_median_row(&self) -> f64 {
+        let total: u32 = self.row_support.iter().sum();
+        let mut seen = 0;
+        for (v, &n) in self.row_support.iter().enumerate().rev() {
+            seen += n;
+            if 2 * seen >= total && total > 0 {
+                return v as f64;
+            }
+        }
+        0.0
     }
 
     /// Counts the (sampled) pixels within the final tolerance of `plane`, per row and column.
