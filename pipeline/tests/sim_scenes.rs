@@ -509,6 +509,67 @@ fn a_lower_floor_beyond_a_stair_edge_never_replaces_the_floor_the_robot_stands_o
     Ok(())
 }
 
+/// A robot at a stair's edge, facing it: its nearest floor ray reaches beyond the edge, so
+/// it sees the lower floor only, strong, from views over 25° apart as it turns. That plane,
+/// parallel to the accepted floor and 0.17 m below it, never replaces the floor (taken as
+/// the floor, the stair would be cleared from the memory and planned over); the frames say
+/// that their world is not to be believed.
+#[test]
+fn a_lower_floor_filling_the_view_at_a_stair_edge_never_replaces_the_accepted_floor() -> TestResult
+{
+    use stereonav_pipeline::geometry::Pose2;
+    let mut s = scenes::empty_floor();
+    s.drops = vec![DropSpec {
+        min: [0.35, -3.0],
+        max: [6.0, 3.0],
+        depth: 0.17,
+    }];
+    let mut p = Pipeline::new(&s.camera_model()?, &PipelineConfig::default())?;
+    let mut frame = |x: f64, yaw_deg: f64| -> Result<FrameReport, Box<dyn std::error::Error>> {
+        (s.robot.x, s.robot.y, s.robot.yaw_deg) = (x, 0.0, yaw_deg);
+        let r = render(&s)?;
+        let pose = Pose2 {
+            x,
+            y: 0.0,
+            theta: yaw_deg.to_radians(),
+        };
+        Ok(p.process_at(&r.left, &r.right, None, Some(pose))?.report())
+    };
+    // 3.35 m from the edge: the floor it stands on fills most of the view.
+    let first = frame(-3.0, 0.0)?;
+    assert_mount(&first, &scenes::empty_floor().mount);
+    let mut below = 0;
+    for yaw_deg in [-20.0, -10.0, 0.0, 10.0, 20.0, 30.0] {
+        let report = frame(0.0, yaw_deg)?;
+        let c = &report.calibration;
+        let height = c.height_m.unwrap_or(f64::NAN);
+        assert!(
+            (height - 0.45).abs() < 0.03,
+            "{yaw_deg}°: mount in use {height:.3} m, {:?}",
+            c.reason
+        );
+        let kinds = warning_kinds(&report);
+        assert!(
+            !kinds.contains(&"calibration_replaced".to_owned()),
+            "{yaw_deg}°: {:?}",
+            report.warnings
+        );
+        if c.reason
+            .as_deref()
+            .is_some_and(|r| r.contains("below the accepted floor"))
+        {
+            below += 1;
+            assert!(
+                kinds.contains(&"implausible_geometry".to_owned()),
+                "{yaw_deg}°: {kinds:?}"
+            );
+        }
+    }
+    // The case this test is about happened: the lower floor was found, strong, 3+ times.
+    assert!(below >= 3, "{below} frames");
+    Ok(())
+}
+
 #[test]
 fn a_hole_is_a_negative_obstacle() -> TestResult {
     let mut s = scenes::empty_floor();

@@ -27,7 +27,10 @@
 //! beyond a drop is the same plane from many views too: a strong plane lower than the
 //! reference, in a frame that still shows the reference floor nearer the robot (the
 //! reference refined on the frame keeps strong support there), is a drop — rejected as
-//! such, it breaks any run, and the mount in use counts as confirmed by the frame.
+//! such, it breaks any run, and the mount in use counts as confirmed by the frame. A plane
+//! parallel to an accepted reference and more than the height jump limit below it never
+//! overrides it, even with the reference out of view (a robot facing a stair's edge sees
+//! the lower floor only): a camera does not rise on its robot while it drives.
 //!
 //! **Learned mode** (paper 2.2.1, "direct learning"): a per-row floor-disparity profile is
 //! learned from the row histograms of frames, for floors that are not planar.
@@ -247,6 +250,10 @@ pub enum RejectReason {
     /// still shows nearer the robot (`floor_share` of the image): a drop, not a changed
     /// mount. The mount in use stands, confirmed by this frame.
     LowerFloor { below_m: f64, floor_share: f64 },
+    /// The estimate is a plane parallel to the accepted floor and `below_m` metres below it,
+    /// beyond the height jump limit: a lower floor beyond a drop (or a camera moved up on
+    /// its robot, for a calibration reset); it never replaces the floor.
+    BelowAcceptedFloor { below_m: f64 },
 }
 
 impl std::fmt::Display for RejectReason {
@@ -282,6 +289,10 @@ impl std::fmt::Display for RejectReason {
                 f,
                 "a plane {below_m:.3} m below the floor in use, which still fills {:.1} % of the image nearer the robot: a drop beyond the floor, the mount in use stands",
                 100.0 * floor_share
+            ),
+            RejectReason::BelowAcceptedFloor { below_m } => write!(
+                f,
+                "a plane {below_m:.3} m below the accepted floor and parallel to it: a lower floor beyond a drop, never taken as the floor (if the camera was moved on the robot, reset the calibration)"
             ),
         }
     }
@@ -907,7 +918,10 @@ impl GroundCalibrator {
             self.accept(measured, out);
             return;
         };
-        if let Some(lower) = self.lower_floor_beyond(&reference, seen, pixels, disparity) {
+        let lower = self
+            .lower_floor_beyond(&reference, seen, pixels, disparity)
+            .or_else(|| self.below_accepted_floor(&reference, &measured));
+        if let Some(lower) = lower {
             // A view over a drop says nothing against the mount: it breaks a run.
             self.disagreeing = None;
             out.rejected = Some(lower);
@@ -990,6 +1004,26 @@ impl GroundCalibrator {
                 floor_share: floor.support.pixels as f64 / pixels.max(1) as f64,
             }
         })
+    }
+
+    /// A strong plane parallel to an accepted reference (within the jump limits in pitch
+    /// and roll) but lower by more than the height jump limit: never an override, even
+    /// where the reference floor is out of view. A camera does not rise on its robot by a
+    /// tenth of a metre while it drives; a lower floor beyond a drop looks like that from
+    /// everywhere near it. A robot stopped at a stair's edge, facing it, sees only the lower
+    /// floor (its nearest floor ray reaches 0.4 m ahead); taken as the floor, it would
+    /// clear the stair from the memory and plan over the edge. A camera really moved is
+    /// for a calibration reset; a nominal mount (nothing accepted yet) still gives way.
+    fn below_accepted_floor(&self, reference: &Mount, measured: &Mount) -> Option<RejectReason> {
+        let below_m = measured.height_m - reference.height_m;
+        let c = &self.config;
+        let parallel = (measured.pitch_rad - reference.pitch_rad)
+            .to_degrees()
+            .abs()
+            <= c.max_pitch_jump_deg
+            && (measured.roll_rad - reference.roll_rad).to_degrees().abs() <= c.max_roll_jump_deg;
+        (self.last_accepted.is_some() && parallel && below_m > c.max_height_jump_m)
+            .then_some(RejectReason::BelowAcceptedFloor { below_m })
     }
 
     fn accept(&mut self, measured: Mount, out: &mut GroundEstimate) {
