@@ -667,9 +667,9 @@ pub async fn run(
 /// The largest HTTP/2 frame the service lets a client send, bytes (the protocol's default
 /// is 16 KiB, its limit 16 MiB). At 16 KiB a 600 KB raw frame came as 38 DATA frames, each
 /// taken on its own by both ends' HTTP/2 tasks; with 1 MiB it comes in one or two. Measured (one
-/// robot at 2 Hz, raw 640×480, loopback, "outside the pipeline" p50): unary 2.4–2.6 →
-/// 1.6 ms, stream 2.0 → 1.4 ms (docs/BENCHMARKS.md). Larger receive windows alone did not
-/// help.
+/// robot at 2 Hz, raw 640×480, loopback, "outside the pipeline" p50, two runs each): unary
+/// 2.34, 3.45 → 1.75, 1.71 ms, stream 2.06, 2.36 → 1.42, 1.59 ms (docs/BENCHMARKS.md).
+/// Larger receive windows on top did not help.
 const HTTP2_MAX_FRAME_BYTES: u32 = 1 << 20;
 
 /// The accepted gRPC connections with `TCP_NODELAY` (see [`set_no_delay`]). tonic's own

@@ -629,10 +629,7 @@ impl Planner {
     /// in an obstacle or buried deeper.
     fn escape_inflation(&mut self, grid: &OccupancyGrid, start: usize) -> Option<usize> {
         let (w, h) = (grid.width as usize, grid.height as usize);
-        let hard = |i: usize| {
-            let v = grid.data[i];
-            v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !self.config.unknown_is_free)
-        };
+        let hard = |i: usize| hard_obstacle(grid.data[i], self.config.unknown_is_free);
         if hard(start) {
             return None;
         }
@@ -1322,9 +1319,8 @@ fn obstacles_into(
     }
 }
 
-/// Marks cells within `radius_m` of an obstacle (and unknown cells, unless
-/// `unknown_is_free`) as blocked.
-/// Marks every cell whose centre is within `radius_m` of an obstacle cell's centre: the
+/// Marks as blocked every cell whose centre is within `radius_m` of an obstacle cell's
+/// centre (unknown cells are obstacles unless `unknown_is_free`): the
 /// disc is a half-width per row offset (the largest `dc` with dc² + dr² ≤ r², in cells),
 /// and a cell is within half-width k of an obstacle of a row when the row's nearest
 /// obstacle is at most k columns away; so each row's column distances are found once
@@ -1370,10 +1366,16 @@ fn inflate(
     }
 }
 
+/// Whether a grid value is an obstacle the robot keeps its radius from: occupied, or
+/// unknown unless `unknown_is_free`.
+fn hard_obstacle(v: i8, unknown_is_free: bool) -> bool {
+    v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free)
+}
+
 /// Per column, the distance in columns to the row's nearest obstacle cell (`u32::MAX`
 /// when the row has none); false when it has none.
 fn row_distances(row: &[i8], unknown_is_free: bool, nearest: &mut [u32]) -> bool {
-    let obstacle = |v: i8| v >= OCCUPIED_THRESHOLD || (v == UNKNOWN && !unknown_is_free);
+    let obstacle = |v: i8| hard_obstacle(v, unknown_is_free);
     let mut last = None;
     for (c, (&v, d)) in row.iter().zip(nearest.iter_mut()).enumerate() {
         if obstacle(v) {
@@ -1396,6 +1398,7 @@ fn row_distances(row: &[i8], unknown_is_free: bool, nearest: &mut [u32]) -> bool
     true
 }
 
+/// Blocks the cells whose centres lie more than `radius_m` from `start`.
 fn block_beyond(blocked: &mut [bool], grid: &OccupancyGrid, start: [f64; 2], radius_m: f64) {
     let w = grid.width as usize;
     let r2 = radius_m * radius_m;
