@@ -21,6 +21,7 @@
 //! white-plane alarm).
 
 use crate::camera::CameraModel;
+use crate::geometry::NearestToOrigin;
 use crate::ground::FloorModel;
 use crate::stereo::DisparityImage;
 
@@ -316,7 +317,7 @@ impl FloorClassifier {
             let mut i = 0;
             let (mut u0, mut v0, mut u1, mut v1) = (usize::MAX, usize::MAX, 0, 0);
             let mut area = 0.0;
-            let mut nearest = f64::INFINITY;
+            let mut nearest = NearestToOrigin::NONE;
             let (mut xmin, mut xmax, mut ymin, mut ymax) = (
                 f64::INFINITY,
                 f64::NEG_INFINITY,
@@ -333,7 +334,7 @@ impl FloorClassifier {
                     area += z * z * z / (fx * fy * height);
                 }
                 if let Some(g) = frame.floor_point_of_ray(x as f64, y as f64) {
-                    nearest = nearest.min(g[0].hypot(g[1]));
+                    nearest.add(g[0], g[1]);
                     (xmin, xmax, ymin, ymax) = (
                         xmin.min(g[0]),
                         xmax.max(g[0]),
@@ -354,7 +355,7 @@ impl FloorClassifier {
                 self.gaps.push(TextureGap {
                     bbox_px: [u0 as u32, v0 as u32, u1 as u32, v1 as u32],
                     area_m2: area,
-                    nearest_m: nearest,
+                    nearest_m: nearest.distance(),
                 });
             }
         }

@@ -191,6 +191,30 @@ pub fn mount_from_plane(normal: [f64; 3], height_m: f64) -> Mount {
 mod tests {
     use super::*;
 
+    /// The nearest distance is the least `hypot` over the points, whatever their order and
+    /// sign; none at all is infinitely far.
+    #[test]
+    fn the_nearest_to_the_origin_is_the_least_hypot() {
+        let points = [
+            [3.0, -4.0],
+            [-1.2, 0.5],
+            [0.3, 2.0],
+            [-0.9, -0.9],
+            [5.0, 0.0],
+        ];
+        let mut nearest = NearestToOrigin::NONE;
+        assert_eq!(nearest.distance(), f64::INFINITY);
+        for p in points {
+            nearest.add(p[0], p[1]);
+        }
+        let least = points
+            .iter()
+            .map(|p| p[0].hypot(p[1]))
+            .fold(f64::INFINITY, f64::min);
+        assert_eq!(nearest.distance(), least);
+        assert!((least - 1.272_792_206).abs() < 1e-9, "{least}");
+    }
+
     /// The quaternion is nalgebra's of the same roll, pitch and yaw (fixed axes, yaw
     /// applied last), and turns x forward by the yaw alone when roll and pitch are 0.
     #[test]
@@ -306,6 +330,38 @@ pub fn polyline_length(points: &[[f64; 2]]) -> f64 {
         .windows(2)
         .map(|p| (p[1][0] - p[0][0]).hypot(p[1][1] - p[0][1]))
         .sum()
+}
+
+/// The distance from the ground frame's origin to the nearest of many floor points, found
+/// by their squared distances and one `hypot` at the end: per-pixel loops (a cluster's or a
+/// gap's nearest point) spent ~3 % of a frame in `hypot`, which guards against overflow
+/// that distances in metres never reach.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct NearestToOrigin {
+    squared: f64,
+    point: [f64; 2],
+}
+
+impl NearestToOrigin {
+    pub(crate) const NONE: Self = Self {
+        squared: f64::INFINITY,
+        point: [f64::INFINITY, 0.0],
+    };
+
+    /// Takes point (x, y) into account.
+    #[inline]
+    pub(crate) fn add(&mut self, x: f64, y: f64) {
+        let squared = x * x + y * y;
+        if squared < self.squared {
+            self.squared = squared;
+            self.point = [x, y];
+        }
+    }
+
+    /// The nearest distance, metres (infinite when no point was added).
+    pub(crate) fn distance(&self) -> f64 {
+        self.point[0].hypot(self.point[1])
+    }
 }
 
 /// The point of the segment `a`–`b` nearest to `p` (all in one planar frame, metres).

@@ -17,7 +17,7 @@
 
 use crate::camera::CameraModel;
 use crate::floor::PixelClass;
-use crate::geometry::GroundFrame;
+use crate::geometry::{GroundFrame, NearestToOrigin};
 use crate::ground::FloorModel;
 use crate::stereo::DisparityImage;
 
@@ -109,7 +109,7 @@ struct Accum {
     sum: [f64; 3],
     min: [f64; 3],
     max: [f64; 3],
-    nearest: f64,
+    nearest: NearestToOrigin,
     bbox: [u32; 4],
     drange: [f32; 2],
     unsafe_min: [f64; 2],
@@ -124,7 +124,7 @@ impl Accum {
             sum: [0.0; 3],
             min: [f64::INFINITY; 3],
             max: [f64::NEG_INFINITY; 3],
-            nearest: f64::INFINITY,
+            nearest: NearestToOrigin::NONE,
             bbox: [u32::MAX, u32::MAX, 0, 0],
             drange: [f32::INFINITY, f32::NEG_INFINITY],
             unsafe_min: [f64::INFINITY; 2],
@@ -154,10 +154,10 @@ impl Accum {
             if let Some(f) = frame.floor_point_of_ray(f64::from(u), f64::from(v)) {
                 self.unsafe_min = [self.unsafe_min[0].min(f[0]), self.unsafe_min[1].min(f[1])];
                 self.unsafe_max = [self.unsafe_max[0].max(f[0]), self.unsafe_max[1].max(f[1])];
-                self.nearest = self.nearest.min(f[0].hypot(f[1]));
+                self.nearest.add(f[0], f[1]);
             }
         } else if dense {
-            self.nearest = self.nearest.min(g[0].hypot(g[1]));
+            self.nearest.add(g[0], g[1]);
         }
     }
 
@@ -180,11 +180,9 @@ impl Accum {
             } else {
                 centroid
             },
-            nearest_m: if self.nearest.is_finite() {
-                self.nearest
-            } else {
-                centroid[0].hypot(centroid[1])
-            },
+            nearest_m: Some(self.nearest.distance())
+                .filter(|d| d.is_finite())
+                .unwrap_or_else(|| centroid[0].hypot(centroid[1])),
             pixels: self.pixels,
             bbox_px: self.bbox,
             disparity_range: self.drange,
