@@ -290,7 +290,11 @@ impl CameraModel {
     #[inline]
     pub fn point_from_pixel(&self, u: f64, v: f64, d: f64) -> [f64; 3] {
         let z = self.depth_from_disparity(d);
-        [z * (u - self.cx) / self.fx, z * (v - self.cy) / self.fy, z]
+        [
+            z * (u - self.cx) * self.fx.recip(),
+            z * (v - self.cy) * self.fy.recip(),
+            z,
+        ]
     }
 
     /// The disparity search range: `max_disparity` when given, else derived from the mount

@@ -159,8 +159,9 @@ impl OccupancyGrid {
 
     /// The cell containing ground point (x, y), `None` outside the grid.
     pub fn cell_of(&self, x: f64, y: f64) -> Option<(u32, u32)> {
-        let c = ((x - self.origin_m[0]) / self.resolution_m).floor();
-        let r = ((y - self.origin_m[1]) / self.resolution_m).floor();
+        let per_m = self.resolution_m.recip();
+        let c = ((x - self.origin_m[0]) * per_m).floor();
+        let r = ((y - self.origin_m[1]) * per_m).floor();
         (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
             .then_some((c as u32, r as u32))
     }

@@ -318,9 +318,10 @@ impl Segmenter {
 
     fn voxel_of(&self, g: [f64; 3]) -> Option<usize> {
         let c = &self.config;
-        let ix = g[0] / self.cell_m;
-        let iy = (g[1] + c.range_m) / self.cell_m;
-        let iz = (g[2] - c.min_z_m) / self.cell_m;
+        let per_m = self.cell_m.recip();
+        let ix = g[0] * per_m;
+        let iy = (g[1] + c.range_m) * per_m;
+        let iz = (g[2] - c.min_z_m) * per_m;
         if ix < 0.0 || iy < 0.0 || iz < 0.0 {
             return None;
         }
