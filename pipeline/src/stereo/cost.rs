@@ -5,7 +5,10 @@ use super::*;
 
 /// How the census and the matching costs are computed: the Hamming distances are a third
 /// of the one-pass aggregation's time with one scalar `popcnt` per cost; AVX-512's
-/// `vpopcntq` counts eight at once, and the census's row loops run 64 pixels wide.
+/// `vpopcntq` counts eight at once, and the census's row loops run 64 pixels wide. With
+/// AVX2 but no AVX-512 the census's row loops run 32 pixels wide; the costs stay portable
+/// (an AVX2 Hamming kernel, nibble look-ups and `vpsadbw`, was 13 % faster alone and gave
+/// nothing in the aggregation, which then waits on memory).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(super) enum CostKernel {
     /// Portable code (x86-64-v2: one `popcnt` per cost).
@@ -13,6 +16,9 @@ pub(super) enum CostKernel {
     /// AVX-512 code (with VPOPCNTDQ and VBMI), chosen when the CPU has it.
     #[cfg(target_arch = "x86_64")]
     Avx512,
+    /// The census compiled for AVX2 (Haswell, Zen and later), the costs portable.
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
 }
 
 impl CostKernel {
@@ -22,6 +28,10 @@ impl CostKernel {
         if avx512::available() {
             return Self::Avx512;
         }
+        #[cfg(target_arch = "x86_64")]
+        if avx2::available() {
+            return Self::Avx2;
+        }
         Self::Portable
     }
 
@@ -30,6 +40,8 @@ impl CostKernel {
             Self::Portable => "portable",
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => "avx512-vpopcntdq",
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => "avx2-census",
         }
     }
 
@@ -48,6 +60,8 @@ impl CostKernel {
             Self::Portable => census_row(img, w, h, y, words, row),
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => avx512::census_row(img, w, h, y, words, row),
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => avx2::census_row(img, w, h, y, words, row),
         }
     }
 
@@ -64,6 +78,8 @@ impl CostKernel {
             Self::Portable => costs_of_row(left, right, d, out),
             #[cfg(target_arch = "x86_64")]
             Self::Avx512 => avx512::costs_of_row(left, right, d, out),
+            #[cfg(target_arch = "x86_64")]
+            Self::Avx2 => costs_of_row(left, right, d, out),
         }
     }
 }
@@ -167,6 +183,46 @@ mod avx512 {
             let done = groups * GROUP;
             super::hamming_distances(left[x], &right[done..], &mut px[done..]);
         }
+    }
+}
+
+/// The census for AVX2 CPUs: the plain loop of [`census_row`] compiled for it.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+mod avx2 {
+    use super::CensusPixel;
+
+    /// Whether this CPU has AVX2.
+    pub(super) fn available() -> bool {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+
+    /// [`super::census_row`] on a CPU with AVX2. Only `CostKernel::detect` makes the
+    /// kernel that calls this, and only when `available()`.
+    #[inline(always)]
+    pub(super) fn census_row<P: CensusPixel>(
+        img: &[P],
+        w: usize,
+        h: usize,
+        y: usize,
+        words: &mut [P::Word],
+        row: &mut [u64],
+    ) {
+        // SAFETY: the one precondition of a `target_feature` function is that the CPU has
+        // the features; `CostKernel::Avx2` exists only after `available()` said so.
+        unsafe { census_row_avx2(img, w, h, y, words, row) }
+    }
+
+    #[target_feature(enable = "avx2")]
+    fn census_row_avx2<P: CensusPixel>(
+        img: &[P],
+        w: usize,
+        h: usize,
+        y: usize,
+        words: &mut [P::Word],
+        row: &mut [u64],
+    ) {
+        super::census_row(img, w, h, y, words, row);
     }
 }
 

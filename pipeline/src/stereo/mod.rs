@@ -22,7 +22,7 @@
 //! disparity's index into one `u16` (`pack_cost`), so one unsigned minimum finds both.
 //! On a CPU with AVX-512 VPOPCNTDQ the census and the matching costs run in code compiled
 //! for it (`CostKernel`, chosen at run time: eight Hamming distances an instruction instead
-//! of one). On x86-64 the horizontal paths and the three-path scheme's downward path with
+//! of one); on one with AVX2 only, the census does. On x86-64 the horizontal paths and the three-path scheme's downward path with
 //! its sums are written with SSSE3/SSE4.1 intrinsics (`sse_paths`: path costs kept in
 //! registers, neighbours by byte shifts). The output is the same bit for bit either way
 //! (the tests compare each kernel with the portable code).
@@ -610,7 +610,8 @@ impl StereoMatcher {
         self.timing
     }
 
-    /// The matching-cost kernel this CPU runs: `"avx512-vpopcntdq"` or `"portable"`.
+    /// The census and matching-cost kernel this CPU runs: `"avx512-vpopcntdq"`,
+    /// `"avx2-census"` or `"portable"`.
     pub fn cost_kernel(&self) -> &'static str {
         self.kernel.name()
     }

@@ -346,7 +346,7 @@ fn row_params(w: usize, d: usize, p1: u8, p2: u8) -> SweepParams {
 
 /// Both cost kernels give every pixel's Hamming distances against the right pixel
 /// x − d (stored mirrored) and the out-of-view cost beyond the image's left edge. On a
-/// CPU without AVX-512 VPOPCNTDQ both runs take the portable kernel.
+/// CPU without AVX-512 VPOPCNTDQ both runs take the portable cost code.
 #[test]
 fn cost_kernels_match_the_definition() {
     let w = 300;
