@@ -748,6 +748,52 @@ async fn zenoh_frames_results_and_calibration_query() -> TestResult {
     Ok(())
 }
 
+/// The agent's Zenoh link, dropped right after its last frame, still delivers that frame's
+/// answer before it closes (as a gRPC stream does): `stereonav load --zenoh` counted 39 of
+/// 40, the last frame's answer lost with the session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_zenoh_link_dropped_after_its_last_frame_still_delivers_its_answer() -> TestResult {
+    use stereonav_agent::transport::{Transport, ZenohTransport};
+    let zport = free_port()?;
+    let svc = start_with(&["--zenoh-endpoint", &format!("tcp/127.0.0.1:{zport}")])?;
+    let (cam, r) = room()?;
+    let transport = ZenohTransport {
+        endpoints: stereonav_common::zenoh_link::ZenohEndpoints::client_of(&format!(
+            "tcp/127.0.0.1:{zport}"
+        )),
+        key_prefix: "stereonav".into(),
+        robot_id: "zlast".into(),
+    };
+    let link = transport.open().await?;
+    let (frames, mut results) = (link.frames, link.results);
+    let request = |seq| stereonav_proto::FrameRequest::try_from(frame("zlast", seq, &cam, &r));
+    // Declarations propagate asynchronously: one frame at a time until one is answered.
+    let mut answered = None;
+    for seq in 1..=10u64 {
+        frames.send(request(seq)?).await?;
+        if let Ok(Some(Ok(a))) = tokio::time::timeout(Duration::from_secs(3), results.recv()).await
+        {
+            answered = Some(a.sequence);
+            break;
+        }
+    }
+    let first = answered.ok_or("no answer over zenoh")?;
+    // The last frame, and the link dropped at once.
+    let last = first + 1;
+    frames.send(request(last)?).await?;
+    drop(frames);
+    let mut sequences = Vec::new();
+    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), results.recv()).await {
+        sequences.push(r.map(|a| a.sequence)?);
+    }
+    assert!(
+        sequences.contains(&last),
+        "frame {last}'s answer lost with the link: got {sequences:?}"
+    );
+    assert_eq!(http_request(svc.http, "GET", "/healthz")?.0, 200);
+    Ok(())
+}
+
 fn zerr(e: zenoh::Error) -> TestError {
     e.to_string().into()
 }

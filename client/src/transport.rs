@@ -63,6 +63,11 @@ impl std::fmt::Debug for GrpcTransport {
 
 /// Results buffered from the service before the loop reads them.
 const RESULT_BUFFER: usize = 4;
+/// How long a Zenoh link still awaits the answers of the frames it sent after the agent
+/// dropped it: a frame is answered within ~0.2 s even on a saturated 2-core service (p99
+/// at 8 robots × 10 Hz), so 2 s loses none; without it the last frame's answer was lost
+/// (`stereonav load --zenoh` counted 39 of 40).
+const ANSWERS_AFTER_CLOSE: std::time::Duration = std::time::Duration::from_secs(2);
 
 impl GrpcTransport {
     /// A client of the service, over TLS with `ca_pem`.
@@ -213,30 +218,51 @@ impl Transport for ZenohTransport {
             let (ftx, mut frx) = mpsc::channel::<FrameRequest>(1);
             let (rtx, rrx) = mpsc::channel(RESULT_BUFFER);
             tokio::spawn(async move {
+                // Frames put and not yet answered; once the agent drops its end of the link,
+                // their answers are still awaited (as a gRPC stream's are) until
+                // `draining_until`, then the session closes.
+                let mut unanswered = 0usize;
+                let mut draining_until: Option<tokio::time::Instant> = None;
                 loop {
-                    tokio::select! {
-                        frame = frx.recv() => {
-                            // The agent dropped the link: close the session.
-                            let Some(frame) = frame else { break };
-                            let _ = publisher.put(pb::StereoFrame::from(frame).encode_to_vec()).await;
+                    let drain_over = async {
+                        match draining_until {
+                            Some(t) => tokio::time::sleep_until(t).await,
+                            None => std::future::pending().await,
+                        }
+                    };
+                    let answered = tokio::select! {
+                        frame = frx.recv(), if draining_until.is_none() => {
+                            match frame {
+                                Some(frame) => {
+                                    let bytes = pb::StereoFrame::from(frame).encode_to_vec();
+                                    unanswered += usize::from(publisher.put(bytes).await.is_ok());
+                                }
+                                None if unanswered == 0 => break,
+                                None => {
+                                    draining_until =
+                                        Some(tokio::time::Instant::now() + ANSWERS_AFTER_CLOSE);
+                                }
+                            }
+                            continue;
                         }
                         sample = results.recv_async() => {
                             let Ok(sample) = sample else { break };
                             let bytes = sample.payload().to_bytes();
-                            let r = pb::FrameResult::decode(bytes.as_ref())
+                            pb::FrameResult::decode(bytes.as_ref())
                                 .map_err(|e| format!("malformed FrameResult: {e}"))
-                                .and_then(|r| answer(&r));
-                            if rtx.send(r).await.is_err() {
-                                break;
-                            }
+                                .and_then(|r| answer(&r))
                         }
                         sample = errors.recv_async() => {
                             let Ok(sample) = sample else { break };
-                            let text = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
-                            if rtx.send(Err(text)).await.is_err() {
-                                break;
-                            }
+                            Err(String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned())
                         }
+                        () = drain_over => break,
+                    };
+                    unanswered = unanswered.saturating_sub(1);
+                    if rtx.send(answered).await.is_err()
+                        || (draining_until.is_some() && unanswered == 0)
+                    {
+                        break;
                     }
                 }
                 drop(token);
