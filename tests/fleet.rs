@@ -508,3 +508,60 @@ async fn a_vanished_replica_loses_its_robots_after_the_lease() -> TestResult {
     let _ = std::fs::remove_dir_all(&dir);
     Ok(())
 }
+
+/// A gRPC stream into a fleet, ended by the robot right after its last frame, still gets
+/// that frame's answer from the owner (as a stream to a single service does): the replica
+/// ended the relay with the stream, and `fleet_bench.sh hop` counted 39 of 40.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_ended_after_its_last_frame_gets_its_answer_through_the_fleet() -> TestResult {
+    let (endpoint, _router, dir, config) = fleet_setup("last-answer")?;
+    let r1 = replica("r1", &endpoint, &config)?;
+    let scene = stereonav_sim::scenes::room();
+    let (camera, rendered) = (scene.camera_model()?, stereonav_sim::render(&scene)?);
+    let request = |sequence: u64| {
+        stereonav_proto::FrameRequest::try_from(stereonav_proto::pb::StereoFrame {
+            robot_id: "last-bot".into(),
+            sequence,
+            capture_time_ns: 1_000_000 * sequence as i64,
+            camera: Some(stereonav_proto::pb::Camera::from(&camera)),
+            left: Some(stereonav_proto::raw_mono8(&rendered.left)),
+            right: Some(stereonav_proto::raw_mono8(&rendered.right)),
+            goal: None,
+            odom_pose: None,
+            forget_blind_zone: false,
+        })
+    };
+    let transport = GrpcTransport {
+        url: r1.url(),
+        token: None,
+        ca_pem: None,
+        identity_pem: None,
+    };
+    let link = transport.open().await?;
+    let (frames, mut results) = (link.frames, link.results);
+    // The replica owns the robot once it sees itself in the fleet: one frame at a time
+    // until one is answered.
+    let mut first = None;
+    for sequence in 1..=20u64 {
+        frames.send(request(sequence)?).await?;
+        if let Ok(Some(Ok(answer))) =
+            tokio::time::timeout(Duration::from_secs(3), results.recv()).await
+        {
+            first = Some(answer.sequence);
+            break;
+        }
+    }
+    let last = first.ok_or("no answer through the fleet")? + 1;
+    frames.send(request(last)?).await?;
+    drop(frames);
+    let mut sequences = Vec::new();
+    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), results.recv()).await {
+        sequences.push(r.map(|a| a.sequence)?);
+    }
+    assert!(
+        sequences.contains(&last),
+        "frame {last}'s answer lost when the stream ended: got {sequences:?}"
+    );
+    let _ = std::fs::remove_dir_all(dir);
+    Ok(())
+}

@@ -5,6 +5,7 @@ use crate::fleet::{FleetHandle, ForwardError, ForwardLink};
 use crate::sessions::{Engine, FrameAnswer, FrameError, SessionInfo};
 use std::pin::Pin;
 use std::sync::Arc;
+use std::time::Duration;
 use stereonav_proto::pb::perception_server::Perception;
 use stereonav_proto::{FrameRejection, FrameRequest, pb};
 use tokio::sync::oneshot;
@@ -44,10 +45,12 @@ fn forward_status(e: ForwardError) -> Status {
     }
 }
 
-/// Relays a robot's results from its owner into a stream, until the stream closes.
+/// Relays a robot's results from its owner into a stream, until the stream closes; each
+/// one counts a forwarded frame answered off `unanswered`.
 fn relay(
     mut results: tokio::sync::broadcast::Receiver<pb::FrameResult>,
     tx: tokio::sync::mpsc::Sender<Result<pb::FrameResult, Status>>,
+    unanswered: Arc<tokio::sync::watch::Sender<usize>>,
 ) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         loop {
@@ -56,6 +59,7 @@ fn relay(
                     if tx.send(Ok(r)).await.is_err() {
                         break;
                     }
+                    unanswered.send_modify(|n| *n = n.saturating_sub(1));
                 }
                 // A slow stream skips results, as the engine skips frames.
                 Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => continue,
@@ -65,10 +69,17 @@ fn relay(
     })
 }
 
-/// A stream's frames in a fleet: each robot's link to its owner, with its relay.
+/// How long a stream in a fleet still relays the answers of frames it forwarded after the
+/// client ended its side: the owner answers within ~0.2 s even when saturated, so 2 s loses
+/// none; without it the last frame's answer was lost (`fleet_bench.sh hop`: 39 of 40).
+const ANSWERS_AFTER_CLOSE: Duration = Duration::from_secs(2);
+
+/// A stream's frames in a fleet: each robot's link to its owner, with its relay, and the
+/// frames forwarded and not yet answered.
 #[derive(Default)]
 struct Forwarding {
     links: std::collections::HashMap<String, (Arc<ForwardLink>, tokio::task::JoinHandle<()>)>,
+    unanswered: Arc<tokio::sync::watch::Sender<usize>>,
 }
 
 impl Forwarding {
@@ -80,13 +91,23 @@ impl Forwarding {
     ) -> Result<(), ForwardError> {
         if !self.links.contains_key(&frame.robot_id) {
             let link = fleet.ingress.link(&frame.robot_id).await?;
-            let task = relay(link.subscribe(), tx.clone());
+            let task = relay(link.subscribe(), tx.clone(), self.unanswered.clone());
             self.links.insert(frame.robot_id.clone(), (link, task));
         }
         match self.links.get(&frame.robot_id) {
-            Some((link, _)) => link.send(frame).await,
+            Some((link, _)) => {
+                link.send(frame).await?;
+                self.unanswered.send_modify(|n| *n += 1);
+                Ok(())
+            }
             None => Ok(()),
         }
+    }
+
+    /// Waits until every forwarded frame is answered, or [`ANSWERS_AFTER_CLOSE`] passed.
+    async fn drain(&self) {
+        let mut unanswered = self.unanswered.subscribe();
+        let _ = tokio::time::timeout(ANSWERS_AFTER_CLOSE, unanswered.wait_for(|n| *n == 0)).await;
     }
 }
 
@@ -349,7 +370,7 @@ async fn forward_stream(
             Ok(f) => f,
             Err(e) => {
                 let _ = tx.send(Err(e)).await;
-                break;
+                return;
             }
         };
         if let Some(who) = &identity
@@ -357,7 +378,7 @@ async fn forward_stream(
         {
             tracing::warn!(robot = %frame.robot_id, caller = %who.name, "frames refused: not this caller's robot");
             let _ = tx.send(Err(denied(d))).await;
-            break;
+            return;
         }
         if let Err(e) = forwarding.send(&fleet, &frame, &tx).await {
             let rejection = pb::FrameResult::from(&FrameRejection {
@@ -367,10 +388,11 @@ async fn forward_stream(
                 message: crate::error_chain(&e),
             });
             if tx.send(Ok(rejection)).await.is_err() {
-                break;
+                return;
             }
         }
     }
+    forwarding.drain().await;
 }
 
 /// A unary call in a fleet: the frame to its owner, and the owner's result for it (or an
