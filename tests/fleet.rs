@@ -14,8 +14,8 @@ use stereonav_agent::agent::{Outcome, Trajectory};
 use stereonav_agent::transport::{FailoverTransport, GrpcTransport, Transport, ZenohTransport};
 use stereonav_common::zenoh_link::ZenohEndpoints;
 use stereonav_e2e::{
-    ONE_AT_A_TIME, Service, TestError, TestResult, binary, drive_with, free_port, http, options,
-    scene, serve,
+    ONE_AT_A_TIME, Service, TestError, TestResult, answers_after_the_last_frame, binary,
+    drive_with, free_port, http, options, scene, serve,
 };
 use stereonav_server::fleet::owner_of;
 
@@ -530,6 +530,7 @@ async fn a_stream_ended_after_its_last_frame_gets_its_answer_through_the_fleet()
             odom_pose: None,
             forget_blind_zone: false,
         })
+        .map_err(Into::into)
     };
     let transport = GrpcTransport {
         url: r1.url(),
@@ -537,27 +538,7 @@ async fn a_stream_ended_after_its_last_frame_gets_its_answer_through_the_fleet()
         ca_pem: None,
         identity_pem: None,
     };
-    let link = transport.open().await?;
-    let (frames, mut results) = (link.frames, link.results);
-    // The replica owns the robot once it sees itself in the fleet: one frame at a time
-    // until one is answered.
-    let mut first = None;
-    for sequence in 1..=20u64 {
-        frames.send(request(sequence)?).await?;
-        if let Ok(Some(Ok(answer))) =
-            tokio::time::timeout(Duration::from_secs(3), results.recv()).await
-        {
-            first = Some(answer.sequence);
-            break;
-        }
-    }
-    let last = first.ok_or("no answer through the fleet")? + 1;
-    frames.send(request(last)?).await?;
-    drop(frames);
-    let mut sequences = Vec::new();
-    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), results.recv()).await {
-        sequences.push(r.map(|a| a.sequence)?);
-    }
+    let (last, sequences) = answers_after_the_last_frame(transport.open().await?, request).await?;
     assert!(
         sequences.contains(&last),
         "frame {last}'s answer lost when the stream ended: got {sequences:?}"

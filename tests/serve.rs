@@ -4,7 +4,8 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 use stereonav_e2e::{
-    Service, TestError, TestResult, binary, free_port, grpc_client as client, serve,
+    Service, TestError, TestResult, answers_after_the_last_frame, binary, free_port,
+    grpc_client as client, serve,
 };
 use stereonav_pipeline::image::{PngPixels, encode_png};
 use stereonav_proto::pb;
@@ -764,28 +765,10 @@ async fn a_zenoh_link_dropped_after_its_last_frame_still_delivers_its_answer() -
         key_prefix: "stereonav".into(),
         robot_id: "zlast".into(),
     };
-    let link = transport.open().await?;
-    let (frames, mut results) = (link.frames, link.results);
-    let request = |seq| stereonav_proto::FrameRequest::try_from(frame("zlast", seq, &cam, &r));
-    // Declarations propagate asynchronously: one frame at a time until one is answered.
-    let mut answered = None;
-    for seq in 1..=10u64 {
-        frames.send(request(seq)?).await?;
-        if let Ok(Some(Ok(a))) = tokio::time::timeout(Duration::from_secs(3), results.recv()).await
-        {
-            answered = Some(a.sequence);
-            break;
-        }
-    }
-    let first = answered.ok_or("no answer over zenoh")?;
-    // The last frame, and the link dropped at once.
-    let last = first + 1;
-    frames.send(request(last)?).await?;
-    drop(frames);
-    let mut sequences = Vec::new();
-    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), results.recv()).await {
-        sequences.push(r.map(|a| a.sequence)?);
-    }
+    let request = |seq| {
+        stereonav_proto::FrameRequest::try_from(frame("zlast", seq, &cam, &r)).map_err(Into::into)
+    };
+    let (last, sequences) = answers_after_the_last_frame(transport.open().await?, request).await?;
     assert!(
         sequences.contains(&last),
         "frame {last}'s answer lost with the link: got {sequences:?}"

@@ -334,3 +334,32 @@ pub async fn grpc_client(
         .max_encoding_message_size(64 << 20),
     )
 }
+
+/// Sends frames over `link` one at a time until one is answered (declarations and fleet
+/// membership take a moment), then one more, and drops the link's sender at once: the
+/// sequences answered after that, until the link closes (10 s at most between answers).
+/// Returns (the last frame's sequence, the sequences answered after the drop).
+pub async fn answers_after_the_last_frame(
+    link: stereonav_agent::transport::Link,
+    request: impl Fn(u64) -> Result<stereonav_proto::FrameRequest, TestError>,
+) -> Result<(u64, Vec<u64>), TestError> {
+    let (frames, mut results) = (link.frames, link.results);
+    let mut first = None;
+    for sequence in 1..=20u64 {
+        frames.send(request(sequence)?).await?;
+        if let Ok(Some(Ok(answer))) =
+            tokio::time::timeout(Duration::from_secs(3), results.recv()).await
+        {
+            first = Some(answer.sequence);
+            break;
+        }
+    }
+    let last = first.ok_or("no frame answered")? + 1;
+    frames.send(request(last)?).await?;
+    drop(frames);
+    let mut sequences = Vec::new();
+    while let Ok(Some(r)) = tokio::time::timeout(Duration::from_secs(10), results.recv()).await {
+        sequences.push(r.map(|a| a.sequence)?);
+    }
+    Ok((last, sequences))
+}

@@ -84,13 +84,49 @@ impl CostKernel {
     }
 }
 
+/// A kernel module's `census_row`: the plain loop of [`census_row`] compiled for the CPU
+/// features `$features` (the compiler vectorises it as wide as they allow). Only
+/// `CostKernel::detect` makes the kernel that calls it, and only when the module's
+/// `available()` said the CPU has them.
+#[cfg(target_arch = "x86_64")]
+macro_rules! census_row_compiled_for {
+    ($features:literal) => {
+        /// [`super::census_row`] compiled for this module's CPU features.
+        #[inline(always)]
+        pub(super) fn census_row<P: super::CensusPixel>(
+            img: &[P],
+            w: usize,
+            h: usize,
+            y: usize,
+            words: &mut [P::Word],
+            row: &mut [u64],
+        ) {
+            #[target_feature(enable = $features)]
+            fn compiled<P: super::CensusPixel>(
+                img: &[P],
+                w: usize,
+                h: usize,
+                y: usize,
+                words: &mut [P::Word],
+                row: &mut [u64],
+            ) {
+                super::census_row(img, w, h, y, words, row);
+            }
+            // SAFETY: the one precondition of a `target_feature` function is that the CPU
+            // has the features; the kernel that calls this exists only after `available()`
+            // said so.
+            unsafe { compiled(img, w, h, y, words, row) }
+        }
+    };
+}
+
 /// The census and cost kernels for AVX-512 with VPOPCNTDQ and VBMI (Ice Lake, Sapphire
 /// Rapids, Zen 4 and later): the plain loop of [`census_row`] compiled for it (the
 /// compiler vectorises it 512 bits wide), and the costs written with intrinsics.
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx512 {
-    use super::{CensusPixel, DisparityCount};
+    use super::DisparityCount;
     use core::arch::x86_64::{
         __m512i, _mm512_or_si512, _mm512_permutexvar_epi8, _mm512_popcnt_epi64, _mm512_set1_epi64,
         _mm512_slli_epi64, _mm512_xor_si512,
@@ -119,31 +155,7 @@ mod avx512 {
         unsafe { costs_of_row_avx512(left, right, d, out) }
     }
 
-    /// [`super::census_row`] on a CPU with the features of [`available`].
-    #[inline(always)]
-    pub(super) fn census_row<P: CensusPixel>(
-        img: &[P],
-        w: usize,
-        h: usize,
-        y: usize,
-        words: &mut [P::Word],
-        row: &mut [u64],
-    ) {
-        // SAFETY: as in `costs_of_row`.
-        unsafe { census_row_avx512(img, w, h, y, words, row) }
-    }
-
-    #[target_feature(enable = "avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx512vbmi")]
-    fn census_row_avx512<P: CensusPixel>(
-        img: &[P],
-        w: usize,
-        h: usize,
-        y: usize,
-        words: &mut [P::Word],
-        row: &mut [u64],
-    ) {
-        super::census_row(img, w, h, y, words, row);
-    }
+    census_row_compiled_for!("avx2,avx512f,avx512bw,avx512vl,avx512vpopcntdq,avx512vbmi");
 
     /// Disparities per 512-bit register of costs.
     const GROUP: usize = 64;
@@ -190,40 +202,13 @@ mod avx512 {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 mod avx2 {
-    use super::CensusPixel;
 
     /// Whether this CPU has AVX2.
     pub(super) fn available() -> bool {
         std::arch::is_x86_feature_detected!("avx2")
     }
 
-    /// [`super::census_row`] on a CPU with AVX2. Only `CostKernel::detect` makes the
-    /// kernel that calls this, and only when `available()`.
-    #[inline(always)]
-    pub(super) fn census_row<P: CensusPixel>(
-        img: &[P],
-        w: usize,
-        h: usize,
-        y: usize,
-        words: &mut [P::Word],
-        row: &mut [u64],
-    ) {
-        // SAFETY: the one precondition of a `target_feature` function is that the CPU has
-        // the features; `CostKernel::Avx2` exists only after `available()` said so.
-        unsafe { census_row_avx2(img, w, h, y, words, row) }
-    }
-
-    #[target_feature(enable = "avx2")]
-    fn census_row_avx2<P: CensusPixel>(
-        img: &[P],
-        w: usize,
-        h: usize,
-        y: usize,
-        words: &mut [P::Word],
-        row: &mut [u64],
-    ) {
-        super::census_row(img, w, h, y, words, row);
-    }
+    census_row_compiled_for!("avx2");
 }
 
 /// The matching costs of one row (W × D) from the census rows of both images: the Hamming
