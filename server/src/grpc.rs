@@ -96,9 +96,13 @@ impl Forwarding {
         }
         match self.links.get(&frame.robot_id) {
             Some((link, _)) => {
-                link.send(frame).await?;
+                // Counted first: the owner's answer may come back before `send` returns.
                 self.unanswered.send_modify(|n| *n += 1);
-                Ok(())
+                let sent = link.send(frame).await;
+                if sent.is_err() {
+                    self.unanswered.send_modify(|n| *n = n.saturating_sub(1));
+                }
+                sent
             }
             None => Ok(()),
         }
