@@ -1017,11 +1017,9 @@ impl GroundCalibrator {
     fn below_accepted_floor(&self, reference: &Mount, measured: &Mount) -> Option<RejectReason> {
         let below_m = measured.height_m - reference.height_m;
         let c = &self.config;
-        let parallel = (measured.pitch_rad - reference.pitch_rad)
-            .to_degrees()
-            .abs()
-            <= c.max_pitch_jump_deg
-            && (measured.roll_rad - reference.roll_rad).to_degrees().abs() <= c.max_roll_jump_deg;
+        // Within the jump limits in pitch and roll, the height left free.
+        let parallel_limits = [c.max_pitch_jump_deg, f64::INFINITY, c.max_roll_jump_deg];
+        let parallel = beyond(reference, measured, parallel_limits).is_none();
         (self.last_accepted.is_some() && parallel && below_m > c.max_height_jump_m)
             .then_some(RejectReason::BelowAcceptedFloor { below_m })
     }
