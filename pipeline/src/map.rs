@@ -3,6 +3,7 @@
 //! cell (0, 0), row-major, values 0 (free) to 100 (occupied), −1 unknown. Cell (c, r) covers
 //! x from `origin_x + c·res` and y from `origin_y + r·res`.
 
+use crate::segment::label;
 use serde::{Deserialize, Serialize};
 
 /// Cell value of an occupied cell.
@@ -295,42 +296,73 @@ impl MapBuilder {
         labels: &[u16],
         negative: &[bool],
     ) -> &OccupancyGrid {
-        use crate::segment::label;
         self.grid.data.fill(UNKNOWN);
-        let w = camera.width;
-        for (i, &l) in labels.iter().enumerate() {
-            let (u, v) = ((i as u32 % w), (i as u32 / w));
-            let Some(d) = disparity.get(u, v) else {
-                continue;
-            };
-            let (uf, vf) = (f64::from(u), f64::from(v));
-            let seen = frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d)));
-            let is_negative = l >= label::CLUSTER_BASE
-                && negative
-                    .get(usize::from(l - label::CLUSTER_BASE))
-                    .copied()
-                    .unwrap_or(false);
-            let point = if is_negative {
-                // Below the floor: unsafe where the ray leaves the floor (the edge) and
-                // where the point itself lies (the drop's inside), so that the whole drop
-                // is an obstacle and no path is planned across it.
-                if let Some((c, r)) = self.grid.cell_of(seen[0], seen[1]) {
-                    self.grid.set(c, r, OCCUPIED);
+        let w = camera.width as usize;
+        // Row by row over the raw values: no division of the pixel index, no bounds check
+        // per pixel (the arithmetic per point is the same as `point_from_pixel`'s).
+        let rows = disparity
+            .values()
+            .chunks_exact(w)
+            .zip(labels.chunks_exact(w));
+        for (v, (d_row, l_row)) in rows.enumerate() {
+            let vf = v as f64;
+            for (u, (&d, &l)) in d_row.iter().zip(l_row).enumerate() {
+                if !crate::stereo::is_valid_disparity(d) {
+                    continue;
                 }
-                frame.floor_point_of_ray(uf, vf)
-            } else {
-                Some(seen)
-            };
-            let Some(g) = point else { continue };
-            let Some((c, r)) = self.grid.cell_of(g[0], g[1]) else {
-                continue;
-            };
-            if l >= label::CLUSTER_BASE {
-                self.grid.set(c, r, OCCUPIED);
-            } else if l == label::FLOOR && self.grid.get(c, r) != OCCUPIED {
-                self.grid.set(c, r, FREE);
+                // What the pixel makes of its cell; the cell keeps the larger of its value
+                // and that (unknown < free < occupied: an obstacle seen anywhere in a cell
+                // wins over the floor seen beside it).
+                let value = match l {
+                    label::FLOOR => FREE,
+                    l if l >= label::CLUSTER_BASE => OCCUPIED,
+                    _ => continue,
+                };
+                let uf = u as f64;
+                let seen = frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d)));
+                self.mark(frame, (uf, vf), seen, (l, value), negative);
             }
         }
         &self.grid
+    }
+
+    /// Raises the cell of one pixel's point `seen` (ground frame) to `value`, the pixel's
+    /// label `l` saying what it is: a drop's point (negative cluster) raises both its own
+    /// cell and the floor cell where its ray leaves the floor.
+    #[inline]
+    fn mark(
+        &mut self,
+        frame: &crate::geometry::GroundFrame,
+        (uf, vf): (f64, f64),
+        seen: [f64; 3],
+        (l, value): (u16, i8),
+        negative: &[bool],
+    ) {
+        let is_negative = l >= label::CLUSTER_BASE
+            && negative
+                .get(usize::from(l - label::CLUSTER_BASE))
+                .copied()
+                .unwrap_or(false);
+        let point = if is_negative {
+            // Below the floor: unsafe where the ray leaves the floor (the edge) and where
+            // the point itself lies (the drop's inside), so that the whole drop is an
+            // obstacle and no path is planned across it.
+            self.raise(seen, OCCUPIED);
+            frame.floor_point_of_ray(uf, vf)
+        } else {
+            Some(seen)
+        };
+        if let Some(g) = point {
+            self.raise(g, value);
+        }
+    }
+
+    /// Raises the cell under ground point `g` to `value` (nothing off the grid).
+    #[inline]
+    fn raise(&mut self, g: [f64; 3], value: i8) {
+        if let Some((c, r)) = self.grid.cell_of(g[0], g[1]) {
+            let cell = &mut self.grid.data[r as usize * self.grid.width as usize + c as usize];
+            *cell = (*cell).max(value);
+        }
     }
 }

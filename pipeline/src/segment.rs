@@ -392,26 +392,28 @@ impl Segmenter {
         classes: &[PixelClass],
         frame: &GroundFrame,
     ) {
-        let (w, h) = (self.camera.width, self.camera.height);
-        for v in 0..h {
-            for u in 0..w {
-                let i = (v * w + u) as usize;
-                self.pixel_voxel[i] = NONE;
-                let bit = match classes[i] {
+        let w = self.camera.width as usize;
+        self.pixel_voxel.fill(NONE);
+        let rows = disparity
+            .values()
+            .chunks_exact(w)
+            .zip(classes.chunks_exact(w));
+        for (v, (d_row, c_row)) in rows.enumerate() {
+            let floor_row = v % FLOOR_SAMPLE_STEP as usize == 0;
+            for (u, (&d, &class)) in d_row.iter().zip(c_row).enumerate() {
+                let bit = match class {
                     PixelClass::Positive => BIT_POSITIVE,
                     PixelClass::Negative => BIT_NEGATIVE,
                     // Floor counted on every FLOOR_SAMPLE_STEP-th pixel and row: a count per
                     // 10 cm cell needs no more, and it is most of the image.
-                    PixelClass::Floor
-                        if u % FLOOR_SAMPLE_STEP == 0 && v % FLOOR_SAMPLE_STEP == 0 =>
-                    {
-                        0
-                    }
+                    PixelClass::Floor if floor_row && u % FLOOR_SAMPLE_STEP as usize == 0 => 0,
                     _ => continue,
                 };
-                let Some(d) = disparity.get(u, v) else {
+                if !crate::stereo::is_valid_disparity(d) {
                     continue;
-                };
+                }
+                let i = v * w + u;
+                let (u, v) = (u as u32, v as u32);
                 let p = self
                     .camera
                     .point_from_pixel(f64::from(u), f64::from(v), f64::from(d));
@@ -499,30 +501,27 @@ impl Segmenter {
         classes: &[PixelClass],
         frame: &GroundFrame,
     ) {
-        let (w, h) = (self.camera.width, self.camera.height);
-        for v in 0..h {
-            for u in 0..w {
-                let i = (v * w + u) as usize;
-                let vx = self.pixel_voxel[i];
-                if vx == NONE {
-                    continue;
-                }
-                let k = usize::from(classes[i] == PixelClass::Negative);
-                let comp = self.component[k][vx as usize];
-                let Some(d) = disparity.get(u, v) else {
-                    continue;
-                };
-                // Extents only from voxels that several pixels agree on: single stray
-                // points at occlusion edges would otherwise stretch the box.
-                let dense = self.voxel_pixels[vx as usize] >= MIN_EXTENT_VOXEL_PIXELS;
-                let g = frame.camera_to_ground(self.camera.point_from_pixel(
-                    f64::from(u),
-                    f64::from(v),
-                    f64::from(d),
-                ));
-                if let Some(a) = self.accums.get_mut(comp as usize) {
-                    a.add([u, v], d, g, dense, frame);
-                }
+        let w = self.camera.width as usize;
+        let values = disparity.values();
+        for (i, &vx) in self.pixel_voxel.iter().enumerate() {
+            // Only obstacle pixels with a valid disparity have a voxel.
+            if vx == NONE {
+                continue;
+            }
+            let (d, class) = (values[i], classes[i]);
+            let k = usize::from(class == PixelClass::Negative);
+            let comp = self.component[k][vx as usize];
+            // Extents only from voxels that several pixels agree on: single stray points at
+            // occlusion edges would otherwise stretch the box.
+            let dense = self.voxel_pixels[vx as usize] >= MIN_EXTENT_VOXEL_PIXELS;
+            let (u, v) = ((i % w) as u32, (i / w) as u32);
+            let g = frame.camera_to_ground(self.camera.point_from_pixel(
+                f64::from(u),
+                f64::from(v),
+                f64::from(d),
+            ));
+            if let Some(a) = self.accums.get_mut(comp as usize) {
+                a.add([u, v], d, g, dense, frame);
             }
         }
     }
@@ -544,32 +543,36 @@ impl Segmenter {
         }
     }
 
-    /// Labels every pixel: its class, or its cluster.
+    /// Labels every pixel: its class, or its cluster. Only obstacle pixels have a voxel
+    /// (`pixel_voxel`); an obstacle pixel without a cluster is ignored.
     fn label_pixels(&mut self, classes: &[PixelClass]) {
-        for (i, lab) in self.labels.iter_mut().enumerate() {
-            *lab = match classes[i] {
-                PixelClass::NoData => label::NO_DISPARITY,
-                PixelClass::Floor => label::FLOOR,
-                PixelClass::Ignored => label::IGNORED,
-                PixelClass::Positive | PixelClass::Negative => {
-                    let vx = self.pixel_voxel[i];
-                    let k = usize::from(classes[i] == PixelClass::Negative);
-                    let cluster = if vx == NONE {
-                        NONE
-                    } else {
-                        let comp = self.component[k][vx as usize];
-                        self.cluster_of_component
-                            .get(comp as usize)
-                            .copied()
-                            .unwrap_or(NONE)
-                    };
-                    if cluster == NONE {
-                        label::IGNORED
-                    } else {
-                        label::CLUSTER_BASE + cluster as u16
-                    }
-                }
+        let pixels = self.labels.iter_mut().zip(classes).zip(&self.pixel_voxel);
+        for ((lab, &class), &vx) in pixels {
+            let cluster = if vx == NONE {
+                NONE
+            } else {
+                let k = usize::from(class == PixelClass::Negative);
+                let comp = self.component[k][vx as usize];
+                self.cluster_of_component
+                    .get(comp as usize)
+                    .copied()
+                    .unwrap_or(NONE)
+            };
+            *lab = if cluster != NONE {
+                label::CLUSTER_BASE + cluster as u16
+            } else {
+                class_label(class)
             };
         }
+    }
+}
+
+/// The label of a pixel of class `class` that is in no cluster.
+#[inline]
+fn class_label(class: PixelClass) -> u16 {
+    match class {
+        PixelClass::NoData => label::NO_DISPARITY,
+        PixelClass::Floor => label::FLOOR,
+        PixelClass::Ignored | PixelClass::Positive | PixelClass::Negative => label::IGNORED,
     }
 }

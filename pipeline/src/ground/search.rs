@@ -221,18 +221,18 @@ impl FloorSearch {
     }
 
     fn score(&self, plane: &FloorDisparityPlane, subset: Option<&[u32]>) -> PlaneScore {
+        // `classify`'s verdicts counted without a branch per sample: RANSAC scores every
+        // hypothesis on every scoring sample, and the verdicts vary from sample to sample.
         let mut score = PlaneScore::default();
-        let mut add = |s: &Sample| match self.classify(plane, s) {
-            Fit::OutOfView => {}
-            Fit::Inlier => {
-                score.inliers += 1;
-                score.in_view += 1;
-            }
-            Fit::Below => {
-                score.below += 1;
-                score.in_view += 1;
-            }
-            Fit::Above => score.in_view += 1,
+        let mut add = |s: &Sample| {
+            let p = plane.at(f64::from(s.u), f64::from(s.v));
+            let in_view = !(p <= 0.5 || p >= self.max_disparity - 1.0);
+            let d = f64::from(s.d);
+            let inlier = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
+            let below = !inlier & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
+            score.in_view += usize::from(in_view);
+            score.inliers += usize::from(in_view & inlier);
+            score.below += usize::from(in_view & below);
         };
         match subset {
             Some(idx) => idx.iter().for_each(|&i| add(&self.samples[i as usize])),

@@ -82,6 +82,12 @@ const DISPARITY_MASK: i32 = (1 << DISPARITY_BITS) - 1;
 /// Marks a pixel without disparity in [`DisparityImage`].
 pub const INVALID_DISPARITY: f32 = -1.0;
 
+/// Whether a raw disparity value is a disparity (not negative, not NaN).
+#[inline]
+pub fn is_valid_disparity(d: f32) -> bool {
+    d >= 0.0
+}
+
 /// Errors of the stereo matcher.
 #[derive(Debug, thiserror::Error)]
 pub enum StereoError {
@@ -250,7 +256,7 @@ impl DisparityImage {
     #[inline]
     pub fn get(&self, u: u32, v: u32) -> Option<f32> {
         let d = self.data[v as usize * self.width as usize + u as usize];
-        (d >= 0.0).then_some(d)
+        is_valid_disparity(d).then_some(d)
     }
 
     /// Fraction of valid pixels.
