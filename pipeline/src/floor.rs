@@ -82,6 +82,98 @@ impl Default for FloorConfig {
     }
 }
 
+/// Rows per band of [`FloorClassifier::classify`]'s parallel loop: enough work per task
+/// (~20 µs) that handing it out costs little.
+const CLASSIFY_BAND_ROWS: usize = 8;
+
+/// What classifies a pixel in one frame: the floor model, the height band and the ranges.
+#[derive(Debug, Clone, Copy)]
+struct RowRule<'a> {
+    frame: crate::geometry::GroundFrame,
+    plane: crate::geometry::FloorDisparityPlane,
+    /// The learned per-row floor disparity, when the model is learned.
+    profile: Option<&'a [f32]>,
+    height: f64,
+    doffs: f64,
+    noise_px: f64,
+    band_m: f64,
+    robot_height_m: f64,
+    d_far: f64,
+    d_gap_far: f64,
+    full_range_from_u: u32,
+}
+
+impl RowRule<'_> {
+    /// Classifies row `v` (`values`) into `classes` and its gap candidates into `gaps`;
+    /// returns the row's obstacle pixels.
+    fn classify_row(
+        &self,
+        v: usize,
+        values: &[f32],
+        classes: &mut [PixelClass],
+        gaps: &mut [u8],
+    ) -> usize {
+        let learned = self.profile.map(|p| f64::from(p[v]));
+        let vf = v as f64;
+        let n = values.len();
+        let (classes, gaps) = (&mut classes[..n], &mut gaps[..n]);
+        let mut obstacles = 0;
+        for u in 0..n {
+            let uf = u as f64;
+            let d_floor = learned.unwrap_or_else(|| self.plane.at(uf, vf));
+            let d = values[u];
+            if !crate::stereo::is_valid_disparity(d) {
+                classes[u] = PixelClass::NoData;
+                // Floor expected and matchable here (not off the right image's edge).
+                let floor_visible = d_floor > 0.0 && uf >= d_floor;
+                gaps[u] = u8::from(floor_visible && d_floor >= self.d_gap_far);
+                continue;
+            }
+            gaps[u] = 0;
+            let class = self.class_of(u as u32, (uf, vf), f64::from(d), d_floor);
+            obstacles += usize::from(matches!(class, PixelClass::Positive | PixelClass::Negative));
+            classes[u] = class;
+        }
+        obstacles
+    }
+
+    /// The class of pixel (u, v) with disparity `d` where the floor's is `d_floor`.
+    #[inline]
+    fn class_of(&self, u: u32, (uf, vf): (f64, f64), d: f64, d_floor: f64) -> PixelClass {
+        let (height, doffs) = (self.height, self.doffs);
+        if d_floor > 0.0 {
+            // h = H (d − d_f) / (d + doffs), or from the ray where no floor is known.
+            let above = height * (d - d_floor) / (d + doffs);
+            let noise_h = height * self.noise_px / (d + doffs);
+            let band = self.band_m.max(noise_h);
+            if above.abs() <= band {
+                PixelClass::Floor
+            } else if d < self.d_far || above > self.robot_height_m {
+                PixelClass::Ignored
+            } else if above > 0.0 {
+                PixelClass::Positive
+            } else if u < self.full_range_from_u {
+                // The match could not search the whole range here: the pixel may be a
+                // nearer surface that the right camera does not see, matched too far.
+                // Below the floor is then no evidence of a drop.
+                PixelClass::Ignored
+            } else {
+                PixelClass::Negative
+            }
+        } else {
+            // Above the horizon (or no learned floor in this row): height from the ray.
+            let above = self.frame.height_above_floor(uf, vf, d);
+            if d < self.d_far || above > self.robot_height_m {
+                PixelClass::Ignored
+            } else if above > self.band_m {
+                PixelClass::Positive
+            } else {
+                PixelClass::Floor
+            }
+        }
+    }
+}
+
 /// The class of a pixel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u8)]
@@ -219,83 +311,69 @@ impl FloorClassifier {
                 expected_height: h,
             });
         }
-        let frame = floor.frame();
-        let plane = frame.floor_plane();
-        let height = frame.height_m();
-        let doffs = self.camera.doffs_px;
-        let c = &self.config;
-        /// Measured σ × this covers ~99 % of floor pixels (2.5σ): floor speckle left as
-        /// obstacle would join real obstacles into one cluster.
-        const NOISE_SIGMAS: f64 = 3.0;
-        let noise_px = c
-            .disparity_noise_px
-            .max(floor_noise_px.unwrap_or(0.0) * NOISE_SIGMAS);
-        let fb = self.camera.fx * self.camera.baseline_m;
-        // Disparity of the farthest obstacle considered.
-        let d_far = fb / c.max_range_m - doffs;
-        let d_gap_far = if c.gap_max_range_m > 0.0 {
-            fb / c.gap_max_range_m - doffs
-        } else {
-            f64::INFINITY
-        };
-        let full_range_from_u = disparity.full_range_from_u();
-        let mut obstacles = 0;
-        for v in 0..h {
-            let learned = match floor {
-                FloorModel::Learned { profile, .. } => Some(f64::from(profile[v as usize])),
-                FloorModel::Plane(_) => None,
-            };
-            let row = v as usize * w as usize;
-            for u in 0..w {
-                let i = row + u as usize;
-                let d_floor = learned.unwrap_or_else(|| plane.at(f64::from(u), f64::from(v)));
-                // Floor expected and matchable here (not off the right image's edge).
-                let floor_visible = d_floor > 0.0 && f64::from(u) >= d_floor;
-                let Some(d) = disparity.get(u, v) else {
-                    self.classes[i] = PixelClass::NoData;
-                    self.gap_mask[i] = u8::from(floor_visible && d_floor >= d_gap_far);
-                    continue;
-                };
-                self.gap_mask[i] = 0;
-                let d = f64::from(d);
-                let class = if d_floor > 0.0 {
-                    // h = H (d − d_f) / (d + doffs), or from the ray where no floor is known.
-                    let above = height * (d - d_floor) / (d + doffs);
-                    let noise_h = height * noise_px / (d + doffs);
-                    let band = c.band_m.max(noise_h);
-                    if above.abs() <= band {
-                        PixelClass::Floor
-                    } else if d < d_far || above > c.robot_height_m {
-                        PixelClass::Ignored
-                    } else if above > 0.0 {
-                        PixelClass::Positive
-                    } else if u < full_range_from_u {
-                        // The match could not search the whole range here: the pixel may
-                        // be a nearer surface that the right camera does not see, matched
-                        // too far. Below the floor is then no evidence of a drop.
-                        PixelClass::Ignored
-                    } else {
-                        PixelClass::Negative
-                    }
-                } else {
-                    // Above the horizon (or no learned floor in this row): height from the ray.
-                    let above = frame.height_above_floor(f64::from(u), f64::from(v), d);
-                    if d < d_far || above > c.robot_height_m {
-                        PixelClass::Ignored
-                    } else if above > c.band_m {
-                        PixelClass::Positive
-                    } else {
-                        PixelClass::Floor
-                    }
-                };
-                obstacles +=
-                    usize::from(matches!(class, PixelClass::Positive | PixelClass::Negative));
-                self.classes[i] = class;
-            }
-        }
+        let rule = self.row_rule(disparity, floor, floor_noise_px);
+        let w = w as usize;
+        let band = CLASSIFY_BAND_ROWS * w;
+        // Rows are classified independently: bands of them run in parallel.
+        use rayon::prelude::*;
+        let obstacles = self
+            .classes
+            .par_chunks_mut(band)
+            .zip(self.gap_mask.par_chunks_mut(band))
+            .zip(disparity.values().par_chunks(band))
+            .enumerate()
+            .map(|(b, ((classes, gaps), values))| {
+                let rows = classes
+                    .chunks_exact_mut(w)
+                    .zip(gaps.chunks_exact_mut(w))
+                    .zip(values.chunks_exact(w));
+                rows.enumerate()
+                    .map(|(k, ((c, g), d))| rule.classify_row(b * CLASSIFY_BAND_ROWS + k, d, c, g))
+                    .sum::<usize>()
+            })
+            .sum();
         self.obstacle_pixels = obstacles;
         self.find_gaps(floor);
         Ok(())
+    }
+
+    /// The per-pixel rule of [`Self::classify`] for this frame.
+    fn row_rule<'a>(
+        &self,
+        disparity: &DisparityImage,
+        floor: &'a FloorModel<'a>,
+        floor_noise_px: Option<f64>,
+    ) -> RowRule<'a> {
+        let c = &self.config;
+        let doffs = self.camera.doffs_px;
+        /// Measured σ × this covers ~99 % of floor pixels (2.5σ): floor speckle left as
+        /// obstacle would join real obstacles into one cluster.
+        const NOISE_SIGMAS: f64 = 3.0;
+        let fb = self.camera.fx * self.camera.baseline_m;
+        let frame = floor.frame();
+        RowRule {
+            frame: *frame,
+            plane: frame.floor_plane(),
+            profile: match floor {
+                FloorModel::Learned { profile, .. } => Some(profile),
+                FloorModel::Plane(_) => None,
+            },
+            height: frame.height_m(),
+            doffs,
+            noise_px: c
+                .disparity_noise_px
+                .max(floor_noise_px.unwrap_or(0.0) * NOISE_SIGMAS),
+            band_m: c.band_m,
+            robot_height_m: c.robot_height_m,
+            // Disparity of the farthest obstacle considered.
+            d_far: fb / c.max_range_m - doffs,
+            d_gap_far: if c.gap_max_range_m > 0.0 {
+                fb / c.gap_max_range_m - doffs
+            } else {
+                f64::INFINITY
+            },
+            full_range_from_u: disparity.full_range_from_u(),
+        }
     }
 
     /// Connected regions of `gap_mask` whose floor area is at least the robot's footprint.

@@ -245,6 +245,147 @@ impl Default for MapConfig {
 #[derive(Debug)]
 pub struct MapBuilder {
     grid: OccupancyGrid,
+    /// The cells of the second and later bands of rows, each merged into `grid` (kept from
+    /// frame to frame: allocated on the first frame with that many threads).
+    band_cells: Vec<Vec<i8>>,
+}
+
+/// Most bands of image rows [`MapBuilder::build`] splits a frame into (more threads gain
+/// little on a stage of a few milliseconds, and every band costs a grid to merge).
+const MAP_MAX_BANDS: usize = 4;
+
+/// The geometry of a grid's cells, for marking them from several threads.
+#[derive(Debug, Clone, Copy)]
+struct CellIndex {
+    origin_m: [f64; 2],
+    per_m: f64,
+    width: u32,
+    height: u32,
+}
+
+impl CellIndex {
+    fn of(grid: &OccupancyGrid) -> Self {
+        Self {
+            origin_m: grid.origin_m,
+            per_m: grid.resolution_m.recip(),
+            width: grid.width,
+            height: grid.height,
+        }
+    }
+
+    /// Index of the cell under ground point `g`, as [`OccupancyGrid::cell_of`].
+    #[inline]
+    fn index_of(&self, g: [f64; 3]) -> Option<usize> {
+        let c = ((g[0] - self.origin_m[0]) * self.per_m).floor();
+        let r = ((g[1] - self.origin_m[1]) * self.per_m).floor();
+        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
+            // Through u32 as `cell_of`: f64 to usize has no single instruction on x86-64.
+            .then(|| (r as u32) as usize * self.width as usize + (c as u32) as usize)
+    }
+}
+
+/// What marks cells from one frame's pixels (see [`MapBuilder::build`]). The geometry is
+/// held by value and copied into each band's loop: the cells are bytes, and a byte store
+/// may alias anything as far as the compiler knows, so geometry behind a reference is read
+/// again for every pixel.
+#[derive(Clone)]
+struct Marker<'a> {
+    camera: crate::camera::CameraModel,
+    frame: crate::geometry::GroundFrame,
+    cells: CellIndex,
+    negative: &'a [bool],
+}
+
+/// One band of rows of [`MapBuilder::build`] and the cells it marks.
+struct BandJob<'a> {
+    first_row: usize,
+    values: &'a [f32],
+    labels: &'a [u16],
+    data: &'a mut [i8],
+}
+
+impl Marker<'_> {
+    /// Runs the band jobs, halves of them in parallel.
+    fn mark_bands(&self, jobs: &mut [Option<BandJob<'_>>]) {
+        match jobs {
+            [] => {}
+            [job] => {
+                if let Some(j) = job {
+                    self.mark_rows(j.first_row, j.values, j.labels, j.data);
+                }
+            }
+            _ => {
+                let (a, b) = jobs.split_at_mut(jobs.len() / 2);
+                rayon::join(|| self.mark_bands(a), || self.mark_bands(b));
+            }
+        }
+    }
+
+    /// Marks the cells of image rows `first_row ..` (`values` and `labels`, whole rows)
+    /// into `data`.
+    fn mark_rows(&self, first_row: usize, values: &[f32], labels: &[u16], data: &mut [i8]) {
+        self.clone().mark_rows_here(first_row, values, labels, data);
+    }
+
+    #[inline(always)]
+    fn mark_rows_here(self, first_row: usize, values: &[f32], labels: &[u16], data: &mut [i8]) {
+        let w = self.camera.width as usize;
+        let rows = values.chunks_exact(w).zip(labels.chunks_exact(w));
+        for (k, (d_row, l_row)) in rows.enumerate() {
+            let vf = (first_row + k) as f64;
+            for (u, (&d, &l)) in d_row.iter().zip(l_row).enumerate() {
+                if !crate::stereo::is_valid_disparity(d) {
+                    continue;
+                }
+                // What the pixel makes of its cell; the cell keeps the larger of its value
+                // and that (unknown < free < occupied: an obstacle seen anywhere in a cell
+                // wins over the floor seen beside it).
+                let value = match l {
+                    label::FLOOR => FREE,
+                    l if l >= label::CLUSTER_BASE => OCCUPIED,
+                    _ => continue,
+                };
+                let uf = u as f64;
+                let seen =
+                    self.frame
+                        .camera_to_ground(self.camera.point_from_pixel(uf, vf, f64::from(d)));
+                self.mark(data, (uf, vf), seen, (l, value));
+            }
+        }
+    }
+
+    /// Raises the cell of one pixel's point `seen` (ground frame) to `value`, the pixel's
+    /// label `l` saying what it is: a drop's point (negative cluster) raises both its own
+    /// cell and the floor cell where its ray leaves the floor.
+    #[inline]
+    fn mark(&self, data: &mut [i8], (uf, vf): (f64, f64), seen: [f64; 3], (l, value): (u16, i8)) {
+        let is_negative = l >= label::CLUSTER_BASE
+            && self
+                .negative
+                .get(usize::from(l - label::CLUSTER_BASE))
+                .copied()
+                .unwrap_or(false);
+        let point = if is_negative {
+            // Below the floor: unsafe where the ray leaves the floor (the edge) and where
+            // the point itself lies (the drop's inside), so that the whole drop is an
+            // obstacle and no path is planned across it.
+            raise(data, self.cells.index_of(seen), OCCUPIED);
+            self.frame.floor_point_of_ray(uf, vf)
+        } else {
+            Some(seen)
+        };
+        if let Some(g) = point {
+            raise(data, self.cells.index_of(g), value);
+        }
+    }
+}
+
+/// Raises cell `i` of `data` to `value` (nothing off the grid).
+#[inline]
+fn raise(data: &mut [i8], i: Option<usize>, value: i8) {
+    if let Some(cell) = i.and_then(|i| data.get_mut(i)) {
+        *cell = (*cell).max(value);
+    }
 }
 
 impl MapBuilder {
@@ -279,6 +420,7 @@ impl MapBuilder {
                 height,
                 UNKNOWN,
             )?,
+            band_cells: Vec::new(),
         })
     }
 
@@ -287,7 +429,8 @@ impl MapBuilder {
         &self.grid
     }
 
-    /// Builds the grid from a frame's disparity, pixel labels and ground geometry.
+    /// Builds the grid from a frame's disparity, pixel labels and ground geometry. Bands of
+    /// rows run in parallel, each into its own cells, merged by the larger value.
     pub fn build(
         &mut self,
         camera: &crate::camera::CameraModel,
@@ -296,73 +439,41 @@ impl MapBuilder {
         labels: &[u16],
         negative: &[bool],
     ) -> &OccupancyGrid {
+        let marker = Marker {
+            camera: camera.clone(),
+            frame: *frame,
+            cells: CellIndex::of(&self.grid),
+            negative,
+        };
+        let (w, h) = (camera.width as usize, camera.height as usize);
+        let bands = rayon::current_num_threads().clamp(1, MAP_MAX_BANDS);
+        let rows_per_band = h.div_ceil(bands).max(1);
+        let n = self.grid.data.len();
+        self.band_cells.resize_with(bands - 1, Vec::new);
         self.grid.data.fill(UNKNOWN);
-        let w = camera.width as usize;
-        // Row by row over the raw values: no division of the pixel index, no bounds check
-        // per pixel (the arithmetic per point is the same as `point_from_pixel`'s).
-        let rows = disparity
-            .values()
-            .chunks_exact(w)
-            .zip(labels.chunks_exact(w));
-        for (v, (d_row, l_row)) in rows.enumerate() {
-            let vf = v as f64;
-            for (u, (&d, &l)) in d_row.iter().zip(l_row).enumerate() {
-                if !crate::stereo::is_valid_disparity(d) {
-                    continue;
-                }
-                // What the pixel makes of its cell; the cell keeps the larger of its value
-                // and that (unknown < free < occupied: an obstacle seen anywhere in a cell
-                // wins over the floor seen beside it).
-                let value = match l {
-                    label::FLOOR => FREE,
-                    l if l >= label::CLUSTER_BASE => OCCUPIED,
-                    _ => continue,
-                };
-                let uf = u as f64;
-                let seen = frame.camera_to_ground(camera.point_from_pixel(uf, vf, f64::from(d)));
-                self.mark(frame, (uf, vf), seen, (l, value), negative);
+        for cells in &mut self.band_cells {
+            cells.resize(n, UNKNOWN);
+            cells.fill(UNKNOWN);
+        }
+        let (values, band) = (disparity.values(), rows_per_band * w);
+        let outputs = std::iter::once(&mut self.grid.data).chain(self.band_cells.iter_mut());
+        // One job per band, on the stack: the bands are split between threads by halves.
+        let mut jobs: [Option<BandJob<'_>>; MAP_MAX_BANDS] = Default::default();
+        let bands_of_rows = values.chunks(band).zip(labels.chunks(band)).zip(outputs);
+        for (b, (job, ((values, labels), data))) in jobs.iter_mut().zip(bands_of_rows).enumerate() {
+            *job = Some(BandJob {
+                first_row: b * rows_per_band,
+                values,
+                labels,
+                data,
+            });
+        }
+        marker.mark_bands(&mut jobs);
+        for cells in &self.band_cells {
+            for (g, &c) in self.grid.data.iter_mut().zip(cells) {
+                *g = (*g).max(c);
             }
         }
         &self.grid
-    }
-
-    /// Raises the cell of one pixel's point `seen` (ground frame) to `value`, the pixel's
-    /// label `l` saying what it is: a drop's point (negative cluster) raises both its own
-    /// cell and the floor cell where its ray leaves the floor.
-    #[inline]
-    fn mark(
-        &mut self,
-        frame: &crate::geometry::GroundFrame,
-        (uf, vf): (f64, f64),
-        seen: [f64; 3],
-        (l, value): (u16, i8),
-        negative: &[bool],
-    ) {
-        let is_negative = l >= label::CLUSTER_BASE
-            && negative
-                .get(usize::from(l - label::CLUSTER_BASE))
-                .copied()
-                .unwrap_or(false);
-        let point = if is_negative {
-            // Below the floor: unsafe where the ray leaves the floor (the edge) and where
-            // the point itself lies (the drop's inside), so that the whole drop is an
-            // obstacle and no path is planned across it.
-            self.raise(seen, OCCUPIED);
-            frame.floor_point_of_ray(uf, vf)
-        } else {
-            Some(seen)
-        };
-        if let Some(g) = point {
-            self.raise(g, value);
-        }
-    }
-
-    /// Raises the cell under ground point `g` to `value` (nothing off the grid).
-    #[inline]
-    fn raise(&mut self, g: [f64; 3], value: i8) {
-        if let Some((c, r)) = self.grid.cell_of(g[0], g[1]) {
-            let cell = &mut self.grid.data[r as usize * self.grid.width as usize + c as usize];
-            *cell = (*cell).max(value);
-        }
     }
 }

@@ -873,3 +873,55 @@ fn a_drop_over_the_whole_floor_under_a_wrong_mount_is_implausible_geometry() -> 
     assert!(!report.path.ok_or("path")?.trusted);
     Ok(())
 }
+
+/// What one frame of the room answers, run on a pool of `threads` threads: the disparity,
+/// the pixel labels, the clusters, the map and the path (timings left out).
+type Answer = (
+    Vec<f32>,
+    Vec<u16>,
+    Vec<stereonav_pipeline::segment::Cluster>,
+    Option<stereonav_pipeline::map::OccupancyGrid>,
+    Option<Vec<[f64; 2]>>,
+);
+
+fn room_answer(threads: usize) -> Result<Answer, Box<dyn std::error::Error>> {
+    let scene = scenes::room();
+    let r = render(&scene)?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let camera = scene.camera_model()?;
+    pool.install(|| -> Result<Answer, stereonav_pipeline::PipelineError> {
+        let mut p = Pipeline::new(&camera, &PipelineConfig::default())?;
+        let f = p.process_to(&r.left, &r.right, Some([3.0, 0.0]))?;
+        Ok((
+            f.disparity.values().to_vec(),
+            f.labels.to_vec(),
+            f.clusters.to_vec(),
+            f.map.cloned(),
+            f.path.map(|p| p.waypoints_m),
+        ))
+    })
+    .map_err(Into::into)
+}
+
+/// Stages split into bands across threads (stereo strips, floor rows, map rows merged by
+/// the larger cell value) give the same answer on one thread and on several, the map and
+/// the path included.
+#[test]
+fn the_answer_does_not_depend_on_the_number_of_threads() -> TestResult {
+    let one = room_answer(1)?;
+    assert!(one.1.iter().any(|&l| l >= 3), "the room has clusters");
+    let map = one.3.as_ref().ok_or("a map")?;
+    assert!(map.data.contains(&100) && map.data.contains(&0));
+    assert!(one.4.as_ref().is_some_and(|w| w.len() > 1), "a path");
+    for threads in [2, 3] {
+        let many = room_answer(threads)?;
+        assert!(one.0 == many.0, "disparity differs with {threads} threads");
+        assert!(one.1 == many.1, "labels differ with {threads} threads");
+        assert_eq!(one.2, many.2, "clusters with {threads} threads");
+        assert!(one.3 == many.3, "map differs with {threads} threads");
+        assert_eq!(one.4, many.4, "path with {threads} threads");
+    }
+    Ok(())
+}
