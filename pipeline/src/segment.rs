@@ -194,6 +194,11 @@ impl Accum {
 
 /// No voxel / no component.
 const NONE: u32 = u32::MAX;
+/// Marks a floor sample's ground cell in `pixel_voxel` during phase 1 (voxel and cell
+/// indices stay below 2^26: the grid has under 64M voxels).
+const FLOOR_CELL: u32 = 1 << 31;
+/// Rows per band of phase 1's parallel loop.
+const VOXEL_BAND_ROWS: usize = 8;
 /// Occupancy bits of a voxel, per obstacle kind.
 const BIT_POSITIVE: u8 = 1;
 const BIT_NEGATIVE: u8 = 2;
@@ -325,7 +330,9 @@ impl Segmenter {
         if ix < 0.0 || iy < 0.0 || iz < 0.0 {
             return None;
         }
-        let (ix, iy, iz) = (ix as usize, iy as usize, iz as usize);
+        // Through u32: f64 to usize has no single instruction on x86-64, and a value past
+        // u32::MAX saturates to it, out of the grid as it should be.
+        let (ix, iy, iz) = (ix as u32 as usize, iy as u32 as usize, iz as u32 as usize);
         (ix < self.dims[0] && iy < self.dims[1] && iz < self.dims[2])
             .then(|| (ix * self.dims[1] + iy) * self.dims[2] + iz)
     }
@@ -385,53 +392,92 @@ impl Segmenter {
     }
 
     /// Phase 1: marks the voxels of obstacle pixels, and counts the floor pixels per
-    /// ground cell.
+    /// ground cell. Each pixel's voxel (or a floor sample's ground cell) is found in bands
+    /// of rows on every thread the frame has, then counted in pixel order.
     fn mark_voxels(
         &mut self,
         disparity: &DisparityImage,
         classes: &[PixelClass],
         frame: &GroundFrame,
     ) {
+        use rayon::prelude::*;
         let w = self.camera.width as usize;
-        self.pixel_voxel.fill(NONE);
-        let rows = disparity
-            .values()
-            .chunks_exact(w)
-            .zip(classes.chunks_exact(w));
-        for (v, (d_row, c_row)) in rows.enumerate() {
-            let floor_row = v % FLOOR_SAMPLE_STEP as usize == 0;
-            for (u, (&d, &class)) in d_row.iter().zip(c_row).enumerate() {
-                let bit = match class {
-                    PixelClass::Positive => BIT_POSITIVE,
-                    PixelClass::Negative => BIT_NEGATIVE,
+        let band = VOXEL_BAND_ROWS * w;
+        let mut pixel_voxel = std::mem::take(&mut self.pixel_voxel);
+        let this = &*self;
+        pixel_voxel
+            .par_chunks_mut(band)
+            .zip(disparity.values().par_chunks(band))
+            .zip(classes.par_chunks(band))
+            .enumerate()
+            .for_each(|(b, ((out, values), classes))| {
+                this.voxels_of_rows(b * VOXEL_BAND_ROWS, (values, classes), frame, out);
+            });
+        for (vx, &class) in pixel_voxel.iter_mut().zip(classes) {
+            if *vx == NONE {
+                continue;
+            }
+            if *vx & FLOOR_CELL != 0 {
+                self.floor_cells[(*vx & !FLOOR_CELL) as usize] +=
+                    FLOOR_SAMPLE_STEP * FLOOR_SAMPLE_STEP;
+                *vx = NONE;
+                continue;
+            }
+            let v = *vx as usize;
+            if self.occupancy[v] == 0 {
+                self.touched.push(*vx);
+            }
+            self.occupancy[v] |= if class == PixelClass::Negative {
+                BIT_NEGATIVE
+            } else {
+                BIT_POSITIVE
+            };
+            self.voxel_pixels[v] += 1;
+        }
+        self.pixel_voxel = pixel_voxel;
+    }
+
+    /// The voxel of each obstacle pixel of image rows `first_row ..` (`values` and
+    /// `classes`, whole rows) into `out`, [`FLOOR_CELL`] with the ground cell for a floor
+    /// sample, [`NONE`] for every other pixel.
+    fn voxels_of_rows(
+        &self,
+        first_row: usize,
+        (values, classes): (&[f32], &[PixelClass]),
+        frame: &GroundFrame,
+        out: &mut [u32],
+    ) {
+        let w = self.camera.width as usize;
+        let rows = values.chunks_exact(w).zip(classes.chunks_exact(w));
+        for (k, ((d_row, c_row), out)) in rows.zip(out.chunks_exact_mut(w)).enumerate() {
+            let v = first_row + k;
+            let floor_row = v.is_multiple_of(FLOOR_SAMPLE_STEP as usize);
+            for (u, ((&d, &class), vx)) in d_row.iter().zip(c_row).zip(out).enumerate() {
+                *vx = NONE;
+                let floor = match class {
+                    PixelClass::Positive | PixelClass::Negative => false,
                     // Floor counted on every FLOOR_SAMPLE_STEP-th pixel and row: a count per
                     // 10 cm cell needs no more, and it is most of the image.
-                    PixelClass::Floor if floor_row && u % FLOOR_SAMPLE_STEP as usize == 0 => 0,
+                    PixelClass::Floor
+                        if floor_row && u.is_multiple_of(FLOOR_SAMPLE_STEP as usize) =>
+                    {
+                        true
+                    }
                     _ => continue,
                 };
                 if !crate::stereo::is_valid_disparity(d) {
                     continue;
                 }
-                let i = v * w + u;
-                let (u, v) = (u as u32, v as u32);
                 let p = self
                     .camera
-                    .point_from_pixel(f64::from(u), f64::from(v), f64::from(d));
+                    .point_from_pixel(u as f64, v as f64, f64::from(d));
                 let g = frame.camera_to_ground(p);
-                if bit == 0 {
-                    if let Some(vx) = self.voxel_of([g[0], g[1], 0.0]) {
-                        self.floor_cells[vx / self.dims[2]] +=
-                            FLOOR_SAMPLE_STEP * FLOOR_SAMPLE_STEP;
+                if floor {
+                    if let Some(cell) = self.voxel_of([g[0], g[1], 0.0]) {
+                        *vx = FLOOR_CELL | (cell / self.dims[2]) as u32;
                     }
-                    continue;
-                }
-                if let Some(vx) = self.voxel_of(g) {
-                    if self.occupancy[vx] == 0 {
-                        self.touched.push(vx as u32);
-                    }
-                    self.occupancy[vx] |= bit;
-                    self.voxel_pixels[vx] += 1;
-                    self.pixel_voxel[i] = vx as u32;
+                } else if let Some(cell) = self.voxel_of(g) {
+                    *vx = cell as u32;
                 }
             }
         }

@@ -352,7 +352,7 @@ impl FloorSearch {
     ) -> Option<FloorFound> {
         let pixels = self.measure_support(disparity, &plane);
         let grid_score = self.score(&plane, None);
-        let noise_px = self.floor_noise(camera, disparity, &plane)?;
+        let noise_px = self.floor_noise(disparity, &plane)?;
         let h = f64::from(camera.height);
         let rows = self.row_support.iter().filter(|&&n| n > 0).count() as u32 * DENSE_STEP;
         Some(FloorFound {
@@ -381,6 +381,26 @@ impl FloorSearch {
         0.0
     }
 
+    /// Calls `visit(u, v, d)` on every `DENSE_STEP`-th pixel with a disparity of every
+    /// `DENSE_STEP`-th row of the searched region, row by row.
+    #[inline(always)]
+    fn for_each_dense_sample(
+        &self,
+        disparity: &DisparityImage,
+        mut visit: impl FnMut(u32, u32, f32),
+    ) {
+        let (w, step) = (disparity.width() as usize, DENSE_STEP as usize);
+        let rows = disparity.values().chunks_exact(w);
+        let rows = rows.enumerate().skip(self.top_row as usize).step_by(step);
+        for (v, row) in rows.take_while(|&(v, _)| v <= self.bottom_row as usize) {
+            for (u, &d) in row.iter().enumerate().step_by(step) {
+                if crate::stereo::is_valid_disparity(d) {
+                    visit(u as u32, v as u32, d);
+                }
+            }
+        }
+    }
+
     /// Counts the (sampled) pixels within the final tolerance of `plane`, per row and column.
     fn measure_support(
         &mut self,
@@ -391,20 +411,20 @@ impl FloorSearch {
         self.row_support.fill(0);
         self.col_support.fill(0);
         let mut n = 0;
-        for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
-            for u in (0..disparity.width()).step_by(DENSE_STEP as usize) {
-                let Some(d) = disparity.get(u, v) else {
-                    continue;
-                };
-                let pred = plane.at(f64::from(u), f64::from(v));
-                if pred <= 0.5 || f64::from(u) < pred || (f64::from(d) - pred).abs() > tol {
-                    continue;
-                }
-                self.row_support[v as usize] += 1;
-                self.col_support[u as usize] += 1;
-                n += 1;
+        let (mut rows, mut cols) = (
+            std::mem::take(&mut self.row_support),
+            std::mem::take(&mut self.col_support),
+        );
+        self.for_each_dense_sample(disparity, |u, v, d| {
+            let pred = plane.at(f64::from(u), f64::from(v));
+            if pred <= 0.5 || f64::from(u) < pred || (f64::from(d) - pred).abs() > tol {
+                return;
             }
-        }
+            rows[v as usize] += 1;
+            cols[u as usize] += 1;
+            n += 1;
+        });
+        (self.row_support, self.col_support) = (rows, cols);
         n
     }
 
@@ -438,7 +458,6 @@ impl FloorSearch {
         disparity: &DisparityImage,
         mut plane: FloorDisparityPlane,
     ) -> Option<FloorDisparityPlane> {
-        let w = disparity.width();
         let mut rms = f64::INFINITY;
         for (pass, &base_tol) in PASS_TOLERANCE_PX.iter().enumerate() {
             let tol = if pass == 0 {
@@ -448,20 +467,15 @@ impl FloorSearch {
             };
             let mut fit = PlaneAccumulator::new(config.estimate_roll);
             let mut sq = 0.0;
-            for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
-                for u in (0..w).step_by(DENSE_STEP as usize) {
-                    let Some(d) = disparity.get(u, v) else {
-                        continue;
-                    };
-                    let (uf, vf, d) = (f64::from(u), f64::from(v), f64::from(d));
-                    let pred = plane.at(uf, vf);
-                    if pred <= 0.5 || uf < pred || (d - pred).abs() > tol {
-                        continue;
-                    }
-                    fit.add(uf, vf, d);
-                    sq += (d - pred).powi(2);
+            self.for_each_dense_sample(disparity, |u, v, d| {
+                let (uf, vf, d) = (f64::from(u), f64::from(v), f64::from(d));
+                let pred = plane.at(uf, vf);
+                if pred <= 0.5 || uf < pred || (d - pred).abs() > tol {
+                    return;
                 }
-            }
+                fit.add(uf, vf, d);
+                sq += (d - pred).powi(2);
+            });
             if fit.count < MIN_DENSE_SAMPLES {
                 return None;
             }
@@ -473,33 +487,23 @@ impl FloorSearch {
 
     /// Robust disparity scatter about the floor plane: 1.4826 × the median absolute residual
     /// of the pixels within 2 px of it (a Gaussian's σ), from a histogram of 0.02 px bins.
-    fn floor_noise(
-        &self,
-        camera: &CameraModel,
-        disparity: &DisparityImage,
-        plane: &FloorDisparityPlane,
-    ) -> Option<f64> {
+    fn floor_noise(&self, disparity: &DisparityImage, plane: &FloorDisparityPlane) -> Option<f64> {
         const BIN_PX: f64 = 0.02;
         const BINS: usize = 100;
         let mut hist = [0u32; BINS];
         let mut n = 0u32;
-        for v in (self.top_row..=self.bottom_row).step_by(DENSE_STEP as usize) {
-            for u in (0..camera.width).step_by(DENSE_STEP as usize) {
-                let Some(d) = disparity.get(u, v) else {
-                    continue;
-                };
-                let (uf, vf) = (f64::from(u), f64::from(v));
-                let pred = plane.at(uf, vf);
-                if pred <= 0.5 || uf < pred {
-                    continue;
-                }
-                let bin = ((f64::from(d) - pred).abs() / BIN_PX) as usize;
-                if bin < BINS {
-                    hist[bin] += 1;
-                    n += 1;
-                }
+        self.for_each_dense_sample(disparity, |u, v, d| {
+            let (uf, vf) = (f64::from(u), f64::from(v));
+            let pred = plane.at(uf, vf);
+            if pred <= 0.5 || uf < pred {
+                return;
             }
-        }
+            let bin = ((f64::from(d) - pred).abs() / BIN_PX) as usize;
+            if bin < BINS {
+                hist[bin] += 1;
+                n += 1;
+            }
+        });
         let mut seen = 0;
         for (i, &c) in hist.iter().enumerate() {
             seen += c;
