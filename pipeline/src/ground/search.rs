@@ -221,24 +221,64 @@ impl FloorSearch {
     }
 
     fn score(&self, plane: &FloorDisparityPlane, subset: Option<&[u32]>) -> PlaneScore {
-        // `classify`'s verdicts counted without a branch per sample: RANSAC scores every
-        // hypothesis on every scoring sample, and the verdicts vary from sample to sample.
         let mut score = PlaneScore::default();
-        let mut add = |s: &Sample| {
-            let p = plane.at(f64::from(s.u), f64::from(s.v));
-            let in_view = !(p <= 0.5 || p >= self.max_disparity - 1.0);
-            let d = f64::from(s.d);
-            let inlier = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
-            let below = !inlier & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
-            score.in_view += usize::from(in_view);
-            score.inliers += usize::from(in_view & inlier);
-            score.below += usize::from(in_view & below);
-        };
         match subset {
-            Some(idx) => idx.iter().for_each(|&i| add(&self.samples[i as usize])),
-            None => self.samples.iter().for_each(add),
+            Some(idx) => idx
+                .iter()
+                .for_each(|&i| self.count(plane, &self.samples[i as usize], &mut score)),
+            None => self
+                .samples
+                .iter()
+                .for_each(|s| self.count(plane, s, &mut score)),
         }
         score
+    }
+
+    /// [`Self::score`]'s value of `plane` on the samples of `subset` when it is above
+    /// `floor`, else `None`, found as soon as it can no longer be: after each chunk of
+    /// samples, a plane that would stay at or below `floor` even were every sample left an
+    /// inlier is given up (most RANSAC hypotheses are, after a few chunks). The bound only
+    /// adds to the inliers and leaves the below count as it is, both of which can only grow:
+    /// the verdict is the full score's.
+    fn value_above(
+        &self,
+        plane: &FloorDisparityPlane,
+        subset: &[u32],
+        floor: Option<f64>,
+    ) -> Option<f64> {
+        /// Samples between two looks at the bound.
+        const CHUNK: usize = 128;
+        let mut score = PlaneScore::default();
+        for (k, chunk) in subset.chunks(CHUNK).enumerate() {
+            for &i in chunk {
+                self.count(plane, &self.samples[i as usize], &mut score);
+            }
+            let left = subset.len().saturating_sub((k + 1) * CHUNK);
+            let best_possible = PlaneScore {
+                inliers: score.inliers + left,
+                ..score
+            };
+            if floor.is_some_and(|f| best_possible.value() <= f) {
+                return None;
+            }
+        }
+        let value = score.value();
+        (!floor.is_some_and(|f| value <= f)).then_some(value)
+    }
+
+    /// Adds `classify`'s verdict on sample `s` to `score`, without a branch: RANSAC scores
+    /// every hypothesis on every scoring sample, and the verdicts vary from sample to
+    /// sample.
+    #[inline(always)]
+    fn count(&self, plane: &FloorDisparityPlane, s: &Sample, score: &mut PlaneScore) {
+        let p = plane.at(f64::from(s.u), f64::from(s.v));
+        let in_view = !(p <= 0.5 || p >= self.max_disparity - 1.0);
+        let d = f64::from(s.d);
+        let inlier = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
+        let below = !inlier & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
+        score.in_view += usize::from(in_view);
+        score.inliers += usize::from(in_view & inlier);
+        score.below += usize::from(in_view & below);
     }
 
     /// Least squares over the samples that are inliers of `plane`.
@@ -277,10 +317,9 @@ impl FloorSearch {
                 if !plausible_plane_of(config, camera, &plane) {
                     return;
                 }
-                let value = this.score(&plane, Some(&scoring)).value();
-                if best.is_some_and(|(_, b)| value <= b) {
+                let Some(value) = this.value_above(&plane, &scoring, best.map(|(_, b)| b)) else {
                     return;
-                }
+                };
                 best = Some((plane, value));
                 match this.refit(config, &plane) {
                     Some(refit) => plane = refit,
@@ -646,4 +685,78 @@ pub fn fit_floor_in_box(
         plane = Some(fit.solve()?);
     }
     Some((plane?.to_mount(camera)?, used))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 640×480 disparity image: a floor `d = 0.12 v − 20` with a ripple, a box standing on
+    /// it (constant disparity) and a patch below it.
+    fn floor_with_a_box() -> DisparityImage {
+        let (w, h) = (640u32, 480u32);
+        let mut data = Vec::with_capacity((w * h) as usize);
+        for v in 0..h {
+            for u in 0..w {
+                let floor = 0.12 * f64::from(v) - 20.0 + 0.4 * (f64::from(u) * 0.37).sin();
+                let d = if (200..320).contains(&u) && (250..400).contains(&v) {
+                    30.0
+                } else if (450..520).contains(&u) && v > 420 {
+                    floor - 8.0
+                } else {
+                    floor
+                };
+                data.push(if d > 0.0 { d as f32 } else { -1.0 });
+            }
+        }
+        DisparityImage::from_vec(w, h, data).expect("sizes match")
+    }
+
+    /// The early-exit score gives the full score's verdict against any best so far: its
+    /// value when above it, `None` when at or below it.
+    #[test]
+    fn value_above_is_the_full_scores_verdict() {
+        let camera = CameraModel {
+            width: 640,
+            height: 480,
+            fx: 450.0,
+            fy: 450.0,
+            cx: 319.5,
+            cy: 239.5,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: Some(64),
+            mount: None,
+        };
+        let mut search = FloorSearch::new(&GroundConfig::default(), &camera);
+        search.collect(&floor_with_a_box());
+        let scoring = std::mem::take(&mut search.scoring);
+        assert!(scoring.len() > 1000, "{} scoring samples", scoring.len());
+        let mut values = Vec::new();
+        for (du, dv, d0) in [
+            (0.0, 0.12, -20.0),
+            (0.001, 0.12, -20.5),
+            (0.0, 0.10, -15.0),
+            (0.0, 0.0, 30.0),
+            (0.02, 0.05, -3.0),
+        ] {
+            let plane = FloorDisparityPlane { du, dv, d0 };
+            let full = search.score(&plane, Some(&scoring)).value();
+            values.push(full);
+            for floor in [None, Some(f64::NEG_INFINITY), Some(full - 1.0), Some(full)]
+                .into_iter()
+                .chain([Some(full + 0.5), Some(full + 500.0), Some(1e9)])
+            {
+                let expected = floor.is_none_or(|f| full > f).then_some(full);
+                assert_eq!(
+                    search.value_above(&plane, &scoring, floor),
+                    expected,
+                    "plane {plane:?}, best so far {floor:?}, full score {full}"
+                );
+            }
+        }
+        // The true floor scores best, the box's plane and a tilted one far lower.
+        assert!(values[0] > values[2] && values[0] > values[3] && values[0] > values[4]);
+        assert!(values[0] > 1000.0, "{values:?}");
+    }
 }
