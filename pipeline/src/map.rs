@@ -285,9 +285,9 @@ impl CellIndex {
 }
 
 /// What marks cells from one frame's pixels (see [`MapBuilder::build`]). The geometry is
-/// held by value and copied into each band's loop: the cells are bytes, and a byte store
-/// may alias anything as far as the compiler knows, so geometry behind a reference is read
-/// again for every pixel.
+/// held by value and each band's loop works on its own copy: the cells are bytes, and a
+/// byte store may alias anything as far as the compiler knows, so geometry behind a shared
+/// reference could be read again for every pixel.
 #[derive(Clone)]
 struct Marker<'a> {
     camera: crate::camera::CameraModel,
