@@ -160,11 +160,7 @@ impl OccupancyGrid {
 
     /// The cell containing ground point (x, y), `None` outside the grid.
     pub fn cell_of(&self, x: f64, y: f64) -> Option<(u32, u32)> {
-        let per_m = self.resolution_m.recip();
-        let c = ((x - self.origin_m[0]) * per_m).floor();
-        let r = ((y - self.origin_m[1]) * per_m).floor();
-        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
-            .then_some((c as u32, r as u32))
+        CellIndex::of(self).cell_of(x, y)
     }
 
     /// Centre of cell (c, r) in the ground frame.
@@ -273,21 +269,29 @@ impl CellIndex {
         }
     }
 
-    /// Index of the cell under ground point `g`, as [`OccupancyGrid::cell_of`].
+    /// The cell containing ground point (x, y), `None` outside the grid.
+    #[inline]
+    fn cell_of(&self, x: f64, y: f64) -> Option<(u32, u32)> {
+        let c = ((x - self.origin_m[0]) * self.per_m).floor();
+        let r = ((y - self.origin_m[1]) * self.per_m).floor();
+        // Through u32, not usize: f64 to usize has no single instruction on x86-64.
+        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
+            .then_some((c as u32, r as u32))
+    }
+
+    /// Index into the grid's data of the cell under ground point `g`.
     #[inline]
     fn index_of(&self, g: [f64; 3]) -> Option<usize> {
-        let c = ((g[0] - self.origin_m[0]) * self.per_m).floor();
-        let r = ((g[1] - self.origin_m[1]) * self.per_m).floor();
-        (c >= 0.0 && r >= 0.0 && c < f64::from(self.width) && r < f64::from(self.height))
-            // Through u32 as `cell_of`: f64 to usize has no single instruction on x86-64.
-            .then(|| (r as u32) as usize * self.width as usize + (c as u32) as usize)
+        self.cell_of(g[0], g[1])
+            .map(|(c, r)| r as usize * self.width as usize + c as usize)
     }
 }
 
 /// What marks cells from one frame's pixels (see [`MapBuilder::build`]). The geometry is
 /// held by value and each band's loop works on its own copy: the cells are bytes, and a
-/// byte store may alias anything as far as the compiler knows, so geometry behind a shared
-/// reference could be read again for every pixel.
+/// byte store may alias anything as far as the compiler knows, so through references the
+/// camera and the frame are read again for every pixel (measured: the map 2.8 ms a frame
+/// through references, 2.1 ms by value, one thread).
 #[derive(Clone)]
 struct Marker<'a> {
     camera: crate::camera::CameraModel,
@@ -327,6 +331,7 @@ impl Marker<'_> {
         self.clone().mark_rows_here(first_row, values, labels, data);
     }
 
+    /// [`Self::mark_rows`] on this band's own copy of the geometry.
     #[inline(always)]
     fn mark_rows_here(self, first_row: usize, values: &[f32], labels: &[u16], data: &mut [i8]) {
         let w = self.camera.width as usize;

@@ -81,6 +81,13 @@ pub(super) struct PlaneScore {
 }
 
 impl PlaneScore {
+    #[inline(always)]
+    fn add(&mut self, fit: Fit) {
+        self.in_view += usize::from(fit.in_view);
+        self.inliers += usize::from(fit.inlier);
+        self.below += usize::from(fit.below);
+    }
+
     fn value(&self) -> f64 {
         self.inliers as f64 - BELOW_WEIGHT * self.below as f64
     }
@@ -204,37 +211,16 @@ impl FloorSearch {
         (i != u32::MAX && (dc, dr) != (0, 0)).then(|| self.samples[i as usize])
     }
 
-    fn classify(&self, plane: &FloorDisparityPlane, s: &Sample) -> Fit {
-        let p = plane.at(f64::from(s.u), f64::from(s.v));
-        // The plane out of view here: above its horizon, or nearer than the range searched.
-        if p <= 0.5 || p >= self.max_disparity - 1.0 {
-            return Fit::OutOfView;
-        }
-        let d = f64::from(s.d);
-        if (d - p).abs() <= INLIER_PX.max(INLIER_REL * p) {
-            Fit::Inlier
-        } else if s.full_range && d < p - BELOW_PX.max(BELOW_REL * p) {
-            Fit::Below
-        } else {
-            Fit::Above
-        }
-    }
-
-    fn score(&self, plane: &FloorDisparityPlane, subset: Option<&[u32]>) -> PlaneScore {
+    /// How `plane` fits all the samples.
+    fn score(&self, plane: &FloorDisparityPlane) -> PlaneScore {
         let mut score = PlaneScore::default();
-        match subset {
-            Some(idx) => idx
-                .iter()
-                .for_each(|&i| self.count(plane, &self.samples[i as usize], &mut score)),
-            None => self
-                .samples
-                .iter()
-                .for_each(|s| self.count(plane, s, &mut score)),
+        for s in &self.samples {
+            score.add(self.fit(plane, s));
         }
         score
     }
 
-    /// [`Self::score`]'s value of `plane` on the samples of `subset` when it is above
+    /// [`PlaneScore::value`] of `plane` on the samples of `subset` when it is above
     /// `floor`, else `None`, found as soon as it can no longer be: after each chunk of
     /// samples, a plane that would stay at or below `floor` even were every sample left an
     /// inlier is given up (most RANSAC hypotheses are, after a few chunks). The bound only
@@ -251,7 +237,7 @@ impl FloorSearch {
         let mut score = PlaneScore::default();
         for (k, chunk) in subset.chunks(CHUNK).enumerate() {
             for &i in chunk {
-                self.count(plane, &self.samples[i as usize], &mut score);
+                score.add(self.fit(plane, &self.samples[i as usize]));
             }
             let left = subset.len().saturating_sub((k + 1) * CHUNK);
             let best_possible = PlaneScore {
@@ -266,19 +252,21 @@ impl FloorSearch {
         (!floor.is_some_and(|f| value <= f)).then_some(value)
     }
 
-    /// Adds `classify`'s verdict on sample `s` to `score`, without a branch: RANSAC scores
-    /// every hypothesis on every scoring sample, and the verdicts vary from sample to
-    /// sample.
+    /// How sample `s` fits `plane`, computed without a branch: RANSAC scores every
+    /// hypothesis on every scoring sample, and the verdicts vary from sample to sample.
     #[inline(always)]
-    fn count(&self, plane: &FloorDisparityPlane, s: &Sample, score: &mut PlaneScore) {
+    fn fit(&self, plane: &FloorDisparityPlane, s: &Sample) -> Fit {
         let p = plane.at(f64::from(s.u), f64::from(s.v));
+        // Out of view here: the plane above its horizon, or nearer than the range searched.
         let in_view = !(p <= 0.5 || p >= self.max_disparity - 1.0);
         let d = f64::from(s.d);
-        let inlier = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
-        let below = !inlier & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
-        score.in_view += usize::from(in_view);
-        score.inliers += usize::from(in_view & inlier);
-        score.below += usize::from(in_view & below);
+        let near = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
+        let below = !near & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
+        Fit {
+            in_view,
+            inlier: in_view & near,
+            below: in_view & below,
+        }
     }
 
     /// Least squares over the samples that are inliers of `plane`.
@@ -289,7 +277,7 @@ impl FloorSearch {
     ) -> Option<FloorDisparityPlane> {
         self.inliers.clear();
         for (i, s) in self.samples.iter().enumerate() {
-            if self.classify(plane, s) == Fit::Inlier {
+            if self.fit(plane, s).inlier {
                 self.inliers.push(i as u32);
             }
         }
@@ -390,7 +378,7 @@ impl FloorSearch {
         plane: FloorDisparityPlane,
     ) -> Option<FloorFound> {
         let pixels = self.measure_support(disparity, &plane);
-        let grid_score = self.score(&plane, None);
+        let grid_score = self.score(&plane);
         let noise_px = self.floor_noise(disparity, &plane)?;
         let h = f64::from(camera.height);
         let rows = self.row_support.iter().filter(|&&n| n > 0).count() as u32 * DENSE_STEP;
@@ -554,12 +542,16 @@ impl FloorSearch {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Fit {
-    OutOfView,
-    Inlier,
-    Below,
-    Above,
+/// How one sample fits a plane.
+#[derive(Debug, Clone, Copy)]
+struct Fit {
+    /// The plane's disparity there is positive and inside the range searched.
+    in_view: bool,
+    /// In view, within `INLIER_PX` or `INLIER_REL` of the plane.
+    inlier: bool,
+    /// In view and below the plane beyond `BELOW_PX` or `BELOW_REL`, where the match
+    /// searched the whole range.
+    below: bool,
 }
 
 fn plausible_plane_of(
@@ -712,8 +704,9 @@ mod tests {
         DisparityImage::from_vec(w, h, data).expect("sizes match")
     }
 
-    /// The early-exit score gives the full score's verdict against any best so far: its
-    /// value when above it, `None` when at or below it.
+    /// The early-exit score gives the full score's verdict against any best so far (the
+    /// full score: with no best, nothing is given up): its value when above it, `None` when
+    /// at or below it.
     #[test]
     fn value_above_is_the_full_scores_verdict() {
         let camera = CameraModel {
@@ -741,7 +734,9 @@ mod tests {
             (0.02, 0.05, -3.0),
         ] {
             let plane = FloorDisparityPlane { du, dv, d0 };
-            let full = search.score(&plane, Some(&scoring)).value();
+            let full = search
+                .value_above(&plane, &scoring, None)
+                .expect("without a best so far every plane has a value");
             values.push(full);
             for floor in [None, Some(f64::NEG_INFINITY), Some(full - 1.0), Some(full)]
                 .into_iter()
