@@ -50,7 +50,9 @@ def main():
     ap.add_argument("--cycle-left", default=os.path.join(oakd, "cycles_left.png"))
     ap.add_argument("--cycle-right", default=os.path.join(oakd, "cycles_right.png"))
     ap.add_argument("--cycle-goal", default="2,0", help="goal X,Y of the whole cycle, metres")
+    ap.add_argument("--config", help="pipeline TOML for every stereonav run (e.g. `binning = 2`)")
     a = ap.parse_args()
+    a.config_args = ["--config", a.config] if a.config else []
     cam = json.load(open(os.path.join(a.data, "camera.json")))
     nd = int(cam.get("max_disparity", 64))
     left = cv2.imread(os.path.join(a.data, "left.png"), cv2.IMREAD_GRAYSCALE)
@@ -69,14 +71,18 @@ def main():
         out = os.path.join(tmp, "disp.png")
         args = [a.bin, "disparity", "--camera", os.path.join(a.data, "camera.json"),
                 "--left", os.path.join(a.data, "left.png"), "--right", os.path.join(a.data, "right.png"),
-                "--out", out]
+                "--out", out] + a.config_args
         subprocess.run(args, check=True)
         ours = cv2.imread(out, cv2.IMREAD_UNCHANGED).astype(np.float32) / 256.0
-        bench = subprocess.run([a.bin, "bench"] + args[2:-2] + ["-n", str(a.runs)], check=True,
+        bench = subprocess.run([a.bin, "bench"] + args[2:8] + a.config_args + ["-n", str(a.runs)], check=True,
                                capture_output=True, text=True).stdout
-        stereo = [l for l in bench.splitlines() if l.startswith("stereo")][0].split()
+        stage = lambda name: [float(x) for x in [l for l in bench.splitlines() if l.startswith(name)][0].split()[-3:]]
+        # With binning, binning the pair and upsampling the answer are part of the matcher's time.
+        stereo = [s + b for s, b in zip(stage("stereo"), stage("binning") if "binned " in bench else [0, 0, 0])]
         paths = bench.split("SGM paths ")[1].split(",")[0]
-        rows.append((f"stereonav census/SGM, {paths} paths", bad2(ours, gt), float(stereo[2]), float(stereo[1])))
+        binned = bench.splitlines()[0].split("binned ")[1].split(":")[0] if "binned " in bench else None
+        name = f"stereonav census/SGM, {paths} paths" + (f", binned {binned}" if binned else "")
+        rows.append((name, bad2(ours, gt), stereo[1], stereo[0]))
     print(f"{os.path.basename(os.path.normpath(a.data))}: {left.shape[1]}x{left.shape[0]}, {nd} disparities, "
           f"OpenCV {cv2.__version__}, {os.cpu_count()} cores")
     print(f"| matcher | bad-2 (all GT px, missing = bad) | median ms | min ms |")
@@ -99,7 +105,7 @@ def whole_cycle(a):
     left = cv2.imread(a.cycle_left, cv2.IMREAD_GRAYSCALE)
     right = cv2.imread(a.cycle_right, cv2.IMREAD_GRAYSCALE)
     bench = subprocess.run([a.bin, "bench", "--camera", a.cycle_camera, "--left", a.cycle_left,
-                            "--right", a.cycle_right, "--goal", a.cycle_goal, "-n", str(a.runs)],
+                            "--right", a.cycle_right, "--goal", a.cycle_goal, "-n", str(a.runs)] + a.config_args,
                            check=True, capture_output=True, text=True).stdout
     first = bench.splitlines()[0]
     nd = int(first.split(",")[1].split()[0])
@@ -112,8 +118,11 @@ def whole_cycle(a):
     print("| what | median ms | min ms | ÷ SGBM (median, min) |")
     print("|---|---|---|---|")
     print(f"| OpenCV StereoSGBM 3-way (5x5), disparity only | {med:.1f} | {best:.1f} | 1 |")
-    for name, row in [("stereonav stereo stage", stereo), ("stereonav plan stage (memory, planner)", plan),
-                      ("stereonav whole cycle (stereo to path)", total)]:
+    rows = [("stereonav stereo stage", stereo), ("stereonav plan stage (memory, planner)", plan),
+            ("stereonav whole cycle (stereo to path)", total)]
+    if "binned " in first:
+        rows.insert(0, ("stereonav binning (the pair in, the answers out)", line("binning")))
+    for name, row in rows:
         print(f"| {name} | {float(row[-2]):.1f} | {float(row[-3]):.1f} | "
               f"{float(row[-2]) / med:.2f}, {float(row[-3]) / best:.2f} |")
 

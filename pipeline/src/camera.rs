@@ -297,6 +297,28 @@ impl CameraModel {
         ]
     }
 
+    /// The camera of its images binned `n` × `n` (each pixel the mean of an `n` × `n` block,
+    /// the columns and rows that fill no block dropped; ROS `CameraInfo`'s binning): focal
+    /// lengths, principal point, disparity offset and range in binned pixels. Depth is
+    /// unchanged: `Z = fx·B / (d + doffs)` scales top and bottom alike. `n` = 1 is the camera.
+    pub fn binned(&self, n: u32) -> CameraModel {
+        let k = f64::from(n.max(1));
+        // Block b covers pixels n·b .. n·b + n − 1, whose centre is n·b + (n − 1)/2.
+        let to_binned = |c: f64| (c - (k - 1.0) / 2.0) / k;
+        CameraModel {
+            width: self.width / n.max(1),
+            height: self.height / n.max(1),
+            fx: self.fx / k,
+            fy: self.fy / k,
+            cx: to_binned(self.cx),
+            cy: to_binned(self.cy),
+            baseline_m: self.baseline_m,
+            doffs_px: self.doffs_px / k,
+            max_disparity: self.max_disparity.map(|d| d.div_ceil(n.max(1))),
+            mount: self.mount,
+        }
+    }
+
     /// The disparity search range: `max_disparity` when given, else derived from the mount
     /// (disparity of the nearest floor point in view, the bottom image row), rounded up to a
     /// multiple of 16. Without either, a default of 64 (a 0.075 m-baseline camera sees from

@@ -205,6 +205,74 @@ fn halve(img: &GrayImage, out: &mut [u16], w: u32, h: u32) {
     }
 }
 
+/// Votes of the sign test ([`disparity_sign_votes`]): textured points whose best census
+/// match lies clearly at a positive disparity (the given order is right) or clearly at a
+/// negative one (the images are swapped).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SignVotes {
+    pub positive: u32,
+    pub negative: u32,
+}
+
+/// Grid step of the sign test's points, pixels: ~1200 points on a 320 × 240 image.
+const SIGN_TEST_STEP: usize = 8;
+/// Disparities nearer zero than this are left out of both signs: a far surface matches
+/// about as well either way there.
+const SIGN_TEST_MIN_DISPARITY: usize = 2;
+/// A point votes when its best match differs from no match at all: census Hamming distance
+/// at most this many of the 62 bits (unrelated windows differ in about 31).
+const SIGN_TEST_MAX_MATCH_BITS: u32 = 16;
+/// ... and beats the best of the other sign by at least this many bits.
+const SIGN_TEST_MARGIN_BITS: u32 = 4;
+
+/// The sign test: at points of a grid, the best census match (Hamming distance of the
+/// left signature to the right's at `u − d`) over positive disparities `d` in
+/// `SIGN_TEST_MIN_DISPARITY .. max_disparity` against the best over the same negative
+/// ones (`right` with its rows mirrored, as [`StereoMatcher::census`] gives them). A
+/// rectified pair in the right order puts every surface at positive disparity; in
+/// the swapped order at negative ones, which the matcher never searches. No aggregation:
+/// ~1200 points × 2 × 30 distances, a small fraction of a frame. The matcher's own match
+/// rate tells a swapped pair at full resolution (≤ 12 % matched on the OAK-D pairs), not on
+/// binned images (18–40 %: a binned pixel is twice the disparity, more of the view lies
+/// near zero where either order matches), which is what this test is for.
+pub fn disparity_sign_votes(
+    [left, right]: [&[u64]; 2],
+    width: usize,
+    height: usize,
+    max_disparity: usize,
+) -> SignVotes {
+    let mut votes = SignVotes::default();
+    let (lo, hi) = (SIGN_TEST_MIN_DISPARITY, max_disparity.min(width / 2));
+    if lo >= hi || left.len() < width * height || right.len() < width * height {
+        return votes;
+    }
+    for v in (SIGN_TEST_STEP..height.saturating_sub(SIGN_TEST_STEP)).step_by(SIGN_TEST_STEP) {
+        let (l, r) = (
+            &left[v * width..(v + 1) * width],
+            &right[v * width..(v + 1) * width],
+        );
+        for u in (hi..width - hi).step_by(SIGN_TEST_STEP) {
+            // The right image's rows are stored mirrored: pixel x at width − 1 − x.
+            let cost = |x: usize| (l[u] ^ r[width - 1 - x]).count_ones();
+            let best_positive = (lo..hi).map(|d| cost(u - d)).min().unwrap_or(u32::MAX);
+            let best_negative = (lo..hi).map(|d| cost(u + d)).min().unwrap_or(u32::MAX);
+            let (best, other) = (
+                best_positive.min(best_negative),
+                best_positive.max(best_negative),
+            );
+            if best > SIGN_TEST_MAX_MATCH_BITS || other < best + SIGN_TEST_MARGIN_BITS {
+                continue;
+            }
+            if best_positive < best_negative {
+                votes.positive += 1;
+            } else {
+                votes.negative += 1;
+            }
+        }
+    }
+    votes
+}
+
 impl ChecksConfig {
     pub fn validate(&self) -> Result<(), ChecksError> {
         for (field, v, lo, hi, expected) in [

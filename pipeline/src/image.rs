@@ -36,7 +36,7 @@ pub enum ImageError {
 }
 
 /// A 16-bit grey image, row-major.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct GrayImage {
     width: u32,
     height: u32,
@@ -95,6 +95,54 @@ impl GrayImage {
         self.data.iter().map(|&p| (p >> 8) as u8).collect()
     }
 
+    /// This image binned `n` × `n` into `out` (resized to `width / n` × `height / n`; the
+    /// columns and rows that fill no block are dropped): each pixel the rounded mean of its
+    /// block. An 8-bit image (every pixel a multiple of 257) is averaged in 8-bit steps, so
+    /// that it stays one and the matcher keeps its 8-bit lanes.
+    pub fn bin_into(&self, n: u32, out: &mut GrayImage) {
+        let n = n.max(1) as usize;
+        let (w, bw, bh) = (
+            self.width as usize,
+            self.width as usize / n,
+            self.height as usize / n,
+        );
+        out.width = bw as u32;
+        out.height = bh as u32;
+        out.data.resize(bw * bh, 0);
+        if bw == 0 {
+            return;
+        }
+        // 8-bit: every pixel's high and low bytes are equal (p = 257·a).
+        let eight_bit = self
+            .data
+            .iter()
+            .fold(0u16, |a, &p| a | ((p >> 8) ^ (p & 0xff)))
+            == 0;
+        let area = (n * n) as u32;
+        let mean = |sum: u32| {
+            if eight_bit {
+                ((sum / 257 + area / 2) / area * 257) as u16
+            } else {
+                ((sum + area / 2) / area) as u16
+            }
+        };
+        for (v, row) in out.data.chunks_exact_mut(bw).enumerate() {
+            let block_rows = &self.data[n * v * w..(n * v + n) * w];
+            if n == 2 {
+                bin_rows_2x2(block_rows.split_at(w), eight_bit, row);
+                continue;
+            }
+            for (u, o) in row.iter_mut().enumerate() {
+                let sum: u32 = block_rows
+                    .chunks_exact(w)
+                    .flat_map(|line| &line[n * u..n * u + n])
+                    .map(|&p| u32::from(p))
+                    .sum();
+                *o = mean(sum);
+            }
+        }
+    }
+
     /// Checks the size against what the camera expects.
     pub fn expect_size(&self, what: &str, width: u32, height: u32) -> Result<(), ImageError> {
         if self.width == width && self.height == height {
@@ -107,6 +155,24 @@ impl GrayImage {
                 expected_width: width,
                 expected_height: height,
             })
+        }
+    }
+}
+
+/// One row of 2 × 2 binning: the rounded means of the blocks of rows `upper` and `lower`
+/// (as `bin_into`'s, with divisions by constants the compiler turns into shifts and
+/// multiplies).
+fn bin_rows_2x2((upper, lower): (&[u16], &[u16]), eight_bit: bool, out: &mut [u16]) {
+    let pairs = upper.chunks_exact(2).zip(lower.chunks_exact(2));
+    let sums =
+        pairs.map(|(a, b)| u32::from(a[0]) + u32::from(a[1]) + u32::from(b[0]) + u32::from(b[1]));
+    if eight_bit {
+        for (o, sum) in out.iter_mut().zip(sums) {
+            *o = ((sum / 257 + 2) / 4 * 257) as u16;
+        }
+    } else {
+        for (o, sum) in out.iter_mut().zip(sums) {
+            *o = ((sum + 2) / 4) as u16;
         }
     }
 }

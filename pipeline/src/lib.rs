@@ -9,6 +9,7 @@
 //! paper 2.5.1), [`local_map`] (obstacle memory across frames), [`plan`] (the diffusion
 //! planner, paper 2.5.2). [`pipeline`] runs them in order.
 
+pub mod binning;
 pub mod camera;
 pub mod checks;
 pub mod floor;

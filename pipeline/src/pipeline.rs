@@ -59,6 +59,15 @@ pub enum PipelineError {
     )]
     ImpossibleDepth { max_disparity: u32, doffs_px: f64 },
     #[error(
+        "binning = {binning} is out of range: 1 to {max}, and the {width}x{height} images must keep at least 64x32 pixels"
+    )]
+    Binning {
+        binning: u32,
+        max: u32,
+        width: u32,
+        height: u32,
+    },
+    #[error(
         "max_disparity {value} px from {source_name} is beyond the limit {limit} px (min(512, width/2) for a {width} px wide image)"
     )]
     DisparityRange {
@@ -97,12 +106,25 @@ impl Default for RobotConfig {
 }
 
 /// Configuration of the whole pipeline (the CLI's `--config CONFIG.toml`).
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
     pub robot: RobotConfig,
-    /// Disparity search range override, pixels; default from the camera.
+    /// Disparity search range override, pixels of the camera's full resolution; default
+    /// from the camera.
     pub max_disparity: Option<u32>,
+    /// Process the images binned `binning` × `binning` (1 to
+    /// [`crate::binning::MAX_BINNING`]; 1, the default, is full resolution): every stage
+    /// runs on the binned images and the answers come back at the camera's resolution
+    /// (see [`crate::binning`]). 2 makes a frame about three times cheaper and depth half
+    /// as fine. The sizes in pixels (`speckle_max_pixels`, segmentation's `min_pixels`)
+    /// are full-resolution pixels and shrink by `binning`²; the other pixel values
+    /// (disparity steps and noise, and `min_voxel_pixels`) are the binned image's.
+    /// `min_voxel_pixels` stays as it is: binned depth scatters twice as far, and the stray
+    /// pixels spread over more voxels (on the OAK-D `cycles` pair a voxel threshold shrunk
+    /// to 2 joined the toy car, the balance bike and the doors into one cluster; at 5 the
+    /// bike stands apart).
+    pub binning: u32,
     pub stereo: StereoConfig,
     pub ground: GroundConfig,
     pub floor: FloorConfig,
@@ -113,6 +135,24 @@ pub struct PipelineConfig {
     pub planner: crate::plan::PlannerConfig,
     /// Self-checks: when not to trust a frame.
     pub checks: ChecksConfig,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            robot: RobotConfig::default(),
+            max_disparity: None,
+            binning: 1,
+            stereo: StereoConfig::default(),
+            ground: GroundConfig::default(),
+            floor: FloorConfig::default(),
+            segment: SegmentConfig::default(),
+            map: crate::map::MapConfig::default(),
+            local_map: crate::local_map::LocalMapConfig::default(),
+            planner: crate::plan::PlannerConfig::default(),
+            checks: ChecksConfig::default(),
+        }
+    }
 }
 
 /// A stage config field that the pipeline derives from `[robot]` or the top-level
@@ -158,6 +198,8 @@ impl PipelineConfig {
 /// Milliseconds per stage of one frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct StageTiming {
+    /// With binning: binning the pair and bringing the answers back to full resolution.
+    pub binning_ms: f64,
     pub stereo_ms: f64,
     pub census_ms: f64,
     pub cost_ms: f64,
@@ -181,7 +223,12 @@ pub struct StageTiming {
 /// The stages, built once per camera.
 #[derive(Debug)]
 pub struct Pipeline {
+    /// The camera the images come from.
     camera: CameraModel,
+    /// The camera the stages see: `camera` binned (itself without binning).
+    stage_camera: CameraModel,
+    /// With binning: the binned pair, and the answers brought back to full resolution.
+    binned: Option<([GrayImage; 2], crate::binning::FullResolution)>,
     stereo: StereoMatcher,
     ground: GroundCalibrator,
     floor: FloorClassifier,
@@ -225,11 +272,24 @@ pub struct FrameOutput<'a> {
 }
 
 impl Pipeline {
-    pub fn new(camera: &CameraModel, config: &PipelineConfig) -> Result<Self, PipelineError> {
-        camera.validate()?;
+    pub fn new(input_camera: &CameraModel, config: &PipelineConfig) -> Result<Self, PipelineError> {
+        input_camera.validate()?;
         config.checks.validate()?;
+        let n = config.binning;
+        let camera = &input_camera.binned(n.max(1));
+        if n == 0 || n > crate::binning::MAX_BINNING || camera.width < 64 || camera.height < 32 {
+            return Err(PipelineError::Binning {
+                binning: n,
+                max: crate::binning::MAX_BINNING,
+                width: input_camera.width,
+                height: input_camera.height,
+            });
+        }
         let mut stereo_cfg = config.stereo.clone();
-        stereo_cfg.max_disparity = disparity_range(camera, config)?;
+        stereo_cfg.max_disparity = binned_range(disparity_range(input_camera, config)?, camera, n);
+        // Pixel counts are full-resolution pixels (see `binning`).
+        let per_block = |count: u32| count.div_ceil(n * n).max(1);
+        stereo_cfg.speckle_max_pixels = per_block(stereo_cfg.speckle_max_pixels);
         // d + doffs > 0 for a point in front of the camera: some disparity must give one.
         if f64::from(stereo_cfg.max_disparity - 1) + camera.doffs_px <= 0.0 {
             return Err(PipelineError::ImpossibleDepth {
@@ -242,6 +302,7 @@ impl Pipeline {
         floor_cfg.robot_height_m = config.robot.height_m;
         let mut seg_cfg = config.segment.clone();
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
+        seg_cfg.min_pixels = per_block(seg_cfg.min_pixels);
         let plan_cfg = config.planner_config();
         Ok(Self {
             swap_check: SwapCheck::new(
@@ -253,7 +314,7 @@ impl Pipeline {
             checks: config.checks.clone(),
             warnings: Vec::new(),
             stereo: StereoMatcher::new(camera.width, camera.height, stereo_cfg)?,
-            ground: GroundCalibrator::new(config.ground.clone(), camera)?,
+            ground: GroundCalibrator::for_binned_images(config.ground.clone(), camera, n)?,
             floor: FloorClassifier::new(floor_cfg, camera)?,
             segment: Segmenter::new(seg_cfg, camera)?,
             map: crate::map::MapBuilder::new(&config.map)?,
@@ -269,10 +330,18 @@ impl Pipeline {
             route: Vec::new(),
             route_goal: None,
             no_mount_labels: vec![0; camera.width as usize * camera.height as usize],
-            camera: camera.clone(),
+            stage_camera: camera.clone(),
+            binned: (n > 1).then(|| {
+                let blank = GrayImage::default;
+                let full =
+                    crate::binning::FullResolution::new(n, input_camera.width, input_camera.height);
+                ([blank(), blank()], full)
+            }),
+            camera: input_camera.clone(),
         })
     }
 
+    /// The camera the pipeline was built for (the images' camera, binned or not).
     pub fn camera(&self) -> &CameraModel {
         &self.camera
     }
@@ -354,7 +423,7 @@ impl Pipeline {
         let Some(mount) = self.ground.reference().or_else(|| self.ground.nominal()) else {
             return 0;
         };
-        let radius = crate::local_map::blind_zone_radius_m(&self.camera, &mount);
+        let radius = crate::local_map::blind_zone_radius_m(&self.stage_camera, &mount);
         self.local_map.as_mut().map_or(0, |m| {
             m.forget_within(pose, (radius + BLIND_ZONE_MARGIN_M).min(m.reach_m()))
         })
@@ -367,18 +436,26 @@ impl Pipeline {
         right: &GrayImage,
     ) -> Result<&DisparityImage, PipelineError> {
         self.check_images(left, right)?;
-        Ok(self.stereo.disparity_from_stereo(left, right)?)
+        let Some(([l, r], full)) = self.binned.as_mut() else {
+            return Ok(self.stereo.disparity_from_stereo(left, right)?);
+        };
+        left.bin_into(full.binning, l);
+        right.bin_into(full.binning, r);
+        let binned = self.stereo.disparity_from_stereo(l, r)?;
+        binned.upsample_into(full.binning, &mut full.disparity);
+        Ok(&full.disparity)
     }
 
     fn check_images(&self, left: &GrayImage, right: &GrayImage) -> Result<(), PipelineError> {
         for (which, img) in [("left", left), ("right", right)] {
-            if img.width() != self.camera.width || img.height() != self.camera.height {
+            let camera = &self.camera;
+            if img.width() != camera.width || img.height() != camera.height {
                 return Err(PipelineError::ImageSize {
                     which,
                     width: img.width(),
                     height: img.height(),
-                    expected_width: self.camera.width,
-                    expected_height: self.camera.height,
+                    expected_width: camera.width,
+                    expected_height: camera.height,
                 });
             }
         }
@@ -448,16 +525,38 @@ impl Pipeline {
         right: &GrayImage,
     ) -> Result<StageTiming, PipelineError> {
         let t0 = Instant::now();
-        self.stereo.disparity_from_stereo(left, right)?;
+        // The binned pair is taken out of `self` while the stages borrow it.
+        let mut images = self.binned.as_mut().map(|([l, r], full)| {
+            left.bin_into(full.binning, l);
+            right.bin_into(full.binning, r);
+            [std::mem::take(l), std::mem::take(r)]
+        });
+        let (left, right) = match &images {
+            Some([l, r]) => (l, r),
+            None => (left, right),
+        };
+        let t_binned = Instant::now();
+        let matched = self.stereo.disparity_from_stereo(left, right).map(|_| ());
         let st: StereoTiming = self.stereo.timing();
         let t1 = Instant::now();
         self.warnings.clear();
         let match_rate = self.stereo.disparity_image().valid_fraction();
-        if match_rate < self.checks.min_match_rate {
-            self.check_match_rate(left, right, match_rate)?;
+        if matched.is_ok() && images.is_some() {
+            self.check_sign();
         }
+        let checked = match matched {
+            Ok(()) if match_rate < self.checks.min_match_rate => {
+                self.check_match_rate(left, right, match_rate)
+            }
+            other => other.map_err(PipelineError::from),
+        };
+        if let (Some(([l, r], _)), Some([bl, br])) = (self.binned.as_mut(), images.as_mut()) {
+            (*l, *r) = (std::mem::take(bl), std::mem::take(br));
+        }
+        checked?;
         Ok(StageTiming {
-            stereo_ms: ms(t0, t1),
+            binning_ms: ms(t0, t_binned),
+            stereo_ms: ms(t_binned, t1),
             census_ms: st.census_ms,
             cost_ms: st.cost_ms,
             aggregate_ms: st.aggregate_ms,
@@ -473,7 +572,7 @@ impl Pipeline {
     fn without_floor(
         &mut self,
         calibration: GroundEstimate,
-        timing: StageTiming,
+        mut timing: StageTiming,
     ) -> FrameOutput<'_> {
         let disparity = self.stereo.disparity_image();
         for (l, &d) in self.no_mount_labels.iter_mut().zip(disparity.values()) {
@@ -483,13 +582,23 @@ impl Pipeline {
                 crate::segment::label::NO_DISPARITY
             };
         }
-        FrameOutput {
+        let stage = Answers {
             disparity,
-            calibration,
+            labels: &self.no_mount_labels,
             classes: None,
             clusters: &[],
-            labels: &self.no_mount_labels,
             gaps: &[],
+        };
+        let t0 = Instant::now();
+        let answers = at_full_resolution(&mut self.binned, stage, &mut self.warnings);
+        timing.binning_ms += ms(t0, Instant::now());
+        FrameOutput {
+            disparity: answers.disparity,
+            calibration,
+            classes: answers.classes,
+            clusters: answers.clusters,
+            labels: answers.labels,
+            gaps: answers.gaps,
             warnings: &self.warnings,
             floor_residual_fraction: 0.0,
             map: None,
@@ -526,7 +635,7 @@ impl Pipeline {
         if !calibration.floor_in_use_seen() {
             let shares = crate::checks::floor_view_shares(
                 self.floor.classes(),
-                self.camera.width,
+                self.stage_camera.width,
                 &model.frame().floor_plane(),
             );
             // A strong estimate that only drifted from the anchor (within the jump limits
@@ -559,7 +668,7 @@ impl Pipeline {
         );
         let disparity = self.stereo.disparity_image();
         let map = self.map.build(
-            &self.camera,
+            &self.stage_camera,
             frame,
             disparity,
             self.segment.labels(),
@@ -599,14 +708,24 @@ impl Pipeline {
             None => None,
         };
         timing.map_ms = ms(t0, t1);
-        timing.plan_ms = ms(t1, Instant::now());
-        Ok(FrameOutput {
+        let t2 = Instant::now();
+        timing.plan_ms = ms(t1, t2);
+        let stage = Answers {
             disparity,
-            calibration,
+            labels: self.segment.labels(),
             classes: Some(self.floor.classes()),
             clusters: self.segment.clusters(),
-            labels: self.segment.labels(),
             gaps: self.floor.gaps(),
+        };
+        let answers = at_full_resolution(&mut self.binned, stage, &mut self.warnings);
+        timing.binning_ms += ms(t2, Instant::now());
+        Ok(FrameOutput {
+            disparity: answers.disparity,
+            calibration,
+            classes: answers.classes,
+            clusters: answers.clusters,
+            labels: answers.labels,
+            gaps: answers.gaps,
             warnings: &self.warnings,
             floor_residual_fraction: self.floor.obstacle_fraction(),
             planner: path.as_ref().map(|_| &self.planner),
@@ -614,6 +733,31 @@ impl Pipeline {
             path,
             timing,
         })
+    }
+
+    /// With binning: the sign test of the binned pair (see
+    /// [`crate::checks::disparity_sign_votes`]), and the swap warning when most of its
+    /// textured points match at negative disparities.
+    fn check_sign(&mut self) {
+        let disparity = self.stereo.disparity_image();
+        let votes = crate::checks::disparity_sign_votes(
+            self.stereo.census(),
+            disparity.width() as usize,
+            disparity.height() as usize,
+            self.stereo.config().max_disparity as usize,
+        );
+        let swapped = f64::from(votes.negative)
+            >= self.checks.swap_ratio * f64::from(votes.positive)
+            && votes.negative >= MIN_SIGN_VOTES;
+        if swapped {
+            self.warnings.push(Warning::new(
+                WarningKind::LeftRightSwapped,
+                format!(
+                    "left and right swapped? {} textured points match best at a negative disparity, {} at a positive one (binned images)",
+                    votes.negative, votes.positive
+                ),
+            ));
+        }
     }
 
     /// The low match rate warning, and the swap hint when the swapped order matches far
@@ -636,7 +780,14 @@ impl Pipeline {
             return Ok(());
         };
         let (given, swapped) = check.match_rates(left, right)?;
-        if swapped >= self.checks.swap_ratio * given && swapped >= self.checks.min_match_rate {
+        let told = self
+            .warnings
+            .iter()
+            .any(|w| w.kind == WarningKind::LeftRightSwapped);
+        if !told
+            && swapped >= self.checks.swap_ratio * given
+            && swapped >= self.checks.min_match_rate
+        {
             self.warnings.push(Warning::new(
                 WarningKind::LeftRightSwapped,
                 format!(
@@ -651,6 +802,55 @@ impl Pipeline {
 }
 
 /// The disparity range by the one rule of the module docs.
+/// Least votes for the sign test to call a pair swapped: on the binned OAK-D pairs 320–470
+/// of its ~1200 points vote, a blank view far fewer.
+const MIN_SIGN_VOTES: u32 = 30;
+
+/// A frame's per-pixel answers.
+struct Answers<'a> {
+    disparity: &'a DisparityImage,
+    labels: &'a [u16],
+    classes: Option<&'a [PixelClass]>,
+    clusters: &'a [Cluster],
+    gaps: &'a [TextureGap],
+}
+
+/// The stages' answers as they are without binning; with it, brought back to full
+/// resolution (and the warnings' boxes with them).
+fn at_full_resolution<'a>(
+    binned: &'a mut Option<([GrayImage; 2], crate::binning::FullResolution)>,
+    stage: Answers<'a>,
+    warnings: &mut [Warning],
+) -> Answers<'a> {
+    let Some((_, full)) = binned.as_mut() else {
+        return stage;
+    };
+    full.take(
+        stage.disparity,
+        stage.labels,
+        stage.classes,
+        stage.clusters,
+        stage.gaps,
+        warnings,
+    );
+    Answers {
+        disparity: &full.disparity,
+        labels: &full.labels,
+        classes: stage.classes.map(|_| &full.classes[..]),
+        clusters: &full.clusters,
+        gaps: &full.gaps,
+    }
+}
+
+/// The disparity search range of images binned `n` × `n` (camera `binned`) for the
+/// full-resolution range `full`: a multiple of 16 as the matcher needs, within its limit.
+fn binned_range(full: u32, binned: &CameraModel, n: u32) -> u32 {
+    full.div_ceil(n.max(1))
+        .div_ceil(16)
+        .saturating_mul(16)
+        .clamp(16, crate::camera::disparity_limit(binned.width))
+}
+
 fn disparity_range(camera: &CameraModel, config: &PipelineConfig) -> Result<u32, PipelineError> {
     let limit = crate::camera::disparity_limit(camera.width);
     let given = match (config.max_disparity, camera.max_disparity) {

@@ -3,7 +3,8 @@
 //! `tests/data/oakd-indoor-annotations.json` (rectangles of bare floor and of each object,
 //! read off the left images): a calibration either agrees with a dense plane fit over the
 //! annotated floor or says it is weak; objects standing apart are apart; no drops on a flat
-//! floor; swapped pairs are told.
+//! floor; swapped pairs are told. Each check runs at full resolution and with the images
+//! binned 2 × 2 (`binning = 2`), whose answers must hold against the same annotations.
 
 use serde::Deserialize;
 use std::collections::BTreeMap;
@@ -76,6 +77,20 @@ fn main_cluster(labels: &[u16]) -> Option<(u16, f64)> {
     Some((l, n as f64 / labels.len().max(1) as f64))
 }
 
+/// The configurations every check runs with: full resolution, and 2 × 2 binning.
+fn configs() -> [(&'static str, PipelineConfig); 2] {
+    [
+        ("full resolution", PipelineConfig::default()),
+        (
+            "binned 2x2",
+            PipelineConfig {
+                binning: 2,
+                ..PipelineConfig::default()
+            },
+        ),
+    ]
+}
+
 fn degrees(m: &Mount) -> (f64, f64, f64) {
     (
         m.pitch_rad.to_degrees(),
@@ -121,9 +136,14 @@ fn check_calibration(name: &str, report: &FrameReport, truth: Mount) {
 fn each_pair_is_either_calibrated_like_its_annotated_floor_or_weak() -> TestResult {
     let ann = annotations()?;
     let cam = camera()?;
-    for (name, a) in &ann.pairs {
-        let (left, right) = pair(name)?;
-        let mut p = Pipeline::new(&cam, &PipelineConfig::default())?;
+    for ((name, a), (how, config)) in ann
+        .pairs
+        .iter()
+        .flat_map(|pair| configs().map(|c| (pair, c)))
+    {
+        let name = &format!("{name} ({how})");
+        let (left, right) = pair(name.split(' ').next().unwrap_or_default())?;
+        let mut p = Pipeline::new(&cam, &config)?;
         let frame = p.process_to(&left, &right, Some([2.0, 0.0]))?;
         let report = frame.report();
         // The reference: a dense plane fit over the largest annotated floor rectangle.
@@ -145,48 +165,65 @@ fn cycles_toys_stand_apart_on_a_floor_without_drops() -> TestResult {
     let ann = annotations()?;
     let a = &ann.pairs["cycles"];
     let (left, right) = pair("cycles")?;
-    let mut p = Pipeline::new(&camera()?, &PipelineConfig::default())?;
-    let frame = p.process(&left, &right)?;
-    let c = &frame.calibration;
-    assert_eq!(c.verdict, Some(Verdict::Strong), "{:?}", c.rejected);
-    assert!(c.accepted(), "{:?}", c.rejected);
-    // Parquet: floor, and no drop anywhere on this flat floor.
-    for rect in &a.floor {
-        let l = labels_in(frame.labels, *rect);
-        let floor = l.iter().filter(|&&x| x == label::FLOOR).count() as f64 / l.len() as f64;
-        assert!(floor > 0.95, "floor rectangle {rect:?}: {floor}");
+    for (how, config) in configs() {
+        let mut p = Pipeline::new(&camera()?, &config)?;
+        let frame = p.process(&left, &right)?;
+        let c = &frame.calibration;
+        assert_eq!(c.verdict, Some(Verdict::Strong), "{how}: {:?}", c.rejected);
+        assert!(c.accepted(), "{how}: {:?}", c.rejected);
+        // Parquet: floor, and no drop anywhere on this flat floor.
+        for rect in &a.floor {
+            let l = labels_in(frame.labels, *rect);
+            let floor = l.iter().filter(|&&x| x == label::FLOOR).count() as f64 / l.len() as f64;
+            assert!(floor > 0.95, "{how}: floor rectangle {rect:?}: {floor}");
+        }
+        let drops: Vec<_> = frame
+            .clusters
+            .iter()
+            .filter(|k| k.kind == ClusterKind::Negative)
+            .collect();
+        assert!(drops.is_empty(), "{how}: drops on the parquet: {drops:?}");
+        // The toy car and the balance bike, about a metre apart: clusters, and not one.
+        let object = |key: &str| -> Result<(u16, f64), Box<dyn std::error::Error>> {
+            let rect = a.objects[key][0];
+            Ok(main_cluster(&labels_in(frame.labels, rect))
+                .ok_or(format!("{how}: {key}: no cluster"))?)
+        };
+        let (car, car_share) = object("toy_car")?;
+        let (bike, bike_share) = object("balance_bike")?;
+        // Binned, the floor band is wider in metres (depth half as fine) and takes more of
+        // the car's lowest part: 0.47 of its box's pixels in its cluster against 0.62.
+        let least_car_share = if config.binning == 1 { 0.5 } else { 0.4 };
+        assert!(
+            car_share > least_car_share,
+            "{how}: car: {car_share} of its pixels in cluster {car}"
+        );
+        assert!(
+            bike_share > 0.2,
+            "{how}: bike: {bike_share} in cluster {bike}"
+        );
+        assert_ne!(car, bike, "{how}: the car and the bike are one cluster");
     }
-    let drops: Vec<_> = frame
-        .clusters
-        .iter()
-        .filter(|k| k.kind == ClusterKind::Negative)
-        .collect();
-    assert!(drops.is_empty(), "drops on the parquet: {drops:?}");
-    // The toy car and the balance bike, about a metre apart: clusters, and not one.
-    let object = |key: &str| -> Result<(u16, f64), Box<dyn std::error::Error>> {
-        let rect = a.objects[key][0];
-        Ok(main_cluster(&labels_in(frame.labels, rect)).ok_or(format!("{key}: no cluster"))?)
-    };
-    let (car, car_share) = object("toy_car")?;
-    let (bike, bike_share) = object("balance_bike")?;
-    assert!(
-        car_share > 0.5,
-        "car: {car_share} of its pixels in cluster {car}"
-    );
-    assert!(bike_share > 0.2, "bike: {bike_share} in cluster {bike}");
-    assert_ne!(car, bike, "the car and the bike are one cluster");
     Ok(())
 }
 
 #[test]
 fn swapped_pairs_are_told() -> TestResult {
     let cam = camera()?;
-    for name in ["corridor", "cycles", "desk"] {
+    for (name, (how, config)) in ["corridor", "cycles", "desk"]
+        .into_iter()
+        .flat_map(|name| configs().map(|c| (name, c)))
+    {
         let (left, right) = pair(name)?;
-        let mut p = Pipeline::new(&cam, &PipelineConfig::default())?;
+        let name = &format!("{name} ({how})");
+        let mut p = Pipeline::new(&cam, &config)?;
         let report = p.process_to(&right, &left, Some([2.0, 0.0]))?.report();
         let kinds: Vec<&str> = report.warnings.iter().map(|w| w.kind.as_str()).collect();
-        assert!(kinds.contains(&"low_match_rate"), "{name}: {kinds:?}");
+        // Binned, a swapped pair still matches 18–40 % (its sign test tells it, not the
+        // match rate).
+        if config.binning == 1 {
+            assert!(kinds.contains(&"low_match_rate"), "{name}: {kinds:?}");
+        }
         assert!(kinds.contains(&"left_right_swapped"), "{name}: {kinds:?}");
         // No path (no floor, no mount: no map), or an untrusted one.
         assert!(
@@ -211,26 +248,28 @@ fn a_nominal_mount_10_degrees_off_gives_way_to_the_plainly_seen_floor() -> TestR
     let mut cam = camera()?;
     // Measured here: pitch ~23°, height ~1.04 m. A user's guess 10° and 10 cm off.
     cam.mount = Some(Mount::from_degrees(13.0, 0.95, 0.0));
-    let mut p = Pipeline::new(&cam, &PipelineConfig::default())?;
-    let frame = p.process(&left, &right)?;
-    let report = frame.report();
-    assert!(
-        report
-            .warnings
+    for (how, config) in configs() {
+        let mut p = Pipeline::new(&cam, &config)?;
+        let frame = p.process(&left, &right)?;
+        let report = frame.report();
+        assert!(
+            report
+                .warnings
+                .iter()
+                .any(|w| w.kind == "nominal_mount_disagrees"),
+            "{how}: {:?}",
+            report.warnings
+        );
+        let pitch = report.calibration.pitch_deg.unwrap_or(f64::NAN);
+        assert!((pitch - 23.0).abs() < 2.0, "{how}: pitch in use {pitch}");
+        // No room-wide drop: the floor is floor (pixels at full resolution either way).
+        let drop_pixels: u32 = frame
+            .clusters
             .iter()
-            .any(|w| w.kind == "nominal_mount_disagrees"),
-        "{:?}",
-        report.warnings
-    );
-    let pitch = report.calibration.pitch_deg.unwrap_or(f64::NAN);
-    assert!((pitch - 23.0).abs() < 2.0, "pitch in use {pitch}");
-    // No room-wide drop: the floor is floor.
-    let drop_pixels: u32 = frame
-        .clusters
-        .iter()
-        .filter(|k| k.kind == ClusterKind::Negative)
-        .map(|k| k.pixels)
-        .sum();
-    assert!(drop_pixels < 1000, "{drop_pixels} drop pixels");
+            .filter(|k| k.kind == ClusterKind::Negative)
+            .map(|k| k.pixels)
+            .sum();
+        assert!(drop_pixels < 1000, "{how}: {drop_pixels} drop pixels");
+    }
     Ok(())
 }

@@ -244,6 +244,7 @@ fn timing(t: &std::collections::HashMap<String, f64>) -> StageTiming {
         checks_ms: ms("checks"),
         total_ms: ms("total"),
         decode_ms: ms("decode"),
+        binning_ms: ms("binning"),
     }
 }
 

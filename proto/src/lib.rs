@@ -467,6 +467,7 @@ impl From<&FrameReport> for pb::FrameResult {
             ("checks", t.checks_ms),
             ("total", t.total_ms),
             ("decode", t.decode_ms),
+            ("binning", t.binning_ms),
         ];
         pb::FrameResult {
             robot_id: String::new(),

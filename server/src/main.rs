@@ -538,8 +538,9 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
     for _ in 0..n.max(1) {
         runs.push(pipeline.process_at(&left, &right, goal, odom)?.timing);
     }
+    let binned = pipeline.stereo().config();
     outln!(
-        "{}x{}, {} disparities, SGM paths {}, costs {}, {} runs ({} threads)",
+        "{}x{}, {} disparities, SGM paths {}, costs {}, {} runs ({} threads){}",
         camera.width,
         camera.height,
         config
@@ -551,7 +552,18 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
             .unwrap_or("?"),
         pipeline.stereo().cost_kernel(),
         runs.len(),
-        rayon_threads()
+        rayon_threads(),
+        if config.binning > 1 {
+            format!(
+                ", binned {n}x{n}: {}x{}, {} disparities",
+                camera.width / config.binning,
+                camera.height / config.binning,
+                binned.max_disparity,
+                n = config.binning
+            )
+        } else {
+            String::new()
+        }
     );
     outln!(
         "{:<22} {:>8} {:>8} {:>8}",
@@ -560,7 +572,8 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
         "median",
         "max"
     );
-    let stages: [(&str, StageField); 13] = [
+    let stages: [(&str, StageField); 14] = [
+        ("binning (in, out)", |t| t.binning_ms),
         ("stereo", |t| t.stereo_ms),
         ("  census", |t| t.census_ms),
         ("  cost", |t| t.cost_ms),
@@ -578,6 +591,9 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
     for (name, f) in stages {
         let mut v: Vec<f64> = runs.iter().map(f).collect();
         v.sort_by(f64::total_cmp);
+        if name.starts_with("binning") && config.binning <= 1 {
+            continue;
+        }
         // The one-pass schemes compute the costs inside the aggregation.
         if name == "  cost" && v.iter().all(|&ms| ms == 0.0) {
             outln!("{:<22} {:>8}", name, "(in aggregate)");
@@ -597,10 +613,10 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
 /// Reads one stage's milliseconds from a frame's timing.
 type StageField = fn(&stereonav_pipeline::pipeline::StageTiming) -> f64;
 
+/// The threads a frame's stages share: rayon's pool (`RAYON_NUM_THREADS`, else one per
+/// core).
 fn rayon_threads() -> usize {
-    std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
+    rayon::current_num_threads()
 }
 
 /// The tools binary that runs the commands this one does not link (the demo, the load

@@ -707,14 +707,30 @@ impl GroundConfig {
 impl GroundCalibrator {
     /// A calibrator for `camera`, starting from its nominal mount if it has one.
     pub fn new(config: GroundConfig, camera: &CameraModel) -> Result<Self, GroundError> {
+        Self::for_binned_images(config, camera, 1)
+    }
+
+    /// A calibrator for the images of `camera` binned `binning` × `binning` (`camera` is
+    /// the binned camera, see [`CameraModel::binned`]). The search's plane tolerances,
+    /// set for full-resolution pixels, shrink by `binning`, and the strong verdict's floor
+    /// scatter limit (`strong_max_noise_px`) by √`binning`: a binned pixel's disparity is
+    /// the match of blocks of `binning`² pixels, which scatters less than `binning` full
+    /// pixels (on the `cycles` floor 0.55 binned pixels against 0.85 at full resolution,
+    /// 2 × 2 binning), and a scatter limit of half a binned pixel made that floor weak.
+    pub fn for_binned_images(
+        mut config: GroundConfig,
+        camera: &CameraModel,
+        binning: u32,
+    ) -> Result<Self, GroundError> {
         config.validate(camera)?;
+        config.strong_max_noise_px /= f64::from(binning.max(1)).sqrt();
         Ok(Self {
             nominal: camera.mount,
             last_accepted: None,
             anchor: camera.mount,
             disagreeing: None,
             histogram: HistogramFloor::new(&config, camera),
-            search: FloorSearch::new(&config, camera),
+            search: FloorSearch::new(&config, camera, binning),
             learned: vec![-1.0; camera.height as usize],
             camera: camera.clone(),
             config,

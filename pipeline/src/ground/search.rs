@@ -52,6 +52,8 @@ const LOCAL_REFITS: usize = 2;
 /// Tolerances of the dense refinement's three passes, pixels of disparity; the later ones
 /// are also bounded by 3× the scatter of the pass before.
 const PASS_TOLERANCE_PX: [f64; 3] = [1.5, 1.0, 0.75];
+/// The least tolerance of a refinement pass, however small the scatter before it.
+const LEAST_PASS_TOLERANCE_PX: f64 = 0.3;
 /// Fewer refinement pixels (sampled) than this and the refinement is not trusted.
 const MIN_DENSE_SAMPLES: usize = 100;
 /// The dense refinement reads every `DENSE_STEP`-th pixel of every `DENSE_STEP`-th row.
@@ -115,6 +117,36 @@ pub(super) struct FloorSearch {
     col_support: Vec<u32>,
     max_disparity: f64,
     rng: u64,
+    /// The pixel tolerances above in this image's pixels: `INLIER_PX`, `BELOW_PX` and
+    /// `PASS_TOLERANCE_PX` are given for full-resolution images and shrink with binning.
+    tolerances: Tolerances,
+}
+
+/// The search's tolerances in the pixels of the image searched, pixels of disparity.
+#[derive(Debug, Clone, Copy)]
+struct Tolerances {
+    inlier_px: f64,
+    below_px: f64,
+    pass_px: [f64; 3],
+    /// Least tolerance of a refinement pass.
+    least_pass_px: f64,
+}
+
+impl Tolerances {
+    /// For images binned `binning` × `binning`. A pixel of disparity there is `binning`
+    /// full-resolution pixels, so the same tolerances in full-resolution pixels keep two
+    /// floor planes as far apart in depth as they were: with the tolerances in binned
+    /// pixels, a plane 11° steeper than the `cycles` floor (34.6° against the 22.9° of a
+    /// fit over its annotated floor, on images binned 2 × 2) took the floor's place.
+    fn binned(binning: u32) -> Self {
+        let k = f64::from(binning.max(1)).recip();
+        Self {
+            inlier_px: INLIER_PX * k,
+            below_px: BELOW_PX * k,
+            pass_px: PASS_TOLERANCE_PX.map(|t| t * k),
+            least_pass_px: LEAST_PASS_TOLERANCE_PX * k,
+        }
+    }
 }
 
 /// The search's answer: the refined plane, its support and its score on the grid.
@@ -138,7 +170,9 @@ impl FloorSearch {
         self.rng = if state == 0 { RNG_SEED } else { state };
     }
 
-    pub fn new(config: &GroundConfig, camera: &CameraModel) -> Self {
+    /// A search over the disparity images of `camera`, which are binned `binning` ×
+    /// `binning` (1: full resolution).
+    pub fn new(config: &GroundConfig, camera: &CameraModel, binning: u32) -> Self {
         let (w, h) = (camera.width, camera.height);
         // About 160 samples across: ~14 000 on a 640×480 image's lower 3/4.
         let step = (w / 160).max(2);
@@ -160,6 +194,7 @@ impl FloorSearch {
             col_support: vec![0; w as usize],
             max_disparity: f64::from(camera.disparity_range()),
             rng: RNG_SEED,
+            tolerances: Tolerances::binned(binning),
         }
     }
 
@@ -260,8 +295,9 @@ impl FloorSearch {
         // Out of view here: the plane above its horizon, or nearer than the range searched.
         let in_view = !(p <= 0.5 || p >= self.max_disparity - 1.0);
         let d = f64::from(s.d);
-        let near = (d - p).abs() <= INLIER_PX.max(INLIER_REL * p);
-        let below = !near & s.full_range & (d < p - BELOW_PX.max(BELOW_REL * p));
+        let t = &self.tolerances;
+        let near = (d - p).abs() <= t.inlier_px.max(INLIER_REL * p);
+        let below = !near & s.full_range & (d < p - t.below_px.max(BELOW_REL * p));
         Fit {
             in_view,
             inlier: in_view & near,
@@ -434,7 +470,8 @@ impl FloorSearch {
         disparity: &DisparityImage,
         plane: &FloorDisparityPlane,
     ) -> usize {
-        let tol = PASS_TOLERANCE_PX[PASS_TOLERANCE_PX.len() - 1];
+        let pass = &self.tolerances.pass_px;
+        let tol = pass[pass.len() - 1];
         self.row_support.fill(0);
         self.col_support.fill(0);
         let mut n = 0;
@@ -486,11 +523,12 @@ impl FloorSearch {
         mut plane: FloorDisparityPlane,
     ) -> Option<FloorDisparityPlane> {
         let mut rms = f64::INFINITY;
-        for (pass, &base_tol) in PASS_TOLERANCE_PX.iter().enumerate() {
+        let t = self.tolerances;
+        for (pass, &base_tol) in t.pass_px.iter().enumerate() {
             let tol = if pass == 0 {
                 base_tol
             } else {
-                base_tol.min(3.0 * rms).max(0.3)
+                base_tol.min(3.0 * rms).max(t.least_pass_px)
             };
             let mut fit = PlaneAccumulator::new(config.estimate_roll);
             let mut sq = 0.0;
@@ -721,7 +759,7 @@ mod tests {
             max_disparity: Some(64),
             mount: None,
         };
-        let mut search = FloorSearch::new(&GroundConfig::default(), &camera);
+        let mut search = FloorSearch::new(&GroundConfig::default(), &camera, 1);
         search.collect(&floor_with_a_box());
         let scoring = std::mem::take(&mut search.scoring);
         assert!(scoring.len() > 1000, "{} scoring samples", scoring.len());

@@ -259,6 +259,29 @@ impl DisparityImage {
         is_valid_disparity(d).then_some(d)
     }
 
+    /// This image, computed on images binned `n` × `n`, at the full resolution in `out`
+    /// (its size kept): each pixel takes its block's disparity in full-resolution pixels
+    /// (`n` × the value); pixels beyond the last whole block are invalid.
+    pub fn upsample_into(&self, n: u32, out: &mut DisparityImage) {
+        let scale = n.max(1) as f32;
+        crate::binning::upsample_by_blocks(
+            &self.data,
+            self.width as usize,
+            n.max(1) as usize,
+            INVALID_DISPARITY,
+            &mut out.data,
+            out.width as usize,
+            |d| {
+                if d >= 0.0 {
+                    d * scale
+                } else {
+                    INVALID_DISPARITY
+                }
+            },
+        );
+        out.full_range_from_u = self.full_range_from_u * n.max(1);
+    }
+
     /// Fraction of valid pixels.
     pub fn valid_fraction(&self) -> f64 {
         let n = self.data.iter().filter(|&&d| d >= 0.0).count();
@@ -425,8 +448,10 @@ pub struct StereoMatcher {
     stored_vertical: Vec<u8>,
     forward: SweepState,
     backward: SweepState,
-    /// With the one-pass schemes: one state per strip of [`STRIP_ROWS`] rows.
+    /// With the one-pass schemes: one state per strip of `strip_rows` rows.
     strips: Vec<SweepState>,
+    /// Rows of a strip of the one-pass schemes ([`strip_rows`]).
+    strip_rows: usize,
     disparity: DisparityImage,
     /// Speckle filter: run id of each pixel, and per run its union-find parent and pixel
     /// count (at most one run per pixel).
@@ -520,14 +545,25 @@ fn non_negative(
     }
 }
 
-/// The sweep states of the one-pass schemes: one per strip of [`STRIP_ROWS`] rows.
+/// Rows of a strip of the one-pass schemes for `h`-row images: [`STRIP_ROWS`], or half the
+/// image when it has no more, so that a small image (a binned one: 240 rows for a 480-row
+/// camera) still runs on two threads. Fixed by the image, never by the threads.
+fn strip_rows(h: usize) -> usize {
+    if h > STRIP_ROWS {
+        STRIP_ROWS
+    } else {
+        h.div_ceil(2).max(1)
+    }
+}
+
+/// The sweep states of the one-pass schemes: one per strip of [`strip_rows`] rows.
 fn one_pass_strips(w: usize, h: usize, d: usize, paths: SgmPaths) -> Vec<SweepState> {
     let buffers = SweepBuffers {
         diagonals: paths == SgmPaths::Five,
         sums: false,
         row_costs: true,
     };
-    (0..h.div_ceil(STRIP_ROWS))
+    (0..h.div_ceil(strip_rows(h)))
         .map(|_| SweepState::new(w, d, buffers))
         .collect()
 }
@@ -587,6 +623,7 @@ impl StereoMatcher {
             },
             forward: two_pass(),
             backward: two_pass(),
+            strip_rows: strip_rows(h),
             strips: if one_pass {
                 one_pass_strips(w, h, d, config.paths)
             } else {
@@ -609,6 +646,13 @@ impl StereoMatcher {
     /// The disparity image of the last [`Self::disparity_from_stereo`] call.
     pub fn disparity_image(&self) -> &DisparityImage {
         &self.disparity
+    }
+
+    /// The census signatures of the left and the right image of the last
+    /// [`Self::disparity_from_stereo`] call (row-major, one per pixel; the right image's
+    /// rows mirrored, its pixel x at width − 1 − x, as the matching costs read them).
+    pub fn census(&self) -> [&[u64]; 2] {
+        [&self.census_left, &self.census_right]
     }
 
     /// Time spent in each step of the last [`Self::disparity_from_stereo`] call.
@@ -806,7 +850,7 @@ impl StereoMatcher {
 
     /// The one-pass schemes: every path runs left to right, right to left or downwards, so
     /// one top-down pass over the rows aggregates, with only row buffers (no cost volume).
-    /// The image is cut into strips of [`STRIP_ROWS`] rows that run in parallel; a strip's
+    /// The image is cut into strips of [`strip_rows`] rows that run in parallel; a strip's
     /// downward paths start [`STRIP_WARM_UP_ROWS`] rows above it (costs and downward paths
     /// only, no selection), so they arrive with the image's content above the strip, as
     /// OpenCV's 3-way SGBM does with overlapping stripes. The strips are fixed by the
@@ -816,20 +860,23 @@ impl StereoMatcher {
         let w = self.width;
         let params = self.sweep_params(diagonals);
         let (cl, cr) = (&self.census_left, &self.census_right);
+        let rows = self.strip_rows;
         self.disparity
             .data
-            .par_chunks_mut(STRIP_ROWS * w)
+            .par_chunks_mut(rows * w)
             .zip(self.strips.par_iter_mut())
             .enumerate()
             .for_each(|(s, (out, st))| {
                 let census = (&cl[..], &cr[..]);
                 // The common ranges get code of their own (see `DisparityCount`).
+                let first = s * rows;
                 match params.d {
-                    64 => downward_strip(&params, Fixed::<64>, st, census, s * STRIP_ROWS, out),
-                    80 => downward_strip(&params, Fixed::<80>, st, census, s * STRIP_ROWS, out),
-                    96 => downward_strip(&params, Fixed::<96>, st, census, s * STRIP_ROWS, out),
-                    128 => downward_strip(&params, Fixed::<128>, st, census, s * STRIP_ROWS, out),
-                    d => downward_strip(&params, Runtime(d), st, census, s * STRIP_ROWS, out),
+                    32 => downward_strip(&params, Fixed::<32>, st, census, first, out),
+                    64 => downward_strip(&params, Fixed::<64>, st, census, first, out),
+                    80 => downward_strip(&params, Fixed::<80>, st, census, first, out),
+                    96 => downward_strip(&params, Fixed::<96>, st, census, first, out),
+                    128 => downward_strip(&params, Fixed::<128>, st, census, first, out),
+                    d => downward_strip(&params, Runtime(d), st, census, first, out),
                 }
             });
     }
