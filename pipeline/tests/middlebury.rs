@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use stereonav_pipeline::camera::CameraModel;
 use stereonav_pipeline::image::decode_png;
 use stereonav_pipeline::stereo::{StereoConfig, StereoMatcher};
+use stereonav_pipeline::{Pipeline, PipelineConfig};
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
@@ -89,6 +90,34 @@ fn motorcycle_bad2_beats_sgbm() -> TestResult {
     assert!(
         bad2 < SGBM_BAD2,
         "bad-2 {bad2:.4} not below SGBM's {SGBM_BAD2}"
+    );
+    Ok(())
+}
+
+/// Binned 2 × 2 (`binning = 2`), matched on 370 × 250 pixels and brought back to the
+/// full resolution of the ground truth: still below SGBM's bad-2 at full resolution (17.6 %
+/// measured against 16.5 % unbinned).
+#[test]
+fn motorcycle_binned_2x2_still_beats_sgbm_at_full_resolution() -> TestResult {
+    let dir = data_dir();
+    let text = std::fs::read_to_string(dir.join("camera.json"))?;
+    let cam = CameraModel::from_json(&text, "camera.json")?;
+    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
+    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
+    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let config = PipelineConfig {
+        binning: 2,
+        ..PipelineConfig::default()
+    };
+    let mut pipeline = Pipeline::new(&cam, &config)?;
+    let disp = pipeline.disparity(&left, &right)?;
+    assert_eq!((disp.width(), disp.height()), (cam.width, cam.height));
+    let Bad2 { total, bad, .. } = bad2_of(disp, &gt);
+    let bad2 = bad as f64 / total as f64;
+    println!("motorcycle binned 2x2: bad-2 {:.2}%", 100.0 * bad2);
+    assert!(
+        bad2 < SGBM_BAD2,
+        "binned bad-2 {bad2:.4} not below SGBM's {SGBM_BAD2}"
     );
     Ok(())
 }

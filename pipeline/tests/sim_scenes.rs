@@ -303,35 +303,49 @@ fn clusters_match_the_true_boxes() -> TestResult {
         box_at(1.5, 0.4, [0.3, 0.3, 0.3]),
         box_at(2.2, -0.5, [0.4, 0.4, 0.5]),
     ];
-    let report = run(&s, &PipelineConfig::default())?;
     let truth = s.obstacles_in_ground_frame();
-    assert_eq!(report.clusters.len(), truth.len(), "{:?}", report.clusters);
-    for t in &truth {
-        let centre = [(t.min[0] + t.max[0]) / 2.0, (t.min[1] + t.max[1]) / 2.0];
-        let k = report
-            .clusters
-            .iter()
-            .find(|k| (k.centroid_m[1] - centre[1]).abs() < 0.15)
-            .ok_or("no cluster for a box")?;
-        // The visible faces are the front and the top: the nearest point is the front face,
-        // within 5 cm plus one pixel of disparity at its depth (Z² / (fx·B)).
-        let one_px = t.min[0] * t.min[0] / (450.0 * 0.075);
-        assert!(
-            (k.min_m[0] - t.min[0]).abs() < 0.05 + one_px,
-            "front {} vs {}",
-            k.min_m[0],
-            t.min[0]
+    // At full resolution and binned 2 × 2 (a binned pixel of disparity is two).
+    for binning in [1, 2] {
+        let config = PipelineConfig {
+            binning,
+            ..PipelineConfig::default()
+        };
+        let report = run(&s, &config)?;
+        assert_eq!(
+            report.clusters.len(),
+            truth.len(),
+            "binning {binning}: {:?}",
+            report.clusters
         );
-        assert!(
-            (k.max_m[2] - t.max[2]).abs() < 0.05,
-            "top {} vs {}",
-            k.max_m[2],
-            t.max[2]
-        );
-        assert!(
-            k.min_m[1] > t.min[1] - 0.08 && k.max_m[1] < t.max[1] + 0.08,
-            "{k:?} vs {t:?}"
-        );
+        for t in &truth {
+            let centre = [(t.min[0] + t.max[0]) / 2.0, (t.min[1] + t.max[1]) / 2.0];
+            let k = report
+                .clusters
+                .iter()
+                .find(|k| (k.centroid_m[1] - centre[1]).abs() < 0.15)
+                .ok_or("no cluster for a box")?;
+            // The visible faces are the front and the top: the nearest point is the front
+            // face, within 5 cm plus one pixel of disparity at its depth (Z² / (fx·B)).
+            let one_px = t.min[0] * t.min[0] / (450.0 / f64::from(binning) * 0.075);
+            assert!(
+                (k.min_m[0] - t.min[0]).abs() < 0.05 + one_px,
+                "binning {binning}: front {} vs {}",
+                k.min_m[0],
+                t.min[0]
+            );
+            assert!(
+                (k.max_m[2] - t.max[2]).abs() < 0.05,
+                "binning {binning}: top {} vs {}",
+                k.max_m[2],
+                t.max[2]
+            );
+            assert!(
+                k.min_m[1] > t.min[1] - 0.08 && k.max_m[1] < t.max[1] + 0.08,
+                "binning {binning}: {k:?} vs {t:?}"
+            );
+            // Boxes and pixel counts in full-resolution pixels either way.
+            assert!(k.bbox_px[2] < 640 && k.bbox_px[3] < 480, "{k:?}");
+        }
     }
     Ok(())
 }
