@@ -117,9 +117,11 @@ pub struct PipelineConfig {
     /// [`crate::binning::MAX_BINNING`]; 1, the default, is full resolution): every stage
     /// runs on the binned images and the answers come back at the camera's resolution
     /// (see [`crate::binning`]). 2 makes a frame about three times cheaper and depth half
-    /// as fine. The sizes in pixels (`speckle_max_pixels`, segmentation's `min_pixels`)
-    /// are full-resolution pixels and shrink by `binning`²; the other pixel values
-    /// (disparity steps and noise, and `min_voxel_pixels`) are the binned image's.
+    /// as fine. `speckle_max_pixels` is full-resolution pixels and shrinks by `binning`²,
+    /// segmentation's `min_pixels` shrinks by `binning` only (the smallest cluster is then
+    /// twice the full-resolution one in area), `min_texture` grows by √`binning`; the
+    /// other pixel values (disparity steps and noise, and `min_voxel_pixels`) are the
+    /// binned image's.
     /// `min_voxel_pixels` stays as it is: binned depth scatters twice as far, and the stray
     /// pixels spread over more voxels (on the OAK-D `cycles` pair a voxel threshold shrunk
     /// to 2 joined the toy car, the balance bike and the doors into one cluster; at 5 the
@@ -290,6 +292,12 @@ impl Pipeline {
         // Pixel counts are full-resolution pixels (see `binning`).
         let per_block = |count: u32| count.div_ceil(n * n).max(1);
         stereo_cfg.speckle_max_pixels = per_block(stereo_cfg.speckle_max_pixels);
+        // Binning averages the sensor noise down by `n` and makes a surface's step per pixel
+        // `n` times larger: the texture threshold grows by √n, between the two. Unchanged,
+        // a rendered scene's dark background (noise of 0–3 grey levels) matched as a
+        // phantom obstacle 0.65 m ahead; × `n`, the motorcycle's weak textures were lost
+        // (bad-2 21.2 % against 18.6 % with √n and 17.6 % unchanged).
+        stereo_cfg.min_texture *= (n as f32).sqrt();
         // d + doffs > 0 for a point in front of the camera: some disparity must give one.
         if f64::from(stereo_cfg.max_disparity - 1) + camera.doffs_px <= 0.0 {
             return Err(PipelineError::ImpossibleDepth {
@@ -302,7 +310,10 @@ impl Pipeline {
         floor_cfg.robot_height_m = config.robot.height_m;
         let mut seg_cfg = config.segment.clone();
         seg_cfg.robot_diameter_m = config.robot.diameter_m;
-        seg_cfg.min_pixels = per_block(seg_cfg.min_pixels);
+        // A cluster's least size shrinks by `n`, not `n`²: binned matches in dark, noisy
+        // regions make small phantom clusters (27–29 binned pixels, 0.7 m ahead at the
+        // camera's height, in three rendered scenes), which a quarter of the threshold kept.
+        seg_cfg.min_pixels = seg_cfg.min_pixels.div_ceil(n).max(1);
         let plan_cfg = config.planner_config();
         Ok(Self {
             swap_check: SwapCheck::new(
@@ -1241,6 +1252,100 @@ mod tests {
         let text = toml::to_string(&config)?;
         assert!(!text.contains("robot_radius_m"), "{text}");
         assert_eq!(PipelineConfig::from_toml(&text, "written")?, config);
+        Ok(())
+    }
+
+    fn oakd_camera() -> CameraModel {
+        CameraModel {
+            width: 640,
+            height: 480,
+            fx: 451.0,
+            fy: 451.0,
+            cx: 299.0,
+            cy: 255.0,
+            baseline_m: 0.075,
+            doffs_px: 0.0,
+            max_disparity: Some(64),
+            mount: None,
+        }
+    }
+
+    #[test]
+    fn binning_out_of_range_is_an_error_naming_it() {
+        for binning in [0, 5] {
+            let config = PipelineConfig {
+                binning,
+                ..PipelineConfig::default()
+            };
+            let err = Pipeline::new(&oakd_camera(), &config).map(|_| ()).err();
+            let text = err.map(|e| e.to_string()).unwrap_or_default();
+            assert!(text.contains(&format!("binning = {binning}")), "{text}");
+        }
+        // 4 × 4 keeps 160 × 120 pixels and 16 disparities.
+        let config = PipelineConfig {
+            binning: 4,
+            ..PipelineConfig::default()
+        };
+        let p = Pipeline::new(&oakd_camera(), &config).map_err(|e| e.to_string());
+        assert_eq!(p.map(|p| p.stereo().config().max_disparity), Ok(16));
+    }
+
+    #[test]
+    fn a_binned_frame_answers_at_the_cameras_resolution() -> Result<(), Box<dyn std::error::Error>>
+    {
+        let config = PipelineConfig {
+            binning: 2,
+            ..PipelineConfig::default()
+        };
+        let cam = oakd_camera();
+        let mut p = Pipeline::new(&cam, &config)?;
+        assert_eq!(p.camera(), &cam);
+        assert_eq!(p.stereo().config().max_disparity, 32);
+        // A textured pair shifted by 10 pixels: 10 px of disparity at full resolution.
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let noise: Vec<u8> = (0..480 * 650)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 56) as u8
+            })
+            .collect();
+        let texture = |u: u32, v: u32| noise[(v * 650 + u) as usize];
+        // Right pixel u − 10 sees what left pixel u does.
+        let left: Vec<u8> = (0..480 * 640).map(|i| texture(i % 640, i / 640)).collect();
+        let right: Vec<u8> = (0..480 * 640)
+            .map(|i| texture(i % 640 + 10, i / 640))
+            .collect();
+        let (left, right) = (
+            GrayImage::from_u8(640, 480, &left)?,
+            GrayImage::from_u8(640, 480, &right)?,
+        );
+        let frame = p.process(&left, &right)?;
+        assert_eq!(
+            (frame.disparity.width(), frame.disparity.height()),
+            (640, 480)
+        );
+        assert_eq!(frame.labels.len(), 640 * 480);
+        let valid: Vec<f32> = frame
+            .disparity
+            .values()
+            .iter()
+            .copied()
+            .filter(|&d| d >= 0.0)
+            .collect();
+        assert!(valid.len() > 100_000, "{} valid", valid.len());
+        let near_ten = valid.iter().filter(|&&d| (d - 10.0).abs() < 1.0).count();
+        assert!(
+            near_ten as f64 > 0.9 * valid.len() as f64,
+            "{near_ten} of {}",
+            valid.len()
+        );
+        let swapped = |w: &[Warning]| w.iter().any(|w| w.kind == WarningKind::LeftRightSwapped);
+        assert!(!swapped(frame.warnings), "{:?}", frame.warnings);
+        // The other order: the sign test tells it.
+        let frame = p.process(&right, &left)?;
+        assert!(swapped(frame.warnings), "{:?}", frame.warnings);
         Ok(())
     }
 }

@@ -251,23 +251,28 @@ fn without_nominal_mount_the_first_estimate_is_the_reference() -> TestResult {
 
 #[test]
 fn empty_textured_floor_leaves_few_obstacle_pixels_and_no_warning() -> TestResult {
-    for seed in [1, 2, 3] {
+    // Binned 2 × 2 too: the dark background above the horizon once made phantoms there.
+    for (seed, binning) in [(1, 1), (2, 1), (3, 1), (1, 2), (2, 2), (3, 2)] {
         let mut s = scenes::empty_floor();
         s.seed = seed;
-        let report = run(&s, &PipelineConfig::default())?;
+        let config = PipelineConfig {
+            binning,
+            ..PipelineConfig::default()
+        };
+        let report = run(&s, &config)?;
         assert!(
             report.floor_residual_fraction < 0.003,
-            "seed {seed}: {}",
+            "seed {seed}, binning {binning}: {}",
             report.floor_residual_fraction
         );
         assert!(
             report.clusters.is_empty(),
-            "seed {seed}: {:?}",
+            "seed {seed}, binning {binning}: {:?}",
             report.clusters
         );
         assert!(
             report.warnings.is_empty(),
-            "seed {seed}: {:?}",
+            "seed {seed}, binning {binning}: {:?}",
             report.warnings
         );
     }
@@ -379,30 +384,45 @@ fn a_stair_going_down_is_a_negative_obstacle_at_its_edge() -> TestResult {
         max: [6.0, 3.0],
         depth: 0.17,
     }];
-    let report = run(&s, &PipelineConfig::default())?;
-    let neg: Vec<_> = report
-        .clusters
-        .iter()
-        .filter(|k| k.kind == ClusterKind::Negative)
-        .collect();
-    assert!(!neg.is_empty(), "{:?}", report.clusters);
-    let k = neg[0];
-    let umin = k.unsafe_min_m.ok_or("unsafe area")?;
-    // The unsafe floor area starts at the edge (1.8 m), where the upper floor ends.
-    assert!(
-        (umin[0] - 1.8).abs() < 0.12,
-        "unsafe area starts at {}",
-        umin[0]
-    );
-    assert!(k.min_m[2] < -0.1, "points below the floor: {k:?}");
-    assert!(
-        report
+    // Binned 2 × 2 too, where the lower floor's coarser depth splits it into bands of
+    // clusters: the nearest one must still start at the edge.
+    for binning in [1, 2] {
+        let config = PipelineConfig {
+            binning,
+            ..PipelineConfig::default()
+        };
+        let report = run(&s, &config)?;
+        let k = report
             .clusters
             .iter()
-            .all(|k| k.kind == ClusterKind::Negative),
-        "{:?}",
-        report.clusters
-    );
+            .filter(|k| k.kind == ClusterKind::Negative)
+            .min_by(|a, b| {
+                let start = |k: &&stereonav_pipeline::pipeline::ClusterReport| {
+                    k.unsafe_min_m.map_or(f64::INFINITY, |u| u[0])
+                };
+                start(a).total_cmp(&start(b))
+            })
+            .ok_or(format!("binning {binning}: no drop: {:?}", report.clusters))?;
+        let umin = k.unsafe_min_m.ok_or("unsafe area")?;
+        // The unsafe floor area starts at the edge (1.8 m), where the upper floor ends.
+        assert!(
+            (umin[0] - 1.8).abs() < 0.12,
+            "binning {binning}: unsafe area starts at {}",
+            umin[0]
+        );
+        assert!(
+            k.min_m[2] < -0.1,
+            "binning {binning}: points below the floor: {k:?}"
+        );
+        assert!(
+            report
+                .clusters
+                .iter()
+                .all(|k| k.kind == ClusterKind::Negative),
+            "binning {binning}: {:?}",
+            report.clusters
+        );
+    }
     Ok(())
 }
 
@@ -418,7 +438,7 @@ fn a_near_box_at_the_left_edge_of_the_view_makes_nothing_behind_it() -> TestResu
     // Poses around those where the closed loop saw it: passing the box on its right,
     // turned right, the box's front face at the left edge of the view (two noise seeds).
     let mut wrong = Vec::new();
-    for (seed, x, y, yaw_deg) in [
+    for pose_and_binning in [
         (3, 0.696, -0.165, -32.716),
         (3, 0.69, -0.15, -36.1),
         (3, 0.66, -0.14, -32.1),
@@ -427,9 +447,18 @@ fn a_near_box_at_the_left_edge_of_the_view_makes_nothing_behind_it() -> TestResu
         (131, 0.7113, -0.3212, -23.562),
         (131, 0.7662, -0.3453, -23.701),
         (3, 0.5, 0.0, 0.0),
-    ] {
+    ]
+    .into_iter()
+    .flat_map(|pose| [1, 2].map(|binning| (pose, binning)))
+    {
+        let ((seed, x, y, yaw_deg), binning) = pose_and_binning;
         (s.seed, s.robot.x, s.robot.y, s.robot.yaw_deg) = (seed, x, y, yaw_deg);
-        let report = run(&s, &PipelineConfig::default())?;
+        // Binned 2 × 2 too (small phantom clusters in the dark above the walls there once).
+        let config = PipelineConfig {
+            binning,
+            ..PipelineConfig::default()
+        };
+        let report = run(&s, &config)?;
         let truth = s.obstacles_in_ground_frame();
         let b = truth.first().ok_or("no box")?;
         let near_the_box = |k: &stereonav_pipeline::pipeline::ClusterReport| {
@@ -445,7 +474,7 @@ fn a_near_box_at_the_left_edge_of_the_view_makes_nothing_behind_it() -> TestResu
                 .filter(|k| !near_the_box(k))
                 .map(|k| {
                     (
-                        seed,
+                        (seed, binning),
                         [x, y, yaw_deg],
                         k.kind,
                         k.centroid_m,
