@@ -289,9 +289,8 @@ impl Pipeline {
         }
         let mut stereo_cfg = config.stereo.clone();
         stereo_cfg.max_disparity = binned_range(disparity_range(input_camera, config)?, camera, n);
-        // Pixel counts are full-resolution pixels (see `binning`).
-        let per_block = |count: u32| count.div_ceil(n * n).max(1);
-        stereo_cfg.speckle_max_pixels = per_block(stereo_cfg.speckle_max_pixels);
+        // The speckles' size is in full-resolution pixels (see `binning`).
+        stereo_cfg.speckle_max_pixels = stereo_cfg.speckle_max_pixels.div_ceil(n * n).max(1);
         // Binning averages the sensor noise down by `n` and makes a surface's step per pixel
         // `n` times larger: the texture threshold grows by √n, between the two. Unchanged,
         // a rendered scene's dark background (noise of 0–3 grey levels) matched as a
