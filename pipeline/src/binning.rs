@@ -64,23 +64,11 @@ impl FullResolution {
     ) {
         disparity.upsample_into(self.binning, &mut self.disparity);
         let (n, bw) = (self.binning as usize, disparity.width() as usize);
-        upsample(
-            labels,
-            bw,
-            n,
-            crate::segment::label::NO_DISPARITY,
-            &mut self.labels,
-            self.width,
-        );
+        let no_label = crate::segment::label::NO_DISPARITY;
+        upsample_by_blocks(labels, bw, n, no_label, &mut self.labels, self.width, |l| l);
         if let Some(classes) = classes {
-            upsample(
-                classes,
-                bw,
-                n,
-                PixelClass::NoData,
-                &mut self.classes,
-                self.width,
-            );
+            let (none, out) = (PixelClass::NoData, &mut self.classes);
+            upsample_by_blocks(classes, bw, n, none, out, self.width, |c| c);
         }
         let (binning, width, height) = (self.binning, self.width, self.height);
         let bbox = |b| full_bbox(b, binning, width, height);
@@ -144,18 +132,6 @@ pub(crate) fn upsample_by_blocks<T: Copy>(
     }
 }
 
-/// [`upsample_by_blocks`] without a change of value.
-fn upsample<T: Copy>(
-    src: &[T],
-    src_width: usize,
-    n: usize,
-    fill: T,
-    dst: &mut [T],
-    dst_width: usize,
-) {
-    upsample_by_blocks(src, src_width, n, fill, dst, dst_width, |v| v);
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -166,7 +142,7 @@ mod tests {
         // block.
         let src: Vec<u16> = (0..15).collect();
         let mut dst = vec![0u16; 11 * 7];
-        upsample(&src, 5, 2, 99, &mut dst, 11);
+        upsample_by_blocks(&src, 5, 2, 99, &mut dst, 11, |v| v);
         assert_eq!(&dst[..11], &[0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 99]);
         assert_eq!(&dst[11..22], &dst[..11]);
         assert_eq!(&dst[22..33], &[5, 5, 6, 6, 7, 7, 8, 8, 9, 9, 99]);

@@ -602,20 +602,7 @@ impl Pipeline {
         let t0 = Instant::now();
         let answers = at_full_resolution(&mut self.binned, stage, &mut self.warnings);
         timing.binning_ms += ms(t0, Instant::now());
-        FrameOutput {
-            disparity: answers.disparity,
-            calibration,
-            classes: answers.classes,
-            clusters: answers.clusters,
-            labels: answers.labels,
-            gaps: answers.gaps,
-            warnings: &self.warnings,
-            floor_residual_fraction: 0.0,
-            map: None,
-            path: None,
-            planner: None,
-            timing,
-        }
+        answers.output(calibration, &self.warnings, timing)
     }
 
     /// Floor suppression (eq. 6) and segmentation with the frame's mount, with the texture
@@ -730,18 +717,11 @@ impl Pipeline {
         let answers = at_full_resolution(&mut self.binned, stage, &mut self.warnings);
         timing.binning_ms += ms(t2, Instant::now());
         Ok(FrameOutput {
-            disparity: answers.disparity,
-            calibration,
-            classes: answers.classes,
-            clusters: answers.clusters,
-            labels: answers.labels,
-            gaps: answers.gaps,
-            warnings: &self.warnings,
             floor_residual_fraction: self.floor.obstacle_fraction(),
             planner: path.as_ref().map(|_| &self.planner),
             map: Some(map),
             path,
-            timing,
+            ..answers.output(calibration, &self.warnings, timing)
         })
     }
 
@@ -823,6 +803,31 @@ struct Answers<'a> {
     classes: Option<&'a [PixelClass]>,
     clusters: &'a [Cluster],
     gaps: &'a [TextureGap],
+}
+
+impl<'a> Answers<'a> {
+    /// The frame's output with these answers and its warnings, nothing from the map on.
+    fn output(
+        self,
+        calibration: GroundEstimate,
+        warnings: &'a [Warning],
+        timing: StageTiming,
+    ) -> FrameOutput<'a> {
+        FrameOutput {
+            disparity: self.disparity,
+            calibration,
+            classes: self.classes,
+            clusters: self.clusters,
+            labels: self.labels,
+            gaps: self.gaps,
+            warnings,
+            floor_residual_fraction: 0.0,
+            map: None,
+            path: None,
+            planner: None,
+            timing,
+        }
+    }
 }
 
 /// The stages' answers as they are without binning; with it, brought back to full

@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 use stereonav_pipeline::camera::CameraModel;
-use stereonav_pipeline::image::decode_png;
+use stereonav_pipeline::image::{GrayImage, decode_png};
 use stereonav_pipeline::stereo::{StereoConfig, StereoMatcher};
 use stereonav_pipeline::{Pipeline, PipelineConfig};
 
@@ -57,14 +57,23 @@ fn bad2_of(
     b
 }
 
-#[test]
-fn motorcycle_bad2_beats_sgbm() -> TestResult {
+/// The motorcycle's camera and its left, right and ground-truth images.
+fn motorcycle() -> Result<(CameraModel, [GrayImage; 3]), Box<dyn std::error::Error>> {
     let dir = data_dir();
     let text = std::fs::read_to_string(dir.join("camera.json"))?;
     let cam = CameraModel::from_json(&text, "camera.json")?;
-    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
-    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
-    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let read = |name: &str| -> Result<GrayImage, Box<dyn std::error::Error>> {
+        Ok(decode_png(&std::fs::read(dir.join(name))?, name)?)
+    };
+    Ok((
+        cam,
+        [read("left.png")?, read("right.png")?, read("gt_disp.png")?],
+    ))
+}
+
+#[test]
+fn motorcycle_bad2_beats_sgbm() -> TestResult {
+    let (cam, [left, right, gt]) = motorcycle()?;
     let config = StereoConfig {
         max_disparity: cam.disparity_range(),
         ..Default::default()
@@ -99,12 +108,7 @@ fn motorcycle_bad2_beats_sgbm() -> TestResult {
 /// measured against 16.5 % unbinned; OpenCV's SGBM 18.1 %).
 #[test]
 fn motorcycle_binned_2x2_still_beats_sgbm_at_full_resolution() -> TestResult {
-    let dir = data_dir();
-    let text = std::fs::read_to_string(dir.join("camera.json"))?;
-    let cam = CameraModel::from_json(&text, "camera.json")?;
-    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
-    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
-    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let (cam, [left, right, gt]) = motorcycle()?;
     let config = PipelineConfig {
         binning: 2,
         ..PipelineConfig::default()
@@ -125,10 +129,7 @@ fn motorcycle_binned_2x2_still_beats_sgbm_at_full_resolution() -> TestResult {
 #[test]
 #[ignore = "diagnostic: prints bad-2 for several settings"]
 fn motorcycle_settings_sweep() -> TestResult {
-    let dir = data_dir();
-    let left = decode_png(&std::fs::read(dir.join("left.png"))?, "left.png")?;
-    let right = decode_png(&std::fs::read(dir.join("right.png"))?, "right.png")?;
-    let gt = decode_png(&std::fs::read(dir.join("gt_disp.png"))?, "gt_disp.png")?;
+    let (_, [left, right, gt]) = motorcycle()?;
     let base = StereoConfig {
         max_disparity: 64,
         ..Default::default()
