@@ -352,23 +352,30 @@ impl CameraModel {
     }
 }
 
+/// The OAK-D's rectified camera (640 × 480, 7.5 cm baseline) with a 20° / 0.4 m mount, for
+/// the crate's unit tests.
+#[cfg(test)]
+pub(crate) fn oakd_test_camera() -> CameraModel {
+    CameraModel {
+        width: 640,
+        height: 480,
+        fx: 451.0,
+        fy: 451.0,
+        cx: 299.0,
+        cy: 255.0,
+        baseline_m: 0.075,
+        doffs_px: 0.0,
+        max_disparity: None,
+        mount: Some(Mount::from_degrees(20.0, 0.4, 0.0)),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn oakd() -> CameraModel {
-        CameraModel {
-            width: 640,
-            height: 480,
-            fx: 451.0,
-            fy: 451.0,
-            cx: 299.0,
-            cy: 255.0,
-            baseline_m: 0.075,
-            doffs_px: 0.0,
-            max_disparity: None,
-            mount: Some(Mount::from_degrees(20.0, 0.4, 0.0)),
-        }
+        oakd_test_camera()
     }
 
     #[test]

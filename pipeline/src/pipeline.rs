@@ -1259,18 +1259,12 @@ mod tests {
         Ok(())
     }
 
+    /// The OAK-D camera searching 64 disparities, without a mount.
     fn oakd_camera() -> CameraModel {
         CameraModel {
-            width: 640,
-            height: 480,
-            fx: 451.0,
-            fy: 451.0,
-            cx: 299.0,
-            cy: 255.0,
-            baseline_m: 0.075,
-            doffs_px: 0.0,
             max_disparity: Some(64),
             mount: None,
+            ..crate::camera::oakd_test_camera()
         }
     }
 
