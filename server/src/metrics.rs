@@ -209,8 +209,13 @@ impl Metrics {
             ("plan", t.plan_ms),
             ("total", t.total_ms),
             ("decode", t.decode_ms),
+            ("binning", t.binning_ms),
         ];
         for (stage, ms) in stages {
+            // Binning is a stage only where the pipeline bins (`[pipeline] binning`).
+            if stage == "binning" && ms == 0.0 {
+                continue;
+            }
             self.stage_latency
                 .get_or_create(&[("stage", stage)])
                 .observe(ms / 1000.0);
