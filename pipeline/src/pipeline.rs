@@ -279,7 +279,10 @@ impl Pipeline {
         config.checks.validate()?;
         let n = config.binning;
         let camera = &input_camera.binned(n.max(1));
-        if n == 0 || n > crate::binning::MAX_BINNING || camera.width < 64 || camera.height < 32 {
+        // Binned images keep at least 64 × 32 pixels; full resolution leaves the size to the
+        // matcher's own check.
+        let too_small = n > 1 && (camera.width < 64 || camera.height < 32);
+        if n == 0 || n > crate::binning::MAX_BINNING || too_small {
             return Err(PipelineError::Binning {
                 binning: n,
                 max: crate::binning::MAX_BINNING,
@@ -1279,6 +1282,26 @@ mod tests {
             let text = err.map(|e| e.to_string()).unwrap_or_default();
             assert!(text.contains(&format!("binning = {binning}")), "{text}");
         }
+        // A small camera: full resolution is the matcher's business, binning it is refused.
+        let small = CameraModel {
+            width: 48,
+            height: 32,
+            fx: 40.0,
+            fy: 40.0,
+            cx: 23.5,
+            cy: 15.5,
+            max_disparity: Some(16),
+            ..oakd_camera()
+        };
+        let full = Pipeline::new(&small, &PipelineConfig::default()).map(|_| ());
+        assert!(full.is_ok(), "{:?}", full.map_err(|e| e.to_string()));
+        let binned = PipelineConfig {
+            binning: 2,
+            ..PipelineConfig::default()
+        };
+        let err = Pipeline::new(&small, &binned).map(|_| ()).err();
+        let text = err.map(|e| e.to_string()).unwrap_or_default();
+        assert!(text.contains("at least 64x32"), "{text}");
         // 4 × 4 keeps 160 × 120 pixels and 16 disparities.
         let config = PipelineConfig {
             binning: 4,
