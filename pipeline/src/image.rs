@@ -95,6 +95,15 @@ impl GrayImage {
         self.data.iter().map(|&p| (p >> 8) as u8).collect()
     }
 
+    /// Whether every pixel is an 8-bit value scaled to 16 bits (`p = 257·a`: its high and
+    /// low bytes equal), as [`Self::from_u8`] and 8-bit PNGs give.
+    pub fn is_eight_bit(&self) -> bool {
+        self.data
+            .iter()
+            .fold(0u16, |a, &p| a | ((p >> 8) ^ (p & 0xff)))
+            == 0
+    }
+
     /// This image binned `n` × `n` into `out` (resized to `width / n` × `height / n`; the
     /// columns and rows that fill no block are dropped): each pixel the rounded mean of its
     /// block. An 8-bit image (every pixel a multiple of 257) is averaged in 8-bit steps, so
@@ -112,12 +121,7 @@ impl GrayImage {
         if bw == 0 {
             return;
         }
-        // 8-bit: every pixel's high and low bytes are equal (p = 257·a).
-        let eight_bit = self
-            .data
-            .iter()
-            .fold(0u16, |a, &p| a | ((p >> 8) ^ (p & 0xff)))
-            == 0;
+        let eight_bit = self.is_eight_bit();
         let area = (n * n) as u32;
         let mean = |sum: u32| {
             if eight_bit {

@@ -554,10 +554,11 @@ fn bench(pair: &PairArgs, n: u32, config: Option<&Path>, goal: Option<[f64; 2]>)
         runs.len(),
         rayon_threads(),
         if config.binning > 1 {
+            let stage_camera = camera.binned(config.binning);
             format!(
                 ", binned {n}x{n}: {}x{}, {} disparities",
-                camera.width / config.binning,
-                camera.height / config.binning,
+                stage_camera.width,
+                stage_camera.height,
                 binned.max_disparity,
                 n = config.binning
             )

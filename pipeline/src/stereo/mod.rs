@@ -692,13 +692,7 @@ impl StereoMatcher {
         let t0 = std::time::Instant::now();
         // 8-bit images (the usual camera) are compared in 8-bit lanes, twice as many per
         // vector; the signatures differ in bit order only, which no Hamming distance sees.
-        let eight_bit = |img: &GrayImage| {
-            img.pixels()
-                .iter()
-                .fold(0u16, |a, &p| a | ((p >> 8) ^ (p & 0xff)))
-                == 0
-        };
-        if eight_bit(left) && eight_bit(right) {
+        if left.is_eight_bit() && right.is_eight_bit() {
             let [l8, r8] = &mut self.luma8;
             for (dst, img) in [(&mut *l8, left), (&mut *r8, right)] {
                 for (d, &p) in dst.iter_mut().zip(img.pixels()) {
