@@ -4,8 +4,8 @@
 use std::time::{Duration, Instant};
 use stereonav_agent::agent::Outcome;
 use stereonav_e2e::{
-    ONE_AT_A_TIME, TestError, TestResult, drive, min_clearance, min_drop_margin, options, scene,
-    serve, serve_on,
+    ONE_AT_A_TIME, TestError, TestResult, at_twice_the_resolution, drive, min_clearance,
+    min_drop_margin, options, scene, serve, serve_on, serve_with_config,
 };
 
 /// The Scout's radius, metres.
@@ -393,5 +393,87 @@ async fn keeps_its_clearance_round_box_corners() -> TestResult {
         clearance >= PLANNED_CLEARANCE_M,
         "clearance {clearance:.3} m"
     );
+    Ok(())
+}
+
+/// Issue 16: `binning = 2` in the closed loop at the resolution it is for. 640 × 480 frames
+/// binned are processed at 320 × 240, the scenes' own resolution. (The scenes' 320 × 240
+/// binned, processed at 160 × 120, passed a box corner 3.5 cm off and stood at the box
+/// beside the stair until the time limit: binning is not for cameras that small.)
+/// Rendering a 640 × 480 pair takes the simulator 150–260 ms on two cores, hence 3 frames
+/// a second and a result timeout of a second.
+///
+/// Round the box corners it must arrive with half the planned clearance at least: binned,
+/// five seeds of the scene kept 0.113–0.201 m (median 0.153) and seven runs of this test
+/// 0.121–0.219 m (an eighth, unprinted, failed a bound of 0.1075 m); full resolution at
+/// 320 × 240, three seeds, 0.144–0.178 m. Beside the stair it must stay safe (clear of the
+/// box, its footprint off the drop's edge) but is not asked to arrive: binned it arrived in
+/// 12 of 13 runs and once stood between the box and the stair, stopping for the box as its
+/// paths went back and forth between the gap and the way round the box, until the time
+/// limit (BENCHMARKS, "Binning in the closed loop").
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn binned_640_by_480_keeps_clear_of_box_corners_and_off_the_stair() -> TestResult {
+    let _turn = ONE_AT_A_TIME.lock().await;
+    for (name, goal, must_arrive, least_clearance, max_s) in [
+        (
+            "box-corners.toml",
+            [3.5, 0.0],
+            true,
+            PLANNED_CLEARANCE_M / 2.0,
+            120,
+        ),
+        ("stair-side.toml", [3.5, -0.3], false, 0.0, 60),
+    ] {
+        let svc = serve_with_config("binned", "[pipeline]\nbinning = 2\n")?;
+        let s = at_twice_the_resolution(scene(name)?);
+        let mut opts = options(name, goal);
+        opts.capture_hz = 3.0;
+        opts.result_timeout = Duration::from_millis(1000);
+        opts.max_duration = Duration::from_secs(max_s);
+        let traj = drive(&s, &opts, svc.grpc).await?;
+        let (clearance, margin) = (
+            min_clearance(&traj, &s, RADIUS_M),
+            min_drop_margin(&traj, &s),
+        );
+        let time = traj.poses.last().map_or(f64::NAN, |p| p[0]);
+        println!(
+            "{name} binned: {:?} after {time:.1} s, clearance {clearance:.3} m, drop margin \
+             {margin:.3} m",
+            traj.outcome
+        );
+        if must_arrive {
+            assert_eq!(
+                traj.outcome,
+                Some(Outcome::Reached),
+                "{name}: stops {:?}, recoveries {:?}",
+                traj.stops,
+                traj.recoveries
+            );
+        } else {
+            assert!(
+                matches!(
+                    traj.outcome,
+                    Some(Outcome::Reached | Outcome::StoppedSafe { .. } | Outcome::Timeout)
+                ),
+                "{name}: {:?}",
+                traj.outcome
+            );
+        }
+        assert!(
+            clearance > least_clearance,
+            "{name}: clearance {clearance:.3} m"
+        );
+        assert!(
+            margin > RADIUS_M,
+            "{name}: {margin:.3} m from a drop's edge"
+        );
+        // The frames were binned: `/metrics` has a binning stage only where the pipeline
+        // bins.
+        let (_, metrics) = stereonav_e2e::http(svc.http, "GET", "/metrics", None)?;
+        assert!(
+            metrics.contains("stereonav_stage_latency_seconds_count{stage=\"binning\"}"),
+            "{name}: no binning stage in /metrics"
+        );
+    }
     Ok(())
 }

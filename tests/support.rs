@@ -195,6 +195,29 @@ pub fn scene(name: &str) -> Result<stereonav_sim::Scene, TestError> {
     )?)
 }
 
+/// `scene` seen by a camera of twice its resolution, 640 × 480 for the scenes' 320 × 240:
+/// the same field of view (focal lengths doubled, the principal point at the same place,
+/// `2 c + 0.5` in pixel centres).
+pub fn at_twice_the_resolution(mut scene: stereonav_sim::Scene) -> stereonav_sim::Scene {
+    let c = &mut scene.camera;
+    (c.width, c.height) = (2 * c.width, 2 * c.height);
+    (c.fx, c.fy) = (2.0 * c.fx, 2.0 * c.fy);
+    (c.cx, c.cy) = (2.0 * c.cx + 0.5, 2.0 * c.cy + 0.5);
+    scene
+}
+
+/// Starts [`serve`] with `config` (a service TOML) in a file of its own, removed once the
+/// service has read it.
+pub fn serve_with_config(tag: &str, config: &str) -> Result<Service, TestError> {
+    let path =
+        std::env::temp_dir().join(format!("stereonav-e2e-{tag}-{}.toml", std::process::id()));
+    std::fs::write(&path, config)?;
+    let path_arg = path.to_string_lossy().into_owned();
+    let svc = serve(&["--no-zenoh", "--config", &path_arg]);
+    let _ = std::fs::remove_file(&path);
+    svc
+}
+
 /// Agent options for the tests. Debug builds run the pipeline slower than release: a
 /// longer result timeout keeps the robot from stopping for stale results between frames.
 pub fn options(robot: &str, goal: [f64; 2]) -> AgentOptions {
