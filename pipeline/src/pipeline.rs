@@ -126,6 +126,9 @@ pub struct PipelineConfig {
     /// pixels spread over more voxels (on the OAK-D `cycles` pair a voxel threshold shrunk
     /// to 2 joined the toy car, the balance bike and the doors into one cluster; at 5 the
     /// bike stands apart).
+    /// Binning is for cameras of 640 × 480 and more: binned to 320 × 240 the closed-loop
+    /// scenes pass as at full resolution; a 320 × 240 camera binned to 160 × 120 passed a
+    /// box corner 3.5 cm off in the closed loop and stood still beside a stair.
     pub binning: u32,
     pub stereo: StereoConfig,
     pub ground: GroundConfig,
