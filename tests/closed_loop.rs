@@ -260,6 +260,17 @@ fn sides_at(traj: &stereonav_agent::agent::Trajectory, x: f64) -> Vec<f64> {
         .collect()
 }
 
+/// Asserts that the run of `name` reached its goal, naming its stops and recoveries if not.
+fn assert_reached(name: &str, traj: &stereonav_agent::agent::Trajectory) {
+    assert_eq!(
+        traj.outcome,
+        Some(Outcome::Reached),
+        "{name}: stops {:?}, recoveries {:?}",
+        traj.stops,
+        traj.recoveries
+    );
+}
+
 /// Runs `name` to `goal` on a fresh service and checks it arrived without touching
 /// anything; returns the record and the footprint's smallest true clearance.
 async fn arrives(
@@ -274,13 +285,7 @@ async fn arrives(
     opts.capture_hz = 5.0;
     opts.max_duration = Duration::from_secs(max_s);
     let traj = drive(&s, &opts, grpc).await?;
-    assert_eq!(
-        traj.outcome,
-        Some(Outcome::Reached),
-        "{name}: stops {:?}, recoveries {:?}",
-        traj.stops,
-        traj.recoveries
-    );
+    assert_reached(name, &traj);
     let clearance = min_clearance(&traj, &s, RADIUS_M);
     assert!(clearance > 0.0, "{name}: touched ({clearance:.3} m)");
     Ok((traj, clearance))
@@ -442,13 +447,7 @@ async fn binned_640_by_480_keeps_clear_of_box_corners_and_off_the_stair() -> Tes
             traj.outcome
         );
         if must_arrive {
-            assert_eq!(
-                traj.outcome,
-                Some(Outcome::Reached),
-                "{name}: stops {:?}, recoveries {:?}",
-                traj.stops,
-                traj.recoveries
-            );
+            assert_reached(name, &traj);
         } else {
             assert!(
                 matches!(
