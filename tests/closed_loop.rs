@@ -409,11 +409,11 @@ async fn keeps_its_clearance_round_box_corners() -> TestResult {
 /// a second and a result timeout of a second.
 ///
 /// Round the box corners it must arrive with half the planned clearance at least: binned,
-/// five seeds of the scene kept 0.113–0.201 m (median 0.153) and eight runs of this test
-/// 0.121–0.219 m (one more, unprinted, failed a bound of 0.1075 m); full resolution at
+/// five seeds of the scene kept 0.113–0.201 m (median 0.153) and fifteen runs of this test
+/// 0.120–0.219 m (one more, unprinted, failed a bound of 0.1075 m); full resolution at
 /// 320 × 240, three seeds, 0.144–0.178 m. Beside the stair it must stay safe (clear of the
 /// box, its footprint off the drop's edge) but is not asked to arrive: binned it arrived in
-/// 14 of 15 runs and once stood between the box and the stair, stopping for the box as its
+/// 21 of 22 runs and once stood between the box and the stair, stopping for the box as its
 /// paths went back and forth between the gap and the way round the box, until the time
 /// limit (BENCHMARKS, "Binning in the closed loop").
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
