@@ -797,7 +797,6 @@ impl Pipeline {
     }
 }
 
-/// The disparity range by the one rule of the module docs.
 /// Least votes for the sign test to call a pair swapped: on the binned OAK-D pairs 320–470
 /// of its ~1200 points vote, a blank view far fewer.
 const MIN_SIGN_VOTES: u32 = 30;
@@ -872,6 +871,7 @@ fn binned_range(full: u32, binned: &CameraModel, n: u32) -> u32 {
         .clamp(16, crate::camera::disparity_limit(binned.width))
 }
 
+/// The disparity range by the one rule of the module docs.
 fn disparity_range(camera: &CameraModel, config: &PipelineConfig) -> Result<u32, PipelineError> {
     let limit = crate::camera::disparity_limit(camera.width);
     let given = match (config.max_disparity, camera.max_disparity) {
